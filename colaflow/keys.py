@@ -1,0 +1,26 @@
+"""One vocabulary of TensorDict keys shared by envs, datasets and modules (DESIGN.md §2)."""
+
+AGENT_POS = "agent_pos"  # [S] f32 proprioception
+STATE = "observation"  # [D] f32 raw env state vector (experts read it; policies do not)
+POINT_CLOUD = "point_cloud"  # [N, 3] f32 world-frame xyz
+DEPTH = "depth"  # [H, W] f32 metric depth of the global camera (dropped after DepthToPointCloud)
+WRIST_IMAGE = "wrist_image"  # [3, H, W] uint8
+PIXELS = "pixels"  # [3, H, W] uint8 global RGB
+ACTION = "action"  # [A] f32
+ACTION_CHUNK = "action_chunk"  # [16, A] f32 predicted chunk
+ACTION_IS_PAD = "action_is_pad"  # [16] bool
+PCD_CENTERS = "pcd_centers"  # [G, 3]
+PCD_GROUPS = "pcd_groups"  # [G, k, 3]
+LATENT = "latent"  # [K, Dz]
+SUCCESS = "success"  # [1] bool
+EPISODE = "episode"  # [] int64 trajectory id (TorchRL traj_key)
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+REWARD = "reward"
+
+# Intermediate features written by encoders
+LOCAL_FEATURE = "pcd_local_feature"  # [F_l]
+CENTER_FEATURE = "pcd_center_feature"  # [F_c]
+WRIST_FEATURE = "wrist_feature"  # [F_w]
+OBS_FEATURE = "obs_feature"  # [F] global conditioning vector for baselines (DP3-style)

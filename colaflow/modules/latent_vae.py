@@ -1,0 +1,109 @@
+"""Trajectory-level latent action VAE (paper §III-A, Fig. 2; DESIGN.md §5).
+
+Encoder: a normalised action chunk ``A`` [..., L, A_dim] is split into K segments of c = L / K steps;
+each segment is embedded by a small temporal Conv1d, a GRU runs over the K segment embeddings
+(``h_k = GRU(x_k, h_{k-1})``), and ``z_k ~ N(mu(h_k), sigma(h_k))``. The recurrence makes each code
+depend on the previous segments, giving a coherent latent trajectory ``Z`` [..., K, Dz].
+
+Decoder: one MLP shared by all segments, ``A^(k) = f(z_k | v)``, whose hidden layers are modulated by
+FiLM from an execution-time feature ``v`` (the wrist-camera feature); without ``v`` the FiLM layers are
+absent (identity), so the decoder reads the latent only.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from colaflow.modules.film import FiLM
+
+
+class LatentActionEncoder(nn.Module):
+    """``forward(chunk [..., L, A]) -> (mean, std)``, each [..., K, latent_dim].
+
+    Args:
+        action_dim: action size A.
+        horizon: chunk length L (must be a multiple of ``n_segments``).
+        n_segments: number of segments K; each spans ``c = horizon // n_segments`` steps.
+        latent_dim: size Dz of each latent code.
+        embed_dim: width of the segment embedding (temporal Conv1d output).
+        hidden_dim: GRU hidden size.
+    """
+
+    LOG_STD_RANGE = (-10.0, 2.0)
+
+    def __init__(self, action_dim: int, horizon: int = 16, n_segments: int = 4, latent_dim: int = 16,
+                 embed_dim: int = 128, hidden_dim: int = 128):
+        super().__init__()
+        if horizon % n_segments:
+            raise ValueError(f"horizon {horizon} must split into n_segments={n_segments} equal segments")
+        self.action_dim, self.horizon, self.n_segments = action_dim, horizon, n_segments
+        self.segment_len = horizon // n_segments
+        self.latent_dim = latent_dim
+        # temporal conv inside a segment, then a conv whose kernel spans the segment -> one embedding
+        self.embed = nn.Sequential(
+            nn.Conv1d(action_dim, embed_dim, kernel_size=3, padding=1),
+            nn.Mish(),
+            nn.Conv1d(embed_dim, embed_dim, kernel_size=self.segment_len),
+            nn.Mish(),
+        )
+        self.gru = nn.GRU(embed_dim, hidden_dim, batch_first=True)
+        self.head = nn.Linear(hidden_dim, 2 * latent_dim)
+
+    def forward(self, chunk: Tensor) -> tuple[Tensor, Tensor]:
+        if chunk.dim() < 2 or tuple(chunk.shape[-2:]) != (self.horizon, self.action_dim):
+            raise ValueError(
+                f"action chunk must be [..., {self.horizon}, {self.action_dim}], got {tuple(chunk.shape)}"
+            )
+        lead = chunk.shape[:-2]
+        k, c = self.n_segments, self.segment_len
+        seg = chunk.reshape(-1, k, c, self.action_dim)
+        b = seg.shape[0]
+        x = self.embed(seg.reshape(b * k, c, self.action_dim).transpose(1, 2)).reshape(b, k, -1)
+        h, _ = self.gru(x)  # [B, K, hidden]
+        mean, log_std = self.head(h).chunk(2, dim=-1)
+        std = log_std.clamp(*self.LOG_STD_RANGE).exp()
+        return mean.reshape(*lead, k, self.latent_dim), std.reshape(*lead, k, self.latent_dim)
+
+
+class LatentActionDecoder(nn.Module):
+    """``forward(z [..., K, Dz], cond [..., F] | None) -> chunk [..., K * c, A]`` (normalised actions).
+
+    Args:
+        action_dim: action size A; segment_len: steps c decoded per latent code.
+        latent_dim: Dz; hidden_dim: MLP width; n_hidden: number of hidden layers (each FiLM-modulated).
+        cond_dim: size of the conditioning feature ``v`` (``None``: no conditioning, identity FiLM).
+    """
+
+    def __init__(self, action_dim: int, latent_dim: int = 16, segment_len: int = 4, hidden_dim: int = 256,
+                 n_hidden: int = 2, cond_dim: int | None = None):
+        super().__init__()
+        if n_hidden < 1:
+            raise ValueError(f"n_hidden must be >= 1, got {n_hidden}")
+        self.action_dim, self.latent_dim, self.segment_len = action_dim, latent_dim, segment_len
+        self.cond_dim = cond_dim
+        dims = [latent_dim] + [hidden_dim] * n_hidden
+        self.layers = nn.ModuleList(nn.Linear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True))
+        self.films = nn.ModuleList(FiLM(cond_dim, hidden_dim) for _ in range(n_hidden)) if cond_dim else None
+        self.act = nn.Mish()
+        self.out = nn.Linear(hidden_dim, segment_len * action_dim)
+
+    def forward(self, z: Tensor, cond: Tensor | None = None) -> Tensor:
+        if z.dim() < 2 or z.shape[-1] != self.latent_dim:
+            raise ValueError(f"latent must be [..., K, {self.latent_dim}], got {tuple(z.shape)}")
+        if (cond is None) != (self.films is None):
+            need = "needs a conditioning feature" if cond is None else "was built without conditioning (cond_dim=None)"
+            raise ValueError(f"LatentActionDecoder {need}")
+        h = z
+        for i, layer in enumerate(self.layers):
+            h = self.act(layer(h))
+            if self.films is not None:
+                h = self.films[i](h, cond)
+        out = self.out(h)  # [..., K, c * A]
+        return out.reshape(*z.shape[:-2], z.shape[-2] * self.segment_len, self.action_dim)
+
+
+def reparameterize(mean: Tensor, std: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Sample ``z = mean + std * eps`` with ``eps ~ N(0, I)`` (differentiable in mean and std)."""
+    eps = torch.randn(mean.shape, dtype=mean.dtype, device=mean.device, generator=generator)
+    return mean + std * eps

@@ -1,0 +1,112 @@
+"""Geometry-aware dual-branch point-cloud encoder (paper §III-C, Fig. 3).
+
+Input: the output of ``FPSGroup`` for each observation frame, ``pcd_groups`` [..., To, G, k, 3]
+(neighbour offsets relative to their center) and ``pcd_centers`` [..., To, G, 3].
+
+- Local branch ``f_l``: a residual point-wise Conv1d backbone over each group's k offsets, max+mean
+  pooled inside the group, then max+mean pooled over the G groups. Offsets make it translation
+  invariant; kernel-size-1 convolutions and pooling make it independent of neighbour order.
+- Center branch ``f_c``: a light point-wise MLP over the G center coordinates, max-pooled to a
+  compact global context vector.
+
+Each of the To frames is encoded with shared weights; the per-frame features are concatenated and
+projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim].
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+class _ResidualConv1d(nn.Module):
+    """Two point-wise conv layers with GroupNorm and a skip connection."""
+
+    def __init__(self, channels: int, groups: int = 8):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv1d(channels, channels, 1),
+            nn.GroupNorm(groups, channels),
+            nn.Mish(),
+            nn.Conv1d(channels, channels, 1),
+            nn.GroupNorm(groups, channels),
+        )
+        self.act = nn.Mish()
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.act(x + self.body(x))
+
+
+class LocalGroupEncoder(nn.Module):
+    """``offsets [M, G, k, 3] -> [M, out_dim]``: per-group residual Conv1d, max+mean over k, then over G."""
+
+    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 2):
+        super().__init__()
+        if channels % 8:
+            raise ValueError(f"channels must be a multiple of 8 (GroupNorm groups), got {channels}")
+        self.stem = nn.Sequential(nn.Conv1d(3, channels, 1), nn.GroupNorm(8, channels), nn.Mish())
+        self.blocks = nn.Sequential(*[_ResidualConv1d(channels) for _ in range(n_blocks)])
+        self.group_proj = nn.Sequential(nn.Linear(2 * channels, out_dim), nn.Mish())
+        self.out = nn.Sequential(nn.Linear(2 * out_dim, out_dim), nn.LayerNorm(out_dim))
+
+    def forward(self, offsets: Tensor) -> Tensor:
+        m, g, k, _ = offsets.shape
+        x = offsets.reshape(m * g, k, 3).transpose(1, 2)  # [M*G, 3, k]
+        x = self.blocks(self.stem(x))  # [M*G, C, k]
+        x = torch.cat([x.amax(-1), x.mean(-1)], dim=-1).reshape(m, g, -1)  # max+mean over the k points
+        x = self.group_proj(x)  # [M, G, out]
+        return self.out(torch.cat([x.amax(1), x.mean(1)], dim=-1))  # max+mean over the groups
+
+
+class CenterEncoder(nn.Module):
+    """``centers [M, G, 3] -> [M, out_dim]``: point-wise MLP over center xyz, max-pooled over G."""
+
+    def __init__(self, out_dim: int = 64, hidden: int = 64):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(3, hidden), nn.Mish(), nn.Linear(hidden, out_dim))
+        self.norm = nn.LayerNorm(out_dim)
+
+    def forward(self, centers: Tensor) -> Tensor:
+        return self.norm(self.mlp(centers).amax(1))
+
+
+class PointCloudEncoder(nn.Module):
+    """``forward(groups [..., To, G, k, 3], centers [..., To, G, 3]) -> (f_l [..., local_dim], f_c [..., center_dim])``.
+
+    Args:
+        n_obs_steps: number of history frames To (features of all frames are concatenated, then projected).
+        local_dim, center_dim: output sizes of the two branches.
+        channels: width of the local residual Conv1d backbone; n_blocks: its residual blocks.
+        center_hidden: hidden width of the center MLP.
+    """
+
+    def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
+                 n_blocks: int = 2, center_hidden: int = 64):
+        super().__init__()
+        if n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
+        self.n_obs_steps = n_obs_steps
+        self.local_dim, self.center_dim = local_dim, center_dim
+        self.local = LocalGroupEncoder(local_dim, channels, n_blocks)
+        self.center = CenterEncoder(center_dim, center_hidden)
+        self.local_proj = nn.Linear(n_obs_steps * local_dim, local_dim) if n_obs_steps > 1 else nn.Identity()
+        self.center_proj = nn.Linear(n_obs_steps * center_dim, center_dim) if n_obs_steps > 1 else nn.Identity()
+
+    def forward(self, groups: Tensor, centers: Tensor) -> tuple[Tensor, Tensor]:
+        if groups.dim() < 4 or groups.shape[-1] != 3 or centers.shape[-1] != 3:
+            raise ValueError(
+                f"expected groups [..., To, G, k, 3] and centers [..., To, G, 3], got {tuple(groups.shape)}, "
+                f"{tuple(centers.shape)}"
+            )
+        lead = groups.shape[:-4]
+        to, g, k = groups.shape[-4:-1]
+        if to != self.n_obs_steps or centers.shape[-3:-1] != (to, g):
+            raise ValueError(
+                f"expected {self.n_obs_steps} frames of G groups: groups {tuple(groups.shape)}, "
+                f"centers {tuple(centers.shape)}"
+            )
+        f_l = self.local(groups.reshape(-1, g, k, 3))  # [M*To, local_dim]
+        f_c = self.center(centers.reshape(-1, g, 3))
+        f_l = self.local_proj(f_l.reshape(*lead, to * self.local_dim))
+        f_c = self.center_proj(f_c.reshape(*lead, to * self.center_dim))
+        return f_l, f_c

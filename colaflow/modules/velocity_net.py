@@ -1,0 +1,104 @@
+"""Velocity network ``v(x, tau, cond)`` over a short sequence of latent tokens (DESIGN.md §5).
+
+Used by ``ConsistencyFlow`` for CoLA-Flow's latent trajectory ``Z`` [B, K, Dz] and reusable for any
+token latent (VQ-Flow). Each residual block mixes the K tokens with a 1D convolution, adds a
+sinusoidal time embedding, then applies a chain of FiLM stages in the order of ``cond_dims``: for
+CoLA-Flow ``{"local": f_l, "center": f_c, "state": s}`` — the paper's hierarchical geometric FiLM
+(local first, then center), then the proprioceptive state.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor, nn
+
+from colaflow.modules.film import HierarchicalFiLM
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """``tau [B] -> [B, dim]`` sinusoidal features of ``scale * tau`` (tau in [0, 1])."""
+
+    def __init__(self, dim: int, scale: float = 1000.0, max_period: float = 10000.0):
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"time embedding dim must be even, got {dim}")
+        half = dim // 2
+        self.scale = scale
+        self.register_buffer(
+            "freqs", torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half),
+            persistent=False,
+        )
+
+    def forward(self, tau: Tensor) -> Tensor:
+        args = self.scale * tau.float()[:, None] * self.freqs[None]
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class _Block(nn.Module):
+    def __init__(self, hidden: int, cond_dims: list[int], film_hidden: int | None):
+        super().__init__()
+        self.norm = nn.LayerNorm(hidden)
+        self.mix = nn.Conv1d(hidden, hidden, kernel_size=3, padding=1)  # across the K tokens
+        self.time = nn.Linear(hidden, hidden)
+        self.film = HierarchicalFiLM(cond_dims, hidden, film_hidden)
+        self.act = nn.Mish()
+        self.out = nn.Linear(hidden, hidden)
+
+    def forward(self, h: Tensor, t_emb: Tensor, conds: list[Tensor]) -> Tensor:
+        y = self.mix(self.norm(h).transpose(1, 2)).transpose(1, 2)
+        y = self.act(y + self.time(t_emb)[:, None])
+        y = self.film(y, *conds)
+        return h + self.out(self.act(y))
+
+
+class LatentVelocityNet(nn.Module):
+    """``forward(x [B, K, Dz], tau [B], cond) -> [B, K, Dz]``.
+
+    ``cond`` is a dict with one ``[B, d]`` tensor per entry of ``cond_dims`` (a plain tensor is
+    accepted when there is a single condition). FiLM stages run in ``cond_dims`` order.
+
+    Args:
+        latent_dim: Dz; n_tokens: K.
+        cond_dims: ordered ``{name: size}`` of the conditioning features.
+        hidden_dim: token width; n_blocks: residual blocks; time_dim: sinusoidal embedding size.
+        film_hidden: hidden width of each FiLM MLP (``None``: linear FiLM).
+    """
+
+    def __init__(self, latent_dim: int, n_tokens: int, cond_dims: Mapping[str, int], hidden_dim: int = 256,
+                 n_blocks: int = 3, time_dim: int = 64, film_hidden: int | None = None):
+        super().__init__()
+        if not cond_dims:
+            raise ValueError("LatentVelocityNet needs at least one conditioning feature in cond_dims")
+        self.latent_dim, self.n_tokens = latent_dim, n_tokens
+        self.cond_names = list(cond_dims)
+        self.inp = nn.Linear(latent_dim, hidden_dim)
+        self.pos = nn.Parameter(torch.zeros(n_tokens, hidden_dim))
+        nn.init.normal_(self.pos, std=0.02)
+        self.time = nn.Sequential(SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, hidden_dim), nn.Mish(),
+                                  nn.Linear(hidden_dim, hidden_dim))
+        dims = [int(cond_dims[n]) for n in self.cond_names]
+        self.blocks = nn.ModuleList(_Block(hidden_dim, dims, film_hidden) for _ in range(n_blocks))
+        self.out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, latent_dim))
+
+    def _conds(self, cond: Tensor | Mapping[str, Tensor]) -> list[Tensor]:
+        if isinstance(cond, Tensor):
+            if len(self.cond_names) != 1:
+                raise ValueError(f"pass a dict with conditions {self.cond_names}, not a single tensor")
+            return [cond]
+        missing = [n for n in self.cond_names if n not in cond]
+        if missing:
+            raise KeyError(f"LatentVelocityNet: missing conditions {missing} (expects {self.cond_names})")
+        return [cond[n] for n in self.cond_names]
+
+    def forward(self, x: Tensor, tau: Tensor, cond: Tensor | Mapping[str, Tensor]) -> Tensor:
+        if x.dim() != 3 or tuple(x.shape[1:]) != (self.n_tokens, self.latent_dim):
+            raise ValueError(f"x must be [B, {self.n_tokens}, {self.latent_dim}], got {tuple(x.shape)}")
+        conds = self._conds(cond)
+        h = self.inp(x) + self.pos
+        t_emb = self.time(tau.expand(x.shape[0]) if tau.dim() == 0 else tau)
+        for block in self.blocks:
+            h = block(h, t_emb, conds)
+        return self.out(h)

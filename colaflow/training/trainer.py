@@ -1,0 +1,192 @@
+"""Offline training of any ``PolicyMethod``, stage by stage, with EMA, checkpoints and exact resume.
+
+Each stage trains ``method.stage_parameters(stage)`` with AdamW on batches drawn by a seeded
+generator. Progress, optimizer, EMA, live weights and both RNG states are checkpointed, so a
+run killed mid-way and resumed ends with the same weights as an uninterrupted run. At the end
+of a stage the EMA weights replace the live ones (the next stage builds on them, e.g. CoLA-Flow
+trains its flow on the frozen EMA VAE).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from colaflow.data.windows import WindowIndex
+from colaflow.policies.base import PolicyMethod
+from colaflow.training.checkpoint import load_train_state, optimizer_from_safetensors, save_checkpoint
+from colaflow.training.ema import ParamEMA
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (paper: AdamW 1e-4, batch 96, 150 epochs per stage, EMA 0.95)."""
+
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    batch_size: int = 96
+    ema_decay: float = 0.95
+    epochs: Mapping[str, float] = field(default_factory=dict)  # per stage; used when steps is unset
+    steps: Mapping[str, int] = field(default_factory=dict)  # per stage, overrides epochs
+    default_epochs: float = 150.0
+    grad_clip: float = 10.0
+    checkpoint_every: int = 500
+    log_every: int = 50
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        checks = {
+            "lr": self.lr > 0,
+            "batch_size": self.batch_size >= 1,
+            "ema_decay": 0.0 <= self.ema_decay < 1.0,
+            "checkpoint_every": self.checkpoint_every >= 1,
+            "grad_clip": self.grad_clip > 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"train.{name}={getattr(self, name)!r} is out of range")
+        for stage, n in {**self.epochs, **self.steps}.items():
+            if n is not None and n < 0:
+                raise ValueError(f"train budget for stage {stage!r} must be >= 0, got {n}")
+
+    def stage_steps(self, stage: str, n_windows: int) -> int:
+        if self.steps.get(stage) is not None:
+            return int(self.steps[stage])
+        epochs = self.epochs.get(stage, self.default_epochs)
+        return int(math.ceil(epochs * n_windows / self.batch_size))
+
+
+class TrainingInterrupted(RuntimeError):
+    """Raised by ``stop_after`` (tests and budgets) after a checkpoint was written."""
+
+
+def _rng_state(gen: torch.Generator) -> dict[str, torch.Tensor]:
+    return {"torch": torch.get_rng_state(), "sampler": gen.get_state()}
+
+
+def _save(ckpt_dir, method, run_cfg, meta, ema: ParamEMA, opt, gen, progress_info: dict, ema_weights: bool) -> None:
+    """Checkpoint: EMA weights (mid-stage) or live weights (stage end) plus the full train state."""
+    live = method.state_dict()
+    weights = dict(live)
+    if ema_weights:
+        weights.update(ema.state_dict())
+    save_checkpoint(
+        ckpt_dir, method, run_cfg, {**meta, "progress": progress_info}, weights=weights,
+        train_state={"live": live, "ema": ema.state_dict(), "optimizer": opt,
+                     "rng": _rng_state(gen), "progress": progress_info},
+    )
+
+
+def fit(
+    method: PolicyMethod,
+    train_windows: WindowIndex,
+    cfg: TrainConfig,
+    ckpt_dir: str | Path,
+    run_cfg: dict[str, Any],
+    meta: dict[str, Any],
+    *,
+    val_windows: WindowIndex | None = None,
+    logger=None,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> dict[str, float]:
+    """Train every stage of ``method``; resume from ``ckpt_dir`` if it holds a train state.
+
+    Returns summary metrics (final losses, samples/s per stage, validation metrics).
+    """
+    if len(train_windows) == 0:
+        raise ValueError("the training set is empty: collect demonstrations first")
+    ckpt_dir = Path(ckpt_dir)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    state = load_train_state(ckpt_dir) if ckpt_dir.exists() else None
+    start_stage, start_step, summary = 0, 0, {}
+    if state is not None:
+        method.load_state_dict(state["live"])
+        torch.set_rng_state(state["rng"]["torch"])
+        gen.set_state(state["rng"]["sampler"])
+        start_stage = state["progress"]["stage_index"]
+        start_step = state["progress"]["step"]
+        summary = dict(state["progress"].get("summary", {}))
+    global_step = sum(state["progress"].get("done_steps", {}).values()) + start_step if state else 0
+    done_steps: dict[str, int] = dict(state["progress"].get("done_steps", {})) if state else {}
+
+    for si in range(start_stage, len(method.stages)):
+        stage = method.stages[si]
+        total = cfg.stage_steps(stage, len(train_windows))
+        method.train()
+        method.begin_stage(stage, train_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False))
+        trainable = {id(p) for p in method.stage_parameters(stage)}
+        named = [(n, p) for n, p in method.named_parameters() if id(p) in trainable]
+        for _, p in method.named_parameters():
+            p.requires_grad_(id(p) in trainable)
+        opt = torch.optim.AdamW([p for _, p in named], lr=cfg.lr, weight_decay=cfg.weight_decay)
+        ema = ParamEMA(named, cfg.ema_decay)
+        step = 0
+        if state is not None and si == start_stage and start_step > 0:
+            optimizer_from_safetensors(opt, *state["optimizer"])
+            ema.load_state_dict(state["ema"])
+            step = start_step
+        state = None
+
+        def progress_info(stage_index: int, step_in_stage: int) -> dict:
+            return {"stage_index": stage_index, "step": step_in_stage, "done_steps": dict(done_steps),
+                    "summary": dict(summary), "stages": list(method.stages)}
+
+        bar = tqdm(total=total, initial=step, desc=f"train[{stage}]", disable=not progress)
+        t0, s0, last = time.perf_counter(), step, {}
+        while step < total:
+            idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
+            batch = train_windows.get(idx)
+            losses = method.compute_loss(stage, batch)
+            loss = sum(losses.values())
+            if not torch.isfinite(loss):
+                bad = {k: float(v) for k, v in losses.items()}
+                raise FloatingPointError(f"non-finite loss at stage {stage!r} step {step}: {bad}; lower train.lr")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_([p for _, p in named], cfg.grad_clip)
+            opt.step()
+            ema.update()
+            step += 1
+            global_step += 1
+            last = {k: float(v) for k, v in losses.items()}
+            if step % cfg.log_every == 0 or step == total:
+                if logger is not None:
+                    for k, v in last.items():
+                        logger.log_scalar(f"{stage}/{k}", v, step=global_step)
+                bar.set_postfix(loss=f"{float(loss):.4g}")
+            bar.update(1)
+            if step % cfg.checkpoint_every == 0 and step < total:
+                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step), True)
+            if stop_after is not None and global_step >= stop_after and step < total:
+                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step), True)
+                bar.close()
+                raise TrainingInterrupted(f"stopped after {global_step} steps (stop_after); resume to continue")
+        bar.close()
+        elapsed = time.perf_counter() - t0
+        if step > s0:
+            summary[f"{stage}/samples_per_s"] = (step - s0) * cfg.batch_size / max(elapsed, 1e-9)
+        summary.update({f"{stage}/{k}": v for k, v in last.items()})
+        ema.copy_to_model()
+        done_steps[stage] = total
+        method.eval()
+        if val_windows is not None and len(val_windows) and hasattr(method, "validation_metrics"):
+            with torch.no_grad():
+                vals = [method.validation_metrics(stage, b)
+                        for b in val_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
+            for k in vals[0] if vals else []:
+                summary[f"{stage}/val_{k}"] = float(sum(v[k] for v in vals) / len(vals))
+        if logger is not None:
+            for k, v in summary.items():
+                if k.startswith(stage):
+                    logger.log_scalar(k, v, step=global_step)
+        _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si + 1, 0), False)
+    return summary

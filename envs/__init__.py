@@ -1,0 +1,57 @@
+"""Benchmark environments (MetaWorld v3, Adroit) as TorchRL envs, and their experts (DESIGN §3)."""
+
+from __future__ import annotations
+
+from torchrl.envs import TransformedEnv
+
+from envs.config import EnvConfig
+from envs.registry import list_tasks, parse_task, success_mode
+
+
+def make_env(
+    task: str,
+    *,
+    seed: int | None = None,
+    n_obs_steps: int | None = None,
+    config: EnvConfig | None = None,
+    **overrides,
+) -> TransformedEnv:
+    """An unbatched TorchRL env for `task` (see `list_tasks()`).
+
+    Keys: `observation` [D] (raw state, for experts), `agent_pos` [To, S], and, as
+    `config.modalities` asks, `point_cloud` [To, N, 3] (world frame), `wrist_image` and `pixels`
+    [To, 3, H, W] uint8; `success` [1] bool, `step_count`, `is_init`, done/terminated/truncated, reward.
+    `To = n_obs_steps` (default `config.n_obs_steps`, 1); the history dim is always present.
+
+    Args:
+        task: e.g. 'metaworld/reach-v3' or 'adroit/door'. Unknown names raise a ValueError listing
+            close matches.
+        seed: if given, `env.set_seed(seed)` is called: the next `env.reset()` is reproducible.
+        n_obs_steps: history length To (overrides `config.n_obs_steps`).
+        config: an `EnvConfig`; `overrides` replace its fields (e.g. `episode_len=100`).
+    """
+    suite, name = parse_task(task)
+    config = (config or EnvConfig()).replace(**overrides)
+    if n_obs_steps is not None:
+        config = config.replace(n_obs_steps=n_obs_steps)
+    if suite == "metaworld":
+        from envs.metaworld_env import make_metaworld_env
+
+        env = make_metaworld_env(name, seed=seed, config=config)
+    else:
+        from envs.adroit_env import make_adroit_env
+
+        env = make_adroit_env(name, seed=seed, config=config)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def make_expert(task: str, env: TransformedEnv):
+    """Scripted (MetaWorld) or heuristic (Adroit) expert for `env`, writing `action` (see `envs.experts`)."""
+    from envs.experts import make_expert as _make_expert
+
+    return _make_expert(task, env)
+
+
+__all__ = ["EnvConfig", "list_tasks", "make_env", "make_expert", "parse_task", "success_mode"]

@@ -1,0 +1,118 @@
+"""MetaWorld v3 tasks as TorchRL envs: `Meta-World/MT1` under `GymWrapper` (DESIGN §3, §10).
+
+Seeding. MT1 draws 50 goal vectors (object/goal positions) when it is built and, on every reset,
+picks one of them with the env's RNG; `SawyerXYZEnv.reset` ignores its `seed` argument, so
+`reset(seed=s)` neither fixes the pick nor the positions. `SeededResets` makes it deterministic:
+a seeded reset reseeds the env's RNG and the positions are drawn from it (MetaWorld's own
+`seeded_rand_vec` mode, same uniform range as MT1's goals), so equal seeds give equal initial
+states, different seeds different ones, and unseeded resets continue the seeded stream.
+
+Cameras. The point cloud comes from `corner2` moved to DP3's pose (pos (0.6, 0.295, 0.8), fovy 60)
+and turned half a turn about its optical axis (the stock camera renders upside down; the point
+cloud is unchanged by the roll), which also serves the global RGB view; the wrist view is the
+hand-mounted `gripperPOV`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import metaworld  # noqa: F401  (registers the Meta-World/* gym ids)
+import mujoco
+import numpy as np
+from torchrl.data import Unbounded
+from torchrl.envs import GymWrapper, TransformedEnv
+
+from envs.config import EnvConfig
+from envs.stack import Scene, SuccessReader, build_env
+
+PC_CAMERA = "corner2"
+PC_CAMERA_POS = (0.6, 0.295, 0.8)
+PC_CAMERA_FOVY = 60.0
+WRIST_CAMERA = "gripperPOV"
+FINGER_SITES = ("rightEndEffector", "leftEndEffector")
+
+# World-frame workspace box (metres): above the table top (z = 0, dropped), holding the gripper's
+# reach (hand x in [-0.525, 0.525], y in [0.35, 1.025]) and every task's objects (the shelf reaches
+# z ~ 0.67). Checked against all 50 tasks' objects and goals in tests/test_envs.py.
+DEFAULT_CROP = ((-0.6, 0.25, 0.003), (0.6, 1.1, 0.8))
+TASK_CROPS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {}
+
+
+class SeededResets(gym.Wrapper):
+    """Makes `reset(seed=s)` fix MetaWorld's object and goal positions (see the module docstring)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        env.reset()  # MT1 sets its task (goal-observable, task kwargs) on the first reset
+        env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+        inner = env.unwrapped
+        inner._freeze_rand_vec = False
+        inner.seeded_rand_vec = True
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.env.unwrapped.seed(int(seed))
+        return self.env.reset(options=options)
+
+
+def _place_point_cloud_camera(model: mujoco.MjModel) -> None:
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, PC_CAMERA)
+    model.cam_pos[cam] = PC_CAMERA_POS
+    model.cam_fovy[cam] = PC_CAMERA_FOVY
+    rolled = np.zeros(4)
+    mujoco.mju_mulQuat(rolled, model.cam_quat[cam].copy(), np.array([0.0, 0.0, 0.0, 1.0]))
+    model.cam_quat[cam] = rolled
+
+
+def make_gym_env(name: str, seed: int | None, config: EnvConfig) -> gym.Env:
+    """The seeded-reset MT1 gym env for task `name` (e.g. 'reach-v3')."""
+    terminate = True if config.terminate_on_success is None else config.terminate_on_success
+    horizon = max(500, config.episode_len)  # SawyerXYZEnv refuses to step past max_path_length
+    env = gym.make(
+        "Meta-World/MT1",
+        env_name=name,
+        seed=seed,
+        terminate_on_success=terminate,
+        max_episode_steps=horizon,
+        disable_env_checker=True,
+    )
+    env.unwrapped.max_path_length = horizon
+    _place_point_cloud_camera(env.unwrapped.model)
+    return SeededResets(env)
+
+
+def _agent_pos_reader(inner):
+    sites = [inner.model.site(n).id for n in FINGER_SITES]
+
+    def read() -> np.ndarray:
+        return np.concatenate([inner.tcp_center, inner.data.site_xpos[sites].reshape(-1)])
+
+    return read
+
+
+def make_metaworld_env(name: str, *, seed: int | None, config: EnvConfig) -> TransformedEnv:
+    """TorchRL env of MetaWorld task `name` (keys and transforms: `envs.make_env`)."""
+    gym_env = make_gym_env(name, seed, config)
+    base = GymWrapper(gym_env, device="cpu")
+    base.set_info_dict_reader(SuccessReader())
+    # The goal slice of MT1's observation box has bounds [0, 0] and reset observations fall outside
+    # the box anyway (MetaWorld clips only on step), so the state spec is declared unbounded.
+    spec = base.observation_spec.clone()
+    obs = spec["observation"]
+    spec["observation"] = Unbounded(shape=obs.shape, dtype=obs.dtype, device=obs.device)
+    base.observation_spec = spec
+
+    inner = gym_env.unwrapped
+    crop_min, crop_max = TASK_CROPS.get(name, DEFAULT_CROP)
+    scene = Scene(
+        base_env=base,
+        model_data=lambda: (inner.model, inner.data),
+        agent_pos=_agent_pos_reader(inner),
+        agent_pos_dim=9,
+        pc_camera=PC_CAMERA,
+        wrist_camera=WRIST_CAMERA,
+        pixels_camera=PC_CAMERA,
+        crop_min=crop_min,
+        crop_max=crop_max,
+    )
+    return build_env(scene, config)

@@ -1,0 +1,54 @@
+# The main job: python recipes/colaflow_offline.py  (collect demos if absent -> train -> evaluate)
+# Any method of the project: method=dp3 | flowpolicy | vqflow | colaflow_nowrist | ...
+# The paper's full protocol: +preset=paper
+defaults:
+  - method: colaflow
+  - _self_
+
+task: metaworld/door-open-v3
+seed: 0
+threads: 2                 # torch intra-op threads (fixed, recorded in results)
+out: outputs/${method.id}/${task}/seed${seed}
+
+env:
+  n_obs_steps: 2           # paper: 12 (see +preset=paper); 2 (DP3's default) keeps the CPU budget
+  episode_len: 200
+
+data:
+  dir: data/${task}
+  episodes: 30             # paper: 30 expert demonstrations per task
+  seed0: 100000
+  max_attempts: null
+  val_fraction: 0.1        # held-out episodes for stage-1 reconstruction MSE
+  overwrite: false
+
+train:
+  lr: 1.0e-4
+  weight_decay: 1.0e-6
+  batch_size: 96
+  ema_decay: 0.95
+  default_epochs: 150
+  epochs: {}
+  steps:                   # CPU budget of the default run; +preset=paper trains 150 epochs per stage
+    latent: 1500
+    flow: 2000
+    main: 2000
+  grad_clip: 10.0
+  checkpoint_every: 500
+  log_every: 50
+  resume: true
+
+eval:
+  episodes: 50
+  seed0: 0
+  num_envs: 2
+  video_episodes: 0
+  latency_calls: 50
+  progress: true
+
+hydra:
+  run:
+    dir: ${out}/hydra
+  output_subdir: null
+  job:
+    chdir: false
