@@ -16,7 +16,7 @@ hand-mounted `gripperPOV`.
 from __future__ import annotations
 
 import gymnasium as gym
-import metaworld  # noqa: F401  (registers the Meta-World/* gym ids)
+import metaworld  # registers the Meta-World/* gym ids
 import mujoco
 import numpy as np
 from torchrl.data import Unbounded
@@ -68,14 +68,21 @@ def make_gym_env(name: str, seed: int | None, config: EnvConfig) -> gym.Env:
     """The seeded-reset MT1 gym env for task `name` (e.g. 'reach-v3')."""
     terminate = True if config.terminate_on_success is None else config.terminate_on_success
     horizon = max(500, config.episode_len)  # SawyerXYZEnv refuses to step past max_path_length
-    env = gym.make(
-        "Meta-World/MT1",
-        env_name=name,
-        seed=seed,
-        terminate_on_success=terminate,
-        max_episode_steps=horizon,
-        disable_env_checker=True,
-    )
+    n_goals = metaworld._N_GOALS
+    try:
+        # MT1's pre-drawn goal list is replaced by per-seed draws (SeededResets), so one goal is
+        # enough; its `num_goals` option sets a module global, restored here.
+        env = gym.make(
+            "Meta-World/MT1",
+            env_name=name,
+            seed=seed,
+            terminate_on_success=terminate,
+            max_episode_steps=horizon,
+            disable_env_checker=True,
+            num_goals=1,
+        )
+    finally:
+        metaworld._N_GOALS = n_goals
     env.unwrapped.max_path_length = horizon
     _place_point_cloud_camera(env.unwrapped.model)
     return SeededResets(env)

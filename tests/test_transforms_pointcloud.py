@@ -36,16 +36,24 @@ gym.register_envs(gymnasium_robotics)
 torch.set_num_threads(1)
 
 H = W = 128
+DP3_CORNER2_POS = (0.6, 0.295, 0.8)  # DP3 moves MetaWorld's corner2 closer to the table (DESIGN.md §10)
 VISIBLE_GROUPS = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # mjvOption's default visible geom groups
 # The renderer tessellates curved primitives; mj_ray intersects them analytically.
-CURVED = {mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
-          mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_CYLINDER}
+CURVED = {
+    mujoco.mjtGeom.mjGEOM_SPHERE,
+    mujoco.mjtGeom.mjGEOM_CAPSULE,
+    mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+    mujoco.mjtGeom.mjGEOM_CYLINDER,
+}
 
 
 @pytest.fixture(scope="module")
 def metaworld_env():
     env = gym.make("Meta-World/MT1", env_name="assembly-v3", seed=0)
     env.reset(seed=0)
+    model, data = gym_model_data(env)
+    model.cam_pos[model.camera("corner2").id] = DP3_CORNER2_POS
+    mujoco.mj_forward(model, data)
     yield env
     env.close()
 
@@ -68,8 +76,11 @@ def adroit_env():
 def table_top_z(model: mujoco.MjModel, data: mujoco.MjData) -> float:
     """Height of the MetaWorld table's visual box top (body 'tablelink')."""
     body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tablelink")
-    boxes = [g for g in range(model.ngeom)
-             if model.geom_bodyid[g] == body and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
+    boxes = [
+        g
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == body and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+    ]
     return max(float(data.geom_xpos[g][2] + model.geom_size[g][2]) for g in boxes)
 
 
@@ -162,9 +173,11 @@ def test_fps_distinct_and_deterministic(metaworld_env, metaworld_depth):
     source = crop_points(unproject_depth(depth, params), box["crop_min"], box["crop_max"])
     assert np.isin(pc.numpy().view("V12"), source.view("V12")).all()  # every output is a real point
     torch.testing.assert_close(t(td.clone())["point_cloud"], pc, rtol=0, atol=0)
+
     # FPS spreads points: its coverage radius beats a random subset of the same size.
     def coverage(sub):
         return torch.cdist(torch.from_numpy(source), torch.as_tensor(sub)).min(1).values.max()
+
     random_sub = source[np.random.default_rng(0).choice(len(source), 512, replace=False)]
     assert coverage(pc.numpy()) < coverage(random_sub)
 
@@ -201,14 +214,22 @@ def test_torch_fps_matches_reference():
         assert idx[b].tolist() == chosen
 
 
+def _cdist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
+
+
 def _check_groups(points: torch.Tensor, centers: torch.Tensor, groups: torch.Tensor, k: int) -> None:
     neighbours = groups + centers.unsqueeze(-2)
-    for cloud, cen, nb in zip(points.reshape(-1, *points.shape[-2:]), centers.reshape(-1, *centers.shape[-2:]),
-                              neighbours.reshape(-1, *neighbours.shape[-3:]), strict=True):
-        d = torch.cdist(cen, cloud)  # [G, N]
+    for cloud, cen, nb in zip(
+        points.reshape(-1, *points.shape[-2:]),
+        centers.reshape(-1, *centers.shape[-2:]),
+        neighbours.reshape(-1, *neighbours.shape[-3:]),
+        strict=True,
+    ):
+        d = _cdist(cen, cloud)  # [G, N]
         kth = d.sort(-1).values[:, :k]
         # every neighbour is an input point, and their distances are the k smallest ones
-        nn_dist = torch.cdist(nb.reshape(-1, 3), cloud).min(-1).values
+        nn_dist = _cdist(nb.reshape(-1, 3), cloud).min(-1).values
         assert nn_dist.max() < 1e-6
         torch.testing.assert_close((nb - cen[:, None]).norm(dim=-1), kth, atol=1e-5, rtol=0)
         assert (d.min(-1).values < 1e-6).all()  # centers are input points
@@ -219,7 +240,9 @@ def test_fps_group_batched_and_as_module(metaworld_depth):
     depth, params = metaworld_depth
     t = DepthToPointCloud(params, (-0.5, 0.35, 0.005), (0.5, 1.0, 0.5), n_points=512, drop_depth=False)
     base = t(TensorDict(depth=torch.from_numpy(depth)))["point_cloud"]
-    jitter = torch.from_numpy(np.random.default_rng(0).normal(scale=0.01, size=(2, 2, 512, 3)).astype(np.float32))
+    jitter = torch.from_numpy(
+        np.random.default_rng(0).normal(scale=0.01, size=(2, 2, 512, 3)).astype(np.float32)
+    )
     points = base + jitter  # [B=2, To=2, N, 3]
     centers, groups = fps_group(points, 64, 16)
     assert centers.shape == (2, 2, 64, 3) and groups.shape == (2, 2, 64, 16, 3)
@@ -251,10 +274,14 @@ def test_specs_batched_leading_dims():
         DepthToPointCloud(CameraParams(np.eye(3), np.eye(4), 4, 4)).transform_observation_spec(Composite())
 
 
-def test_env_specs_and_reset_render(metaworld_env):
+def test_env_specs_and_reset_render():
     env = GymWrapper(gym.make("Meta-World/MT1", env_name="assembly-v3", seed=0))
+    model, _ = gym_model_data(env)
+    model.cam_pos[model.camera("corner2").id] = DP3_CORNER2_POS
     obs = env.observation_spec.clone()
-    obs["observation"] = Unbounded(shape=obs["observation"].shape, dtype=obs["observation"].dtype)  # goal [0, 0]
+    obs["observation"] = Unbounded(
+        shape=obs["observation"].shape, dtype=obs["observation"].dtype
+    )  # goal [0, 0]
     env.observation_spec = obs
     depth = MujocoRender(None, "corner2", "depth", H, W)
     tenv = TransformedEnv(env, depth)

@@ -1,0 +1,24 @@
+"""Evaluation: seeded rollouts, success, latency, smoothness, results files, plots and videos (DESIGN.md §7)."""
+
+from colaflow.eval.latency import measure_env_transforms, measure_latency
+from colaflow.eval.metrics import freq_score, jerk_score, normalize_actions, smoothness
+from colaflow.eval.results import SCHEMA_VERSION, build_results, load_results, paper_table, write_results
+from colaflow.eval.runner import EpisodeRecord, EpisodeRunner, EvalResult, evaluate
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "EpisodeRecord",
+    "EpisodeRunner",
+    "EvalResult",
+    "build_results",
+    "evaluate",
+    "freq_score",
+    "jerk_score",
+    "load_results",
+    "measure_env_transforms",
+    "measure_latency",
+    "normalize_actions",
+    "paper_table",
+    "smoothness",
+    "write_results",
+]

@@ -183,7 +183,9 @@ def measure_env_transforms(
     selected = [t for t in env_transforms(env) if type(t).__name__ in set(class_names)]
     if not selected:
         return None
-    acts = torch.as_tensor(np.asarray(actions), dtype=env.action_spec.dtype).reshape(-1, *env.action_spec.shape)
+    acts = torch.as_tensor(np.asarray(actions), dtype=env.action_spec.dtype).reshape(
+        -1, *env.action_spec.shape
+    )
     if acts.shape[0] == 0:
         raise ValueError("need at least one action to replay for the preprocessing timing")
     times: list[float] = []

@@ -26,7 +26,9 @@ CUTOFF_FRACTION = 0.1  # f_c = f_s / 10
 MIN_STEPS = 4  # a third difference needs four actions
 
 
-def normalize_actions(actions: np.ndarray, low: Sequence[float] | np.ndarray, high: Sequence[float] | np.ndarray) -> np.ndarray:
+def normalize_actions(
+    actions: np.ndarray, low: Sequence[float] | np.ndarray, high: Sequence[float] | np.ndarray
+) -> np.ndarray:
     """Map actions ``[T, d]`` from the box ``[low, high]`` to [-1, 1] per dimension."""
     a = _as_actions(actions)
     lo = np.broadcast_to(np.asarray(low, dtype=np.float64), a.shape[-1:])
@@ -37,7 +39,9 @@ def normalize_actions(actions: np.ndarray, low: Sequence[float] | np.ndarray, hi
             f"got low={lo.tolist()}, high={hi.tolist()} (give the env a Bounded action spec)"
         )
     if (hi <= lo).any():
-        raise ValueError(f"action bounds need high > low in every dimension; got low={lo.tolist()}, high={hi.tolist()}")
+        raise ValueError(
+            f"action bounds need high > low in every dimension; got low={lo.tolist()}, high={hi.tolist()}"
+        )
     return 2.0 * (a - lo) / (hi - lo) - 1.0
 
 
@@ -111,4 +115,6 @@ def _as_actions(actions: np.ndarray) -> np.ndarray:
 
 def _check_length(a: np.ndarray) -> None:
     if a.shape[0] < MIN_STEPS:
-        raise ValueError(f"smoothness needs at least {MIN_STEPS} actions (a third difference); got {a.shape[0]}")
+        raise ValueError(
+            f"smoothness needs at least {MIN_STEPS} actions (a third difference); got {a.shape[0]}"
+        )

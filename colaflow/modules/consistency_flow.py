@@ -39,9 +39,11 @@ class ConsistencyFlow(nn.Module):
         delta: time gap ``d`` between the two points of the consistency loss.
         alpha: weight of the velocity-consistency term.
         eps: smallest training time (avoids sampling exactly tau=1).
+        scale_input: apply ``c_in(tau)`` to the network input (CoLA-Flow); Flow Policy feeds ``x`` as is.
     """
 
-    def __init__(self, velocity: nn.Module, delta: float = 0.01, alpha: float = 1e-5, eps: float = 1e-3):
+    def __init__(self, velocity: nn.Module, delta: float = 0.01, alpha: float = 1e-5, eps: float = 1e-3,
+                 scale_input: bool = True):
         super().__init__()
         if not 0.0 < delta < 1.0:
             raise ValueError(f"delta must lie in (0, 1), got {delta}: it is the gap between the two loss times")
@@ -51,8 +53,11 @@ class ConsistencyFlow(nn.Module):
         self.delta = delta
         self.alpha = alpha
         self.eps = eps
+        self.scale_input = scale_input
 
     def velocity_at(self, tau: Tensor, x: Tensor, cond) -> Tensor:
+        if not self.scale_input:
+            return self.velocity(x, tau, cond)
         return self.velocity(_expand(c_in(tau), x) * x, tau, cond)
 
     def flow(self, tau: Tensor, x: Tensor, cond) -> tuple[Tensor, Tensor]:

@@ -33,7 +33,7 @@ class FiLM(nn.Module):
         head = nn.Linear(hidden or cond_dim, 2 * channels)
         nn.init.zeros_(head.weight)
         nn.init.zeros_(head.bias)
-        layers: list[nn.Module] = [nn.Linear(cond_dim, hidden), nn.Mish()] if hidden else []
+        layers: list[nn.Module] = [nn.Linear(cond_dim, hidden), nn.GELU()] if hidden else []
         self.mlp = nn.Sequential(*layers, head)
 
     def forward(self, h: Tensor, cond: Tensor) -> Tensor:

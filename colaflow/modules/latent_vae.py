@@ -43,9 +43,9 @@ class LatentActionEncoder(nn.Module):
         # temporal conv inside a segment, then a conv whose kernel spans the segment -> one embedding
         self.embed = nn.Sequential(
             nn.Conv1d(action_dim, embed_dim, kernel_size=3, padding=1),
-            nn.Mish(),
+            nn.GELU(),
             nn.Conv1d(embed_dim, embed_dim, kernel_size=self.segment_len),
-            nn.Mish(),
+            nn.GELU(),
         )
         self.gru = nn.GRU(embed_dim, hidden_dim, batch_first=True)
         self.head = nn.Linear(hidden_dim, 2 * latent_dim)
@@ -85,7 +85,7 @@ class LatentActionDecoder(nn.Module):
         dims = [latent_dim] + [hidden_dim] * n_hidden
         self.layers = nn.ModuleList(nn.Linear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True))
         self.films = nn.ModuleList(FiLM(cond_dim, hidden_dim) for _ in range(n_hidden)) if cond_dim else None
-        self.act = nn.Mish()
+        self.act = nn.GELU()
         self.out = nn.Linear(hidden_dim, segment_len * action_dim)
 
     def forward(self, z: Tensor, cond: Tensor | None = None) -> Tensor:
@@ -107,3 +107,37 @@ def reparameterize(mean: Tensor, std: Tensor, generator: torch.Generator | None 
     """Sample ``z = mean + std * eps`` with ``eps ~ N(0, I)`` (differentiable in mean and std)."""
     eps = torch.randn(mean.shape, dtype=mean.dtype, device=mean.device, generator=generator)
     return mean + std * eps
+
+
+class LatentStandardizer(nn.Module):
+    """Per-dimension mean/std of the frozen encoder's posterior means; flow targets are scaled to unit variance.
+
+    ``mean`` and ``std`` are buffers of shape ``latent_shape`` (e.g. [K, Dz]) so they are saved in the
+    state dict with the model; ``fitted`` records whether ``fit`` ran.
+    """
+
+    def __init__(self, latent_shape: tuple[int, ...], min_std: float = 1e-3):
+        super().__init__()
+        if min_std <= 0:
+            raise ValueError(f"min_std must be > 0, got {min_std}")
+        self.min_std = min_std
+        self.register_buffer("mean", torch.zeros(latent_shape))
+        self.register_buffer("std", torch.ones(latent_shape))
+        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
+
+    @torch.no_grad()
+    def fit(self, total: Tensor, total_sq: Tensor, count: int) -> None:
+        """Set the statistics from running sums over ``count`` samples (``sum z``, ``sum z^2``)."""
+        if count < 2:
+            raise ValueError(f"need at least 2 latent samples to fit their statistics, got {count}")
+        mean = total / count
+        var = (total_sq / count - mean.square()).clamp(min=0.0) * count / (count - 1)
+        self.mean.copy_(mean)
+        self.std.copy_(var.sqrt().clamp(min=self.min_std))
+        self.fitted.fill_(True)
+
+    def scale(self, z: Tensor) -> Tensor:
+        return (z - self.mean) / self.std
+
+    def unscale(self, x: Tensor) -> Tensor:
+        return x * self.std + self.mean

@@ -3,8 +3,8 @@
 Input: the output of ``FPSGroup`` for each observation frame, ``pcd_groups`` [..., To, G, k, 3]
 (neighbour offsets relative to their center) and ``pcd_centers`` [..., To, G, 3].
 
-- Local branch ``f_l``: a residual point-wise Conv1d backbone over each group's k offsets, max+mean
-  pooled inside the group, then max+mean pooled over the G groups. Offsets make it translation
+- Local branch ``f_l``: a residual point-wise (kernel-size-1) Conv1d backbone over each group's k
+  offsets, max+mean pooled inside the group, then max+mean pooled over the G groups. Offsets make it translation
   invariant; kernel-size-1 convolutions and pooling make it independent of neighbour order.
 - Center branch ``f_c``: a light point-wise MLP over the G center coordinates, max-pooled to a
   compact global context vector.
@@ -19,43 +19,39 @@ import torch
 from torch import Tensor, nn
 
 
-class _ResidualConv1d(nn.Module):
-    """Two point-wise conv layers with GroupNorm and a skip connection."""
+class PointwiseResBlock(nn.Module):
+    """Residual block of two point-wise convolutions (kernel size 1) with LayerNorm, channels last.
 
-    def __init__(self, channels: int, groups: int = 8):
+    A kernel-size-1 ``Conv1d`` over points is the same map as ``nn.Linear`` on channels-last points;
+    ``nn.Linear`` is used because it is several times faster on CPU at these small sizes.
+    """
+
+    def __init__(self, channels: int):
         super().__init__()
         self.body = nn.Sequential(
-            nn.Conv1d(channels, channels, 1),
-            nn.GroupNorm(groups, channels),
-            nn.Mish(),
-            nn.Conv1d(channels, channels, 1),
-            nn.GroupNorm(groups, channels),
+            nn.Linear(channels, channels), nn.LayerNorm(channels), nn.ReLU(),
+            nn.Linear(channels, channels), nn.LayerNorm(channels),
         )
-        self.act = nn.Mish()
+        self.act = nn.ReLU()
 
     def forward(self, x: Tensor) -> Tensor:
         return self.act(x + self.body(x))
 
 
 class LocalGroupEncoder(nn.Module):
-    """``offsets [M, G, k, 3] -> [M, out_dim]``: per-group residual Conv1d, max+mean over k, then over G."""
+    """``offsets [M, G, k, 3] -> [M, out_dim]``: residual point-wise conv per group, max+mean over k, then over G."""
 
     def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 2):
         super().__init__()
-        if channels % 8:
-            raise ValueError(f"channels must be a multiple of 8 (GroupNorm groups), got {channels}")
-        self.stem = nn.Sequential(nn.Conv1d(3, channels, 1), nn.GroupNorm(8, channels), nn.Mish())
-        self.blocks = nn.Sequential(*[_ResidualConv1d(channels) for _ in range(n_blocks)])
-        self.group_proj = nn.Sequential(nn.Linear(2 * channels, out_dim), nn.Mish())
+        self.stem = nn.Sequential(nn.Linear(3, channels), nn.LayerNorm(channels), nn.ReLU())
+        self.blocks = nn.Sequential(*[PointwiseResBlock(channels) for _ in range(n_blocks)])
+        self.group_proj = nn.Sequential(nn.Linear(2 * channels, out_dim), nn.ReLU())
         self.out = nn.Sequential(nn.Linear(2 * out_dim, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, offsets: Tensor) -> Tensor:
-        m, g, k, _ = offsets.shape
-        x = offsets.reshape(m * g, k, 3).transpose(1, 2)  # [M*G, 3, k]
-        x = self.blocks(self.stem(x))  # [M*G, C, k]
-        x = torch.cat([x.amax(-1), x.mean(-1)], dim=-1).reshape(m, g, -1)  # max+mean over the k points
-        x = self.group_proj(x)  # [M, G, out]
-        return self.out(torch.cat([x.amax(1), x.mean(1)], dim=-1))  # max+mean over the groups
+        x = self.blocks(self.stem(offsets))  # [M, G, k, C]
+        x = self.group_proj(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the k points
+        return self.out(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the G groups
 
 
 class CenterEncoder(nn.Module):
@@ -63,7 +59,7 @@ class CenterEncoder(nn.Module):
 
     def __init__(self, out_dim: int = 64, hidden: int = 64):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(3, hidden), nn.Mish(), nn.Linear(hidden, out_dim))
+        self.mlp = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
         self.norm = nn.LayerNorm(out_dim)
 
     def forward(self, centers: Tensor) -> Tensor:
@@ -76,7 +72,7 @@ class PointCloudEncoder(nn.Module):
     Args:
         n_obs_steps: number of history frames To (features of all frames are concatenated, then projected).
         local_dim, center_dim: output sizes of the two branches.
-        channels: width of the local residual Conv1d backbone; n_blocks: its residual blocks.
+        channels: width of the local residual point-wise backbone; n_blocks: its residual blocks.
         center_hidden: hidden width of the center MLP.
     """
 

@@ -13,6 +13,7 @@ import math
 from collections.abc import Mapping
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from colaflow.modules.film import HierarchicalFiLM
@@ -37,18 +38,39 @@ class SinusoidalTimeEmbedding(nn.Module):
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
+class TokenConv1d(nn.Module):
+    """Same-padded 1D convolution over the token axis of ``[B, K, C]`` (channels last).
+
+    Computed as one ``Linear`` on each token's zero-padded window ``[h_{k-r}, ..., h_{k+r}]``, which is
+    the convolution itself and avoids the CPU convolution overhead at K = 4 tokens.
+    """
+
+    def __init__(self, channels: int, kernel_size: int = 3):
+        super().__init__()
+        if kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd (same padding), got {kernel_size}")
+        self.kernel_size = kernel_size
+        self.linear = nn.Linear(kernel_size * channels, channels)
+
+    def forward(self, h: Tensor) -> Tensor:
+        r, k = self.kernel_size // 2, h.shape[1]
+        padded = F.pad(h, (0, 0, r, r))
+        windows = torch.cat([padded[:, i : i + k] for i in range(self.kernel_size)], dim=-1)
+        return self.linear(windows)
+
+
 class _Block(nn.Module):
     def __init__(self, hidden: int, cond_dims: list[int], film_hidden: int | None):
         super().__init__()
         self.norm = nn.LayerNorm(hidden)
-        self.mix = nn.Conv1d(hidden, hidden, kernel_size=3, padding=1)  # across the K tokens
+        self.mix = TokenConv1d(hidden, 3)  # across the K tokens
         self.time = nn.Linear(hidden, hidden)
         self.film = HierarchicalFiLM(cond_dims, hidden, film_hidden)
-        self.act = nn.Mish()
+        self.act = nn.GELU()
         self.out = nn.Linear(hidden, hidden)
 
     def forward(self, h: Tensor, t_emb: Tensor, conds: list[Tensor]) -> Tensor:
-        y = self.mix(self.norm(h).transpose(1, 2)).transpose(1, 2)
+        y = self.mix(self.norm(h))
         y = self.act(y + self.time(t_emb)[:, None])
         y = self.film(y, *conds)
         return h + self.out(self.act(y))
@@ -77,7 +99,7 @@ class LatentVelocityNet(nn.Module):
         self.inp = nn.Linear(latent_dim, hidden_dim)
         self.pos = nn.Parameter(torch.zeros(n_tokens, hidden_dim))
         nn.init.normal_(self.pos, std=0.02)
-        self.time = nn.Sequential(SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, hidden_dim), nn.Mish(),
+        self.time = nn.Sequential(SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, hidden_dim), nn.GELU(),
                                   nn.Linear(hidden_dim, hidden_dim))
         dims = [int(cond_dims[n]) for n in self.cond_names]
         self.blocks = nn.ModuleList(_Block(hidden_dim, dims, film_hidden) for _ in range(n_blocks))

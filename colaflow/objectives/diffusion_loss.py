@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
+from tensordict import TensorDict
 from torch import Tensor, nn
 
 Denoiser = Callable[[Tensor, Tensor, Tensor], Tensor]
@@ -50,8 +51,9 @@ class DiffusionLoss(nn.Module):
         self.num_inference_steps = num_inference_steps
 
     def forward(self, x0: Tensor, cond: Tensor, mask: Tensor | None = None,
-                generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """Loss on clean data ``x0 [B, T, C]``; ``mask [B, T]`` (True = valid step) drops padded steps."""
+                generator: torch.Generator | None = None) -> TensorDict:
+        """``TensorDict(loss_diffusion)`` on clean data ``x0 [B, T, C]``; ``mask [B, T]`` (True = valid
+        step) drops padded steps from the mean."""
         b = x0.shape[0]
         noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
         steps = torch.randint(0, self.num_train_timesteps, (b,), generator=generator, device=x0.device)
@@ -60,9 +62,11 @@ class DiffusionLoss(nn.Module):
         target = noise if self.prediction_type == "epsilon" else x0
         err = (pred - target).square()
         if mask is None:
-            return {"loss_diffusion": err.mean()}
-        weight = mask.to(err.dtype).unsqueeze(-1).expand_as(err)
-        return {"loss_diffusion": (err * weight).sum() / weight.sum().clamp(min=1.0)}
+            loss = err.mean()
+        else:
+            weight = mask.to(err.dtype).unsqueeze(-1).expand_as(err)
+            loss = (err * weight).sum() / weight.sum().clamp(min=1.0)
+        return TensorDict({"loss_diffusion": loss}, batch_size=[])
 
     @torch.no_grad()
     def sample(self, noise: Tensor, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:

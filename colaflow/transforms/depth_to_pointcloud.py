@@ -168,7 +168,9 @@ class DepthToPointCloud(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         in_key, out_key = self.in_keys[0], self.out_keys[0]
         if in_key not in observation_spec.keys(True):
-            raise KeyError(f"{type(self).__name__}: no {in_key!r} in the observation spec; render depth first")
+            raise KeyError(
+                f"{type(self).__name__}: no {in_key!r} in the observation spec; render depth first"
+            )
         depth_spec = observation_spec[in_key]
         lead = depth_spec.shape[:-2]
         observation_spec[out_key] = Unbounded(

@@ -46,7 +46,9 @@ def fps_group(points: torch.Tensor, n_groups: int = 64, k: int = 16) -> tuple[to
     flat = points.reshape(-1, num, 3)
     rows = torch.arange(flat.shape[0], device=points.device)[:, None]
     centers = flat[rows, torch_farthest_point_sample(flat, n_groups)]  # [B, G, 3]
-    knn = torch.cdist(centers, flat).topk(k, dim=-1, largest=False, sorted=True).indices  # [B, G, k]
+    # exact distances: the matmul shortcut loses ~1e-4 m to cancellation near zero and can misrank
+    dist = torch.cdist(centers, flat, compute_mode="donot_use_mm_for_euclid_dist")
+    knn = dist.topk(k, dim=-1, largest=False, sorted=True).indices  # [B, G, k]
     neighbours = flat[rows[:, :, None], knn]  # [B, G, k, 3]
     offsets = neighbours - centers.unsqueeze(-2)
     return centers.reshape(*lead, n_groups, 3), offsets.reshape(*lead, n_groups, k, 3)

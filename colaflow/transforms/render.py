@@ -2,12 +2,14 @@
 
 Rendering runs on Mesa's CPU rasteriser through EGL here, so the scene effects a depth map or a
 small RGB image does not need (shadows, reflections, skybox, fog, haze) are turned off: with them
-on, an 84x84 RGB frame costs ~70 ms instead of ~10 ms (DESIGN.md §10).
+on, an 84x84 RGB frame costs ~70 ms instead of ~10 ms (DESIGN.md §10). Multisampling is off too.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
+import weakref
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco creates a GL context
 
@@ -32,6 +34,22 @@ _OFF_FLAGS = (
 )
 
 ModelData = tuple[mujoco.MjModel, mujoco.MjData]
+_OPEN: weakref.WeakSet[MujocoCameraRenderer] = weakref.WeakSet()
+
+
+def _close_open_renderers() -> None:
+    """Free GL contexts before the interpreter tears EGL down (it raises otherwise)."""
+    for r in list(_OPEN):
+        r.close()
+
+
+def _track(renderer: MujocoCameraRenderer) -> None:
+    # Registered after the first GL context exists, so it runs before mujoco.egl's own exit hook
+    # (atexit is last-in, first-out) that terminates the EGL display.
+    if not _OPEN and not getattr(_track, "registered", False):
+        atexit.register(_close_open_renderers)
+        _track.registered = True
+    _OPEN.add(renderer)
 
 
 def _use_requested_gl_backend() -> None:
@@ -65,6 +83,7 @@ class MujocoCameraRenderer:
         camera: str,
         height: int,
         width: int,
+        multisample: bool = False,
     ) -> None:
         self.model = model
         self.data = data
@@ -72,11 +91,20 @@ class MujocoCameraRenderer:
         self.camera_id = camera_id(model, camera)  # ValueError listing the cameras
         self.height, self.width = int(height), int(width)
         _use_requested_gl_backend()
-        self._renderer = mujoco.Renderer(model, height=self.height, width=self.width)
+        # MSAA is fixed when the GL context is made; off, an 84x84 RGB frame costs ~2.5x less on
+        # llvmpipe and depth is unchanged. The model's own setting is restored right after.
+        samples = model.vis.quality.offsamples
+        if not multisample:
+            model.vis.quality.offsamples = 0
+        try:
+            self._renderer = mujoco.Renderer(model, height=self.height, width=self.width)
+        finally:
+            model.vis.quality.offsamples = samples
         for flag in _OFF_FLAGS:
             self._renderer.scene.flags[flag] = False
         self._depth_buf = np.empty((self.height, self.width), np.float32)
         self._rgb_buf = np.empty((self.height, self.width, 3), np.uint8)
+        _track(self)
 
     def _scene(self, data: mujoco.MjData | None) -> None:
         if self._renderer is None:
@@ -152,6 +180,7 @@ class MujocoRender(Transform):
         height: int = 128,
         width: int = 128,
         out_key: str | None = None,
+        multisample: bool = False,
     ) -> None:
         if mode not in ("depth", "rgb"):
             raise ValueError(f"mode must be 'depth' or 'rgb', got {mode!r}")
@@ -160,13 +189,16 @@ class MujocoRender(Transform):
         self.camera, self.mode = camera, mode
         self.height, self.width = int(height), int(width)
         self.model_data = model_data
+        self.multisample = multisample
         self.__dict__["_renderer"] = None
 
     def _scene(self) -> ModelData:
         if self.model_data is not None:
             return self.model_data()
         if self.parent is None:
-            raise RuntimeError("MujocoRender needs model_data=... or a parent env (append it to a TransformedEnv)")
+            raise RuntimeError(
+                "MujocoRender needs model_data=... or a parent env (append it to a TransformedEnv)"
+            )
         return gym_model_data(self.parent.base_env)
 
     def renderer(self) -> MujocoCameraRenderer:
@@ -176,7 +208,7 @@ class MujocoRender(Transform):
         if r is None or r.model is not model:
             if r is not None:
                 r.close()
-            r = MujocoCameraRenderer(model, data, self.camera, self.height, self.width)
+            r = MujocoCameraRenderer(model, data, self.camera, self.height, self.width, self.multisample)
             self.__dict__["_renderer"] = r
         r.data = data
         return r

@@ -159,24 +159,23 @@ def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 class DoorExpert(_Expert):
-    """Grab the lever, roll the arm to turn the latch past the frame, then pull the door along its arc."""
+    """Grab the lever, roll the arm to turn the latch past the frame, swing the door, let it coast open."""
 
     ARM = ("ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
     GRIP = np.array([0.0, -0.01, 0.0])  # palm site relative to the handle site when gripping
-    LATCH_OPEN = 1.55
+    LATCH_GOAL = 1.55  # latch angle to turn to (the bolt clears the frame above ~1.3 rad)
     LATCH_PULL = 1.3
-    HINGE = np.array([0.31, 0.0, 0.0])  # door_hinge anchor in the door body frame
-    STEP = 0.05
-    YAW = 0.0  # fraction of the door angle the palm follows in yaw
+    STEP = 0.05  # max palm-site step per control step (m)
+    PULL_STEP = 0.1
     SWING = 0.3  # lead angle (rad) of the pull target about the hinge
+    RELEASE = 0.8  # door angle at which the hand lets go
+    RETREAT = (0.15, 0.0, 0.0)  # retreat (m): radial, tangential, up
 
     def control(self) -> np.ndarray:
         r = self.rig
-        q = r.q_act()
         handle = r.site("S_handle")
-        latch = r.joint_q("latch")
         rot = self.memo.setdefault("rot0", r.site_rot("S_grasp"))
-        flex, thumb = 0.2, {"THJ4": 0.0, "THJ3": 0.0, "THJ2": 0.0, "THJ1": 0.0, "THJ0": 0.0}
+        flex, step = 0.2, self.STEP
         if self.phase == 0:  # above the lever
             target = handle + self.GRIP + np.array([0.0, 0.0, 0.06])
             if np.linalg.norm(target - r.site("S_grasp")) < 0.02 or self.t_phase > 60:
@@ -185,7 +184,7 @@ class DoorExpert(_Expert):
             target = handle + self.GRIP
             if self.t_phase > 15:
                 self.goto(2)
-        elif self.phase == 2:  # close the hand
+        elif self.phase == 2:  # close the hand, then remember the grip in the latch frame
             target = handle + self.GRIP
             flex = min(1.4, 0.2 + 0.08 * self.t_phase)
             if self.t_phase > 20:
@@ -194,27 +193,35 @@ class DoorExpert(_Expert):
                 self.memo["p_l"] = rl.T @ (r.site("S_grasp") - lb.xpos)
                 self.memo["r_l"] = rl.T @ r.site_rot("S_grasp")
                 self.goto(3)
-        if self.phase >= 3:
+        elif self.phase in (3, 4):  # turn the latch, then swing the grip about the door hinge
             flex = 1.4
+            latch = r.joint_q("latch")
             lb = r.d.body("latch")
-            rl = lb.xmat.reshape(3, 3)
-            goal = min(self.LATCH_OPEN, latch + 0.4)
-            rd = rl @ _rot_axis(np.array([0.0, 1.0, 0.0]), goal - latch)
+            rd = lb.xmat.reshape(3, 3) @ _rot_axis(np.array([0.0, 1.0, 0.0]),
+                                                   min(self.LATCH_GOAL, latch + 0.4) - latch)
             target = lb.xpos + rd @ self.memo["p_l"]
             rot = rd @ self.memo["r_l"]
             if self.phase == 3 and latch > self.LATCH_PULL:
                 self.goto(4)
-            if self.phase == 4:  # swing the grip about the door hinge
-                db = r.d.body("door")
-                hinge_p = db.xpos + db.xmat.reshape(3, 3) @ self.HINGE
-                rz = _rot_axis(np.array([0.0, 0.0, 1.0]), self.SWING)
-                target = hinge_p + rz @ (target - hinge_p)
-                rot = _rot_axis(np.array([0.0, 0.0, 1.0]), self.YAW * r.joint_q("door_hinge")) @ rot
-        dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=self.STEP)
-        q_cmd = q.copy()
+            if self.phase == 4:
+                hinge_p = r.d.xanchor[r.m.joint("door_hinge").id]
+                target = hinge_p + _rot_axis(np.array([0.0, 0.0, 1.0]), self.SWING) @ (target - hinge_p)
+                step = self.PULL_STEP
+                if r.joint_q("door_hinge") > self.RELEASE:
+                    out = r.site("S_grasp") - hinge_p
+                    out[2] = 0.0
+                    out /= np.linalg.norm(out)
+                    tan = np.cross([0.0, 0.0, 1.0], out)
+                    a, b, c = self.RETREAT
+                    self.memo["hold"] = r.site("S_grasp") + a * out + b * tan + np.array([0.0, 0.0, c])
+                    self.goto(5)
+        if self.phase == 5:  # let go and get out of the door's way: it coasts open
+            flex, target, rot = 0.0, self.memo["hold"], None
+        q_cmd = r.q_act()
+        dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=step)
         for j, v in zip(self.ARM, dq):
             q_cmd[r.idx[j]] += 3.0 * v
-        return _finger_posture(r, q_cmd, flex, thumb)
+        return _finger_posture(r, q_cmd, flex)
 
     def debug(self) -> str:
         r = self.rig

@@ -9,9 +9,14 @@ episode_len: null     # default: the env's own (EnvConfig.episode_len)
 modalities: [point_cloud, wrist_image, pixels]
 progress: true
 
+defaults:
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
+  - _self_
+
 hydra:
   run:
-    dir: ${out}/.hydra_run
+    dir: .             # write nothing into out= but the dataset itself
   output_subdir: null
   job:
     chdir: false

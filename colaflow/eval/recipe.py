@@ -1,0 +1,210 @@
+"""The whole evaluation of a checkpoint (or an expert): rollouts, results.json, plots, videos, summary.
+
+Used by ``recipes/evaluate.py`` and at the end of ``recipes/colaflow_offline.py``. Episode ``i``
+plays seed ``seed0 + i``; the env is the one the checkpoint was trained for
+(``colaflow.policy_env_kwargs``). Each process loads the policy from the checkpoint itself.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from colaflow.eval.plots import plot_actions, plot_smoothness_hist
+from colaflow.eval.results import build_results, summary_line, summary_table, write_results
+from colaflow.eval.runner import EvalResult, evaluate
+from colaflow.eval.video import write_video
+
+GLOBAL_CAMERA_ATTR = {"metaworld": ("envs.metaworld_env", "PC_CAMERA"), "adroit": ("envs.adroit_env", "GLOBAL_CAMERA")}
+"""Where each suite names its global camera (the video view when the env writes no ``pixels``)."""
+
+
+def global_camera(task: str) -> str | None:
+    """The global camera of ``task``'s suite, None when unknown."""
+    where = GLOBAL_CAMERA_ATTR.get(task.split("/", 1)[0])
+    return getattr(importlib.import_module(where[0]), where[1], None) if where else None
+
+
+def _checkpoint_policy(checkpoint: str, env: Any) -> Any:
+    import colaflow
+
+    return colaflow.load_policy(checkpoint, env=env)
+
+
+def _expert_policy(task: str, env: Any) -> Any:
+    import envs
+
+    return envs.make_expert(task, env)
+
+
+def run_evaluation(
+    *,
+    task: str,
+    env_kwargs: Mapping[str, Any],
+    policy_factory: Any,
+    method: str,
+    seed: int | None,
+    checkpoint: str | None,
+    out_dir: str | os.PathLike,
+    episodes: int = 50,
+    seed0: int = 0,
+    num_envs: int = 1,
+    threads: int | None = None,
+    latency_calls: int = 50,
+    latency_warmup: int = 10,
+    pcd_steps: int = 30,
+    video_episodes: int = 0,
+    video_camera: str | None = None,
+    video_size: tuple[int, int] = (256, 256),
+    success_mode: str | None = None,
+    plots: bool = True,
+    progress: bool = True,
+    config: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+    verbose: bool = True,
+) -> dict[str, Any]:
+    """Evaluate ``policy_factory(env)`` on ``task`` and write ``out_dir/results.json``, ``actions.npz``,
+    plots (``actions_seed<s>.png``, ``smoothness_hist.png``) and videos (``video_seed<s>.mp4``).
+
+    Returns the results document. ``extra`` entries are added at its top level.
+    """
+    import envs
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}; an evaluation needs at least one episode")
+    env_fn = functools.partial(envs.make_env, task, **dict(env_kwargs))
+    if video_episodes and video_camera is None:
+        modalities = env_kwargs.get("modalities")
+        modalities = envs.EnvConfig().modalities if modalities is None else modalities
+        video_camera = None if "pixels" in modalities else global_camera(task)
+    result = evaluate(
+        env_fn,
+        policy_factory=policy_factory,
+        seeds=[seed0 + i for i in range(episodes)],
+        success_mode=success_mode or envs.success_mode(task),
+        num_envs=num_envs,
+        threads=threads,
+        latency_warmup=latency_warmup,
+        latency_calls=latency_calls,
+        pcd_steps=pcd_steps,
+        record_video=video_episodes,
+        video_camera=video_camera,
+        video_size=tuple(video_size),
+        progress=progress,
+        desc=f"{method} {task}",
+    )
+    eval_opts = {
+        "episodes": episodes, "seed0": seed0, "num_envs": num_envs, "threads": result.settings["threads"],
+        "latency_calls": latency_calls, "latency_warmup": latency_warmup, "pcd_steps": pcd_steps,
+        "video_episodes": video_episodes, "video_camera": video_camera, "env_kwargs": dict(env_kwargs),
+    }
+    doc = build_results(
+        result, method=method, task=task, seed=seed, checkpoint=checkpoint,
+        config={**dict(config or {}), "eval": eval_opts},
+    )
+    for key, value in (extra or {}).items():
+        if key in doc:
+            raise ValueError(f"extra field {key!r} would overwrite a results field; rename it")
+        doc[key] = value
+    out = Path(out_dir)
+    write_results(out, doc, result)
+    files = write_artifacts(result, out, title=f"{method} on {task}", plots=plots)
+    if verbose:
+        print(summary_line(doc))
+        print(summary_table(doc))
+        print(f"wrote {out / 'results.json'}" + "".join(f", {p.name}" for p in files))
+    return doc
+
+
+def write_artifacts(result: EvalResult, out_dir: Path, *, title: str, plots: bool = True) -> list[Path]:
+    """Plots of the first episode and of all scores, and the recorded videos."""
+    files: list[Path] = []
+    s = result.settings
+    if plots:
+        first = result.episodes[0]
+        files.append(
+            plot_actions(
+                first.actions, out_dir / f"actions_seed{first.seed}.png", low=s["action_low"], high=s["action_high"],
+                dt=s["control_dt"], title=f"{title}: executed actions, seed {first.seed} "
+                f"({'success' if first.success else 'failure'}, {first.steps} steps)",
+            )
+        )
+        scores = [e.smoothness["smoothness"] for e in result.episodes if e.smoothness is not None]
+        if scores:
+            files.append(plot_smoothness_hist(scores, out_dir / "smoothness_hist.png", title=f"{title}: smoothness"))
+    for e in result.episodes:
+        if e.frames is not None:
+            files.append(write_video(out_dir / f"video_seed{e.seed}", e.frames, fps=1.0 / s["control_dt"]))
+    return files
+
+
+def evaluate_checkpoint(
+    checkpoint: str | os.PathLike,
+    *,
+    episodes: int = 50,
+    seed0: int = 0,
+    num_envs: int = 1,
+    out_dir: str | os.PathLike | None = None,
+    task: str | None = None,
+    env_overrides: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint folder on its own task (or ``task``); results go to ``out_dir``
+    (default: ``eval/`` beside the checkpoint). ``kwargs`` go to `run_evaluation`."""
+    import colaflow
+    from colaflow.training.checkpoint import read_meta
+
+    ckpt = str(Path(checkpoint))
+    meta = read_meta(ckpt)
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(OmegaConf.load(Path(ckpt) / "config.yaml"), resolve=True)
+    env_kwargs = colaflow.policy_env_kwargs(ckpt)
+    ckpt_task = env_kwargs.pop("task")
+    train_env = cfg.get("env") or {}
+    if "episode_len" in train_env:
+        env_kwargs["episode_len"] = int(train_env["episode_len"])
+    env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
+    return run_evaluation(
+        task=task or ckpt_task,
+        env_kwargs=env_kwargs,
+        policy_factory=functools.partial(_checkpoint_policy, ckpt),
+        method=str(meta["method"]),
+        seed=cfg.get("seed"),
+        checkpoint=ckpt,
+        out_dir=out_dir if out_dir is not None else Path(ckpt).resolve().parent / "eval",
+        episodes=episodes,
+        seed0=seed0,
+        num_envs=num_envs,
+        config=cfg,
+        extra=extra,
+        **kwargs,
+    )
+
+
+def evaluate_expert(
+    task: str,
+    *,
+    out_dir: str | os.PathLike,
+    env_overrides: Mapping[str, Any] | None = None,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """Evaluate the task's expert (``envs.make_expert``); the env is state-only unless
+    ``env_overrides`` asks for modalities."""
+    env_kwargs: dict[str, Any] = {"modalities": ()}
+    env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
+    return run_evaluation(
+        task=task,
+        env_kwargs=env_kwargs,
+        policy_factory=functools.partial(_expert_policy, task),
+        method="expert",
+        seed=None,
+        checkpoint=None,
+        out_dir=out_dir,
+        **kwargs,
+    )

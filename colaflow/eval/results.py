@@ -1,0 +1,327 @@
+"""``results.json`` (DESIGN.md §7 schema plus ``schema_version`` and extra fields), action arrays,
+and the one-line summary / small table printed after an evaluation.
+
+Schema version 1::
+
+    {schema_version, method, task, seed, checkpoint, n_episodes,
+     aggregated: {pc_success, success_rate, latency_ms_median, latency_ms_p95, smoothness_mean,
+                  smoothness_max, eval_s, ...extras},
+     latency: {...}, pcd_latency: {...} | null, rollout_latency: {...} | null, settings: {...},
+     per_episode: [{seed, success, steps, smoothness, s_jerk, s_freq, jerk_phys, success_steps,
+                    chunk_latency_ms}],
+     config}
+
+Executed actions go beside it in ``actions.npz`` (one array per episode, key ``seed_<seed>``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from colaflow.eval.runner import EvalResult
+
+SCHEMA_VERSION = 1
+REQUIRED_KEYS = ("method", "task", "seed", "checkpoint", "n_episodes", "aggregated", "per_episode", "config")
+REQUIRED_AGGREGATED = (
+    "pc_success",
+    "success_rate",
+    "latency_ms_median",
+    "latency_ms_p95",
+    "smoothness_mean",
+    "smoothness_max",
+    "eval_s",
+)
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe copy: numpy scalars/arrays to Python, NaN/inf to None, tuples to lists."""
+    if isinstance(x, Mapping):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _clean(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def build_results(
+    result: EvalResult,
+    *,
+    method: str,
+    task: str,
+    seed: int | None,
+    checkpoint: str | None,
+    config: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The results document of one evaluation (``seed`` is the training seed of the checkpoint)."""
+    per_episode = []
+    for e in result.episodes:
+        s = e.smoothness or {}
+        per_episode.append(
+            {
+                "seed": e.seed,
+                "success": e.success,
+                "steps": e.steps,
+                "smoothness": s.get("smoothness"),
+                "s_jerk": s.get("s_jerk"),
+                "s_freq": s.get("s_freq"),
+                "jerk_phys": s.get("jerk_phys"),
+                "success_steps": e.success_steps,
+                "chunk_latency_ms": [round(t, 4) for t in e.chunk_latency_ms],
+            }
+        )
+    return _clean(
+        {
+            "schema_version": SCHEMA_VERSION,
+            "method": method,
+            "task": task,
+            "seed": seed,
+            "checkpoint": checkpoint,
+            "n_episodes": len(result.episodes),
+            "aggregated": result.aggregated(),
+            "latency": result.latency,
+            "pcd_latency": result.pcd_latency,
+            "rollout_latency": result.rollout_latency,
+            "settings": result.settings,
+            "per_episode": per_episode,
+            "config": dict(config or {}),
+        }
+    )
+
+
+def write_results(
+    out_dir: str | os.PathLike, doc: Mapping[str, Any], result: EvalResult | None = None
+) -> Path:
+    """Write ``results.json`` (and ``actions.npz`` when ``result`` is given) into ``out_dir``."""
+    validate_results(doc, source="the document to write")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)
+    if result is not None:
+        np.savez_compressed(out / "actions.npz", **{f"seed_{e.seed}": e.actions for e in result.episodes})
+    return path
+
+
+def validate_results(doc: Any, source: str = "results") -> dict[str, Any]:
+    """Check a results document's schema version and required keys; return it."""
+    if not isinstance(doc, Mapping):
+        raise ValueError(f"{source} is not a results document (a JSON object); got {type(doc).__name__}")
+    version = doc.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise ValueError(
+            f"{source} has schema_version {version!r}, this colaflow reads version {SCHEMA_VERSION}; "
+            "re-run recipes/evaluate.py on the checkpoint to regenerate it"
+        )
+    missing = [k for k in REQUIRED_KEYS if k not in doc]
+    missing += [f"aggregated.{k}" for k in REQUIRED_AGGREGATED if k not in doc.get("aggregated", {})]
+    if missing:
+        raise ValueError(f"{source} lacks required fields {missing}; it is not a complete results file")
+    return dict(doc)
+
+
+def load_results(path: str | os.PathLike) -> dict[str, Any]:
+    """Read and validate a ``results.json`` (a folder holding one is accepted too)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "results.json"
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"no results file at {p}; pass results.json paths written by recipes/evaluate.py"
+        )
+    try:
+        doc = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p} is not valid JSON ({exc}); is it a results.json?") from exc
+    return validate_results(doc, source=str(p))
+
+
+def load_actions(out_dir: str | os.PathLike) -> dict[int, np.ndarray]:
+    """The executed actions per episode seed from ``actions.npz``."""
+    with np.load(Path(out_dir) / "actions.npz") as z:
+        return {int(k.removeprefix("seed_")): z[k] for k in z.files}
+
+
+def _fmt(x: float | None, spec: str = ".1f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def summary_line(doc: Mapping[str, Any]) -> str:
+    """One line: method, task, success, latency, smoothness, time."""
+    a = doc["aggregated"]
+    return (
+        f"{doc['method']} on {doc['task']} (seed {doc['seed']}): success {_fmt(a['pc_success'])}% "
+        f"over {doc['n_episodes']} episodes | latency median {_fmt(a['latency_ms_median'], '.2f')} ms, "
+        f"p95 {_fmt(a['latency_ms_p95'], '.2f')} ms | smoothness mean {_fmt(a['smoothness_mean'], '.4f')}, "
+        f"max {_fmt(a['smoothness_max'], '.4f')} | {_fmt(a['eval_s'])} s"
+    )
+
+
+def summary_table(doc: Mapping[str, Any]) -> str:
+    """A small aligned table of the aggregated figures."""
+    a = doc["aggregated"]
+    rows = [
+        ("success", f"{_fmt(a['pc_success'])} %  ({doc['n_episodes']} episodes)"),
+        (
+            "latency median / p95",
+            f"{_fmt(a['latency_ms_median'], '.2f')} / {_fmt(a['latency_ms_p95'], '.2f')} ms",
+        ),
+        (
+            "pcd preprocessing median / p95",
+            f"{_fmt(a.get('pcd_latency_ms_median'), '.2f')} / {_fmt(a.get('pcd_latency_ms_p95'), '.2f')} ms",
+        ),
+        (
+            "smoothness mean / max",
+            f"{_fmt(a['smoothness_mean'], '.4f')} / {_fmt(a['smoothness_max'], '.4f')}",
+        ),
+        (
+            "S_jerk / S_freq mean",
+            f"{_fmt(a.get('s_jerk_mean'), '.4f')} / {_fmt(a.get('s_freq_mean'), '.4f')}",
+        ),
+        ("mean sq. jerk (env units/s^3)^2", _fmt(a.get("jerk_phys_mean"), ".3g")),
+        ("steps mean", _fmt(a.get("steps_mean"))),
+        ("threads", str(doc.get("settings", {}).get("threads", "n/a"))),
+        ("eval time", f"{_fmt(a['eval_s'])} s"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k.ljust(width)}  {v}" for k, v in rows)
+
+
+# --- several results files: grouping and the paper's table --------------------------------------
+BENCHMARK_NAMES = {"adroit": "Adroit", "metaworld": "MetaWorld"}
+REPORT_METRICS = ("pc_success", "latency_ms_median", "smoothness_mean", "pcd_latency_ms_median")
+
+
+def benchmark_of(task: str) -> str:
+    """The suite of a task name (``metaworld/reach-v3`` -> ``metaworld``)."""
+    return task.split("/", 1)[0]
+
+
+def _check_unique(docs: list[Mapping[str, Any]]) -> None:
+    seen: set[tuple[str, str, Any]] = set()
+    for d in docs:
+        key = (d["method"], d["task"], d["seed"])
+        if key in seen:
+            raise ValueError(
+                f"two results files for method={key[0]!r} task={key[1]!r} seed={key[2]!r}; pass each once"
+            )
+        seen.add(key)
+
+
+def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    v = [x for x in values if x is not None]
+    if not v:
+        return None, None
+    return float(np.mean(v)), float(np.std(v))
+
+
+def group_stats(
+    docs: list[Mapping[str, Any]],
+) -> dict[tuple[str, str], dict[str, tuple[float | None, float | None]]]:
+    """``{(method, task): {metric: (mean, std over training seeds)}}`` for `REPORT_METRICS`."""
+    _check_unique(docs)
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for d in docs:
+        groups.setdefault((d["method"], d["task"]), []).append(d)
+    return {
+        key: {m: _mean_std([d["aggregated"].get(m) for d in ds]) for m in REPORT_METRICS}
+        for key, ds in sorted(groups.items())
+    }
+
+
+def _pm(mean: float | None, std: float | None, n: int, spec: str = ".1f") -> str:
+    if mean is None:
+        return "—"
+    return f"{mean:{spec}} ± {std:{spec}}" if n > 1 else f"{mean:{spec}}"
+
+
+def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
+    """Markdown table in the paper's format (Table II), one row per method.
+
+    Success per benchmark: for each training seed the mean success over that benchmark's tasks,
+    then mean ± std (population) over seeds. Avg.: per seed the mean of the benchmark means, then
+    mean ± std. Δ columns are against ``baseline`` (— when it is absent). Avg. time: mean of the
+    per-run median chunk latency; smoothness: mean of the per-run mean score.
+    """
+    _check_unique(docs)
+    if not docs:
+        raise ValueError("no results to tabulate")
+    present = {benchmark_of(d["task"]) for d in docs}
+    suites = [s for s in BENCHMARK_NAMES if s in present] + sorted(present - set(BENCHMARK_NAMES))
+    rows: dict[str, dict[str, Any]] = {}
+    for method in sorted({d["method"] for d in docs}):
+        mine = [d for d in docs if d["method"] == method]
+        seeds = sorted({d["seed"] for d in mine}, key=str)
+        per_suite: dict[str, list[float]] = {s: [] for s in suites}
+        avg: list[float] = []
+        for seed in seeds:
+            means = []
+            for s in suites:
+                vals = [
+                    d["aggregated"]["pc_success"]
+                    for d in mine
+                    if d["seed"] == seed and benchmark_of(d["task"]) == s
+                ]
+                if vals:
+                    per_suite[s].append(float(np.mean(vals)))
+                    means.append(float(np.mean(vals)))
+            avg.append(float(np.mean(means)))
+        lat = [d["aggregated"]["latency_ms_median"] for d in mine]
+        smooth = [d["aggregated"]["smoothness_mean"] for d in mine]
+        rows[method] = {
+            "suites": {s: (_mean_std(per_suite[s]), len(per_suite[s])) for s in suites},
+            "avg": (_mean_std(avg), len(avg)),
+            "time": _mean_std(lat)[0],
+            "smooth": _mean_std(smooth)[0],
+            "n_seeds": len(seeds),
+        }
+    base = rows.get(baseline)
+    header = [
+        "Method",
+        *[f"Success in {BENCHMARK_NAMES.get(s, s)} (%)" for s in suites],
+        "Avg. Success (%)",
+        f"Δ Success vs {baseline}",
+        "Avg. Time (ms)",
+        f"Δ Time vs {baseline} (ms)",
+        "Avg. Smoothness",
+        "Seeds",
+    ]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for method, r in rows.items():
+        (avg_m, avg_s), n_avg = r["avg"]
+        d_succ = (
+            "—"
+            if base is None or base["avg"][0][0] is None or avg_m is None
+            else f"{avg_m - base['avg'][0][0]:+.1f}"
+        )
+        d_time = (
+            "—"
+            if base is None or base["time"] is None or r["time"] is None
+            else f"{r['time'] - base['time']:+.1f}"
+        )
+        cells = [
+            method,
+            *[_pm(*r["suites"][s][0], r["suites"][s][1]) for s in suites],
+            _pm(avg_m, avg_s, n_avg),
+            d_succ,
+            "—" if r["time"] is None else f"{r['time']:.1f}",
+            d_time,
+            "—" if r["smooth"] is None else f"{r['smooth']:.4f}",
+            str(r["n_seeds"]),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

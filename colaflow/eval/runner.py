@@ -1,0 +1,521 @@
+"""Seeded evaluation rollouts of any TorchRL policy on any env of `envs/` (DESIGN.md §7).
+
+One episode per seed: the env is seeded with ``env.set_seed(seed); env.reset()`` and torch, numpy
+and ``random`` are seeded with the same number, so an episode (stochastic policies included) is a
+function of its seed alone. That is what lets ``num_envs=K`` run episodes in K worker processes
+and still give exactly the per-episode results of a serial run. Each worker owns one unbatched
+env and one policy copy and plays whole episodes at batch 1; TorchRL's ParallelEnv would instead
+batch the policy across envs, which mixes the random draws of different episodes and breaks the
+per-seed reproducibility.
+
+A chunk executor (``MultiStepActorWrapper``) needs a batch dim, so such a policy is called on
+``td.unsqueeze(0)``; other policies see the env's unbatched TensorDict, as in ``env.rollout``.
+Latency (`colaflow.eval.latency`) is measured afterwards in the calling process at batch 1 on the
+chunk-policy inputs recorded in the first episode; the per-call times taken during rollouts are
+kept per episode as raw data.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import random
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import cloudpickle
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, StepCounter, TransformedEnv
+from torchrl.envs.utils import step_mdp
+from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
+from tqdm.auto import tqdm
+
+from colaflow import keys
+from colaflow.eval.latency import (
+    DEFAULT_WARMUP,
+    PCD_TRANSFORMS,
+    env_transforms,
+    fixed_threads,
+    measure_env_transforms,
+    measure_latency,
+    module_device,
+    summarize_ms,
+)
+from colaflow.eval.metrics import MIN_STEPS, smoothness
+from colaflow.eval.video import FrameSource
+
+Policy = Callable[[TensorDictBase], TensorDictBase]
+SuccessMode = Literal["any", "final"]
+MAX_RECORDED_OBS = 32  # chunk-policy inputs kept from the first episode for the latency measurement
+
+
+@dataclass
+class EpisodeRecord:
+    """What one seeded episode produced. ``actions`` are the executed actions in env units."""
+
+    seed: int
+    success: bool
+    steps: int
+    actions: np.ndarray  # [steps, A]
+    chunk_latency_ms: list[float]  # every chunk-policy call of the episode, as timed in the rollout
+    smoothness: dict[str, float] | None  # see colaflow.eval.metrics.smoothness; None below 4 steps
+    success_steps: list[int] = field(default_factory=list)  # steps (1-based) whose success flag was set
+    frames: np.ndarray | None = None  # [steps + 1, H, W, 3] uint8 when recorded
+    observations: list[TensorDictBase] | None = None  # recorded chunk-policy inputs (first episode)
+
+
+def env_control_dt(env: EnvBase) -> float:
+    """Control timestep of a TorchRL env around a gymnasium MuJoCo env (``unwrapped.dt``)."""
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    inner = getattr(getattr(base, "_env", None), "unwrapped", None)
+    dt = getattr(inner, "dt", None)
+    if not isinstance(dt, (int, float)) or dt <= 0:
+        raise ValueError(
+            f"cannot read the control timestep of {type(base).__name__}; pass control_dt= "
+            "(MetaWorld 0.0125 s, Adroit 0.01 s)"
+        )
+    return float(dt)
+
+
+def step_limit(env: EnvBase) -> int | None:
+    """``max_steps`` of the env's StepCounter (its episode length), None without one."""
+    limits = [t.max_steps for t in env_transforms(env) if isinstance(t, StepCounter) and t.max_steps]
+    return min(limits) if limits else None
+
+
+def needs_batch_dim(policy: Any) -> bool:
+    """True for policies built on ``MultiStepActorWrapper`` (it indexes the batch dim)."""
+    if isinstance(policy, MultiStepActorWrapper):
+        return True
+    return isinstance(policy, torch.nn.Module) and any(
+        isinstance(m, MultiStepActorWrapper) for m in policy.modules()
+    )
+
+
+def latency_target(policy: Any) -> Any:
+    """The callable whose calls are the latency figure: ``policy.chunk_policy``, else the wrapped
+    actor of a bare ``MultiStepActorWrapper``, else the policy itself."""
+    inner = getattr(policy, "chunk_policy", None)
+    if inner is not None:
+        return inner
+    if isinstance(policy, MultiStepActorWrapper):
+        return policy.actor
+    return policy
+
+
+def seed_everything(seed: int, policy: Any = None) -> None:
+    """Seed the policy's randomness from an episode seed.
+
+    Seeds torch, numpy and ``random``, and restarts the policy's own noise streams: every submodule
+    with a ``manual_seed(seed)`` method (e.g. ``ConsistencyFlowSample``) and every ``torch.Generator``
+    held as a module attribute. Without the latter, a generator seeded once would make an episode
+    depend on the episodes played before it in the same process.
+    """
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+    if isinstance(policy, torch.nn.Module):
+        for m in policy.modules():
+            reseed = getattr(type(m), "manual_seed", None)
+            if callable(reseed):
+                m.manual_seed(seed)
+            for value in vars(m).values():
+                if isinstance(value, torch.Generator):
+                    value.manual_seed(seed)
+
+
+class EpisodeRunner:
+    """One env and one policy in one process; plays seeded episodes (used serially and by workers)."""
+
+    def __init__(
+        self,
+        env_fn: Callable[[], EnvBase],
+        policy: Policy | None = None,
+        policy_factory: Callable[[EnvBase], Policy] | None = None,
+        *,
+        success_mode: SuccessMode = "any",
+        max_steps: int | None = None,
+        control_dt: float | None = None,
+        batch_policy: bool | None = None,
+        video_camera: str | None = None,
+        video_size: tuple[int, int] = (256, 256),
+    ) -> None:
+        if (policy is None) == (policy_factory is None):
+            raise ValueError("give exactly one of policy= or policy_factory=")
+        if success_mode not in ("any", "final"):
+            raise ValueError(f"success_mode must be 'any' or 'final', got {success_mode!r}")
+        self.env = env_fn()
+        if tuple(self.env.batch_size) != ():
+            raise ValueError(
+                f"env_fn must return an unbatched env (batch size []); got {tuple(self.env.batch_size)}. "
+                "Return the single env; use num_envs=K for parallel episodes."
+            )
+        self.policy = policy if policy is not None else policy_factory(self.env)
+        self.target = latency_target(self.policy)
+        self.batched = needs_batch_dim(self.policy) if batch_policy is None else bool(batch_policy)
+        self.success_mode = success_mode
+        self.max_steps = max_steps if max_steps is not None else step_limit(self.env)
+        if self.max_steps is None or self.max_steps < 1:
+            raise ValueError("the env has no episode limit (no StepCounter); pass max_steps=")
+        spec = self.env.action_spec
+        self.action_shape = tuple(spec.shape)
+        space = getattr(spec, "space", None)
+        self.action_low = np.asarray(getattr(space, "low", -np.inf), dtype=np.float64).reshape(-1)
+        self.action_high = np.asarray(getattr(space, "high", np.inf), dtype=np.float64).reshape(-1)
+        self.control_dt = float(control_dt) if control_dt is not None else env_control_dt(self.env)
+        self.frames = FrameSource(self.env, camera=video_camera, size=video_size)
+        self._device = module_device(self.target)
+
+    # --- one episode ------------------------------------------------------------------------
+    def run(self, seed: int, *, record_frames: bool = False, record_obs: bool = False) -> EpisodeRecord:
+        """Play the episode of ``seed`` to its end (done or ``max_steps``)."""
+        seed = int(seed)
+        seed_everything(seed, self.policy)
+        self.env.set_seed(seed)
+        times: list[float] = []
+        observations: list[TensorDictBase] | None = [] if record_obs else None
+        actions: list[np.ndarray] = []
+        flags: list[bool] = []
+        with torch.no_grad(), _CallTimes(self.target, times, observations, self._device) as timer:
+            td = self.env.reset()
+            frames = [self.frames.frame(td)] if record_frames else None
+            for _ in range(self.max_steps):
+                td = self._act(td, timer)
+                td = self.env.step(td)
+                nxt = td.get("next")
+                flags.append(self._success_flag(nxt))
+                actions.append(td.get(keys.ACTION).detach().cpu().numpy().reshape(-1))
+                if frames is not None:
+                    frames.append(self.frames.frame(nxt))
+                if bool(nxt.get(keys.DONE).any()):
+                    break
+                td = step_mdp(td, keep_other=True)
+        acts = np.stack(actions).astype(np.float32)
+        success = any(flags) if self.success_mode == "any" else flags[-1]
+        score = None
+        if len(acts) >= MIN_STEPS:
+            score = smoothness(acts, self.action_low, self.action_high, fs=1.0 / self.control_dt)
+        return EpisodeRecord(
+            seed=seed,
+            success=bool(success),
+            steps=len(acts),
+            actions=acts,
+            chunk_latency_ms=times,
+            smoothness=score,
+            success_steps=[i + 1 for i, f in enumerate(flags) if f],
+            frames=np.stack(frames) if frames is not None else None,
+            observations=observations,
+        )
+
+    def _act(self, td: TensorDictBase, timer: _CallTimes) -> TensorDictBase:
+        inp = td.unsqueeze(0) if self.batched else td
+        out = timer.call(self.policy, inp)
+        if out is None:
+            out = inp
+        if self.batched:
+            out = out.squeeze(0)
+        action = out.get(keys.ACTION, None)
+        if action is None:
+            raise KeyError(
+                f"the policy wrote no {keys.ACTION!r} entry; a TorchRL policy must write the env action "
+                f"(keys it returned: {sorted(map(str, out.keys()))})"
+            )
+        if tuple(action.shape) != self.action_shape:
+            got = (1, *action.shape) if self.batched else tuple(action.shape)
+            want = (1, *self.action_shape) if self.batched else self.action_shape
+            raise ValueError(
+                f"the policy returned an action of shape {tuple(got)}, but the env expects {tuple(want)} "
+                f"(action spec {self.action_shape}{', with a batch dim of 1' if self.batched else ''})"
+            )
+        return out
+
+    def _success_flag(self, nxt: TensorDictBase) -> bool:
+        flag = nxt.get(keys.SUCCESS, None)
+        if flag is None:
+            raise KeyError(
+                f"the env never reports {keys.SUCCESS!r}: its step output has keys {sorted(map(str, nxt.keys()))}. "
+                "Add a success reader (envs.make_env does this) so episodes can be scored."
+            )
+        return bool(flag.any())
+
+    def close(self) -> None:
+        self.frames.close()
+        if not self.env.is_closed:
+            self.env.close()
+
+
+class _CallTimes:
+    """Times every call of ``target`` (forward hooks on modules, a timed call for plain callables)
+    and optionally records its inputs (cloned, at most ``MAX_RECORDED_OBS``)."""
+
+    def __init__(
+        self, target: Any, times: list[float], observations: list | None, device: torch.device | None
+    ):
+        self.target, self.times, self.observations, self.device = target, times, observations, device
+        self._handles: list[Any] = []
+        self._t0 = 0.0
+
+    def _start(self, _module: Any = None, args: tuple = ()) -> None:
+        if self.observations is not None and args and len(self.observations) < MAX_RECORDED_OBS:
+            if isinstance(args[0], TensorDictBase):
+                self.observations.append(args[0].detach().clone())
+        if self.device is not None and self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self._t0 = time.perf_counter()
+
+    def _stop(self, *_: Any) -> None:
+        if self.device is not None and self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self.times.append((time.perf_counter() - self._t0) * 1e3)
+
+    def __enter__(self) -> _CallTimes:
+        if isinstance(self.target, torch.nn.Module):
+            self._handles = [
+                self.target.register_forward_pre_hook(self._start),
+                self.target.register_forward_hook(self._stop),
+            ]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for h in self._handles:
+            h.remove()
+        self._handles = []
+
+    def call(self, policy: Policy, td: TensorDictBase) -> TensorDictBase:
+        """Call ``policy``; when it is the timed target and has no hooks, time the call itself."""
+        if self._handles or policy is not self.target:
+            return policy(td)
+        self._start(None, (td,))
+        try:
+            return policy(td)
+        finally:
+            self._stop()
+
+
+# --- worker processes ----------------------------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(payload: bytes, threads: int) -> None:
+    torch.set_num_threads(threads)
+    try:
+        _WORKER["runner"] = EpisodeRunner(**cloudpickle.loads(payload))
+    except Exception as exc:  # noqa: BLE001 - re-raised by the first task, with its own message
+        _WORKER["error"] = exc
+
+
+def _run_in_worker(seed: int, record_frames: bool, record_obs: bool) -> EpisodeRecord:
+    if "error" in _WORKER:
+        raise _WORKER["error"]
+    return _WORKER["runner"].run(seed, record_frames=record_frames, record_obs=record_obs)
+
+
+# --- the evaluation ------------------------------------------------------------------------------
+def _rollouts(
+    spec: dict[str, Any], seeds: list[int], num_envs: int, record_video: int, progress: bool, desc: str
+) -> tuple[list[EpisodeRecord], EpisodeRunner | None]:
+    """All episodes in seed order, and the serial runner (still open) if there was one.
+
+    A tqdm bar shows the running success rate.
+    """
+    runner = None
+    records: list[EpisodeRecord | None] = [None] * len(seeds)
+    n_success = n_done = 0
+    with tqdm(total=len(seeds), desc=desc, disable=not progress, dynamic_ncols=True) as bar:
+
+        def done(i: int, rec: EpisodeRecord) -> None:
+            nonlocal n_success, n_done
+            records[i] = rec
+            n_success += rec.success
+            n_done += 1
+            bar.update(1)
+            bar.set_postfix(success=f"{n_success}/{n_done} ({100.0 * n_success / n_done:.0f}%)")
+
+        if num_envs == 1:
+            runner = EpisodeRunner(**spec)
+            try:
+                for i, s in enumerate(seeds):
+                    done(i, runner.run(s, record_frames=i < record_video, record_obs=i == 0))
+            except BaseException:
+                runner.close()
+                raise
+        else:
+            payload = cloudpickle.dumps(spec)
+            with ProcessPoolExecutor(
+                max_workers=min(num_envs, len(seeds)),
+                mp_context=mp.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(payload, 1),
+            ) as pool:
+                futures = {
+                    pool.submit(_run_in_worker, s, i < record_video, i == 0): i for i, s in enumerate(seeds)
+                }
+                for fut in as_completed(futures):
+                    done(futures[fut], fut.result())
+    return [r for r in records if r is not None], runner
+
+
+@dataclass
+class EvalResult:
+    """Per-episode records, latency figures and the settings of one evaluation."""
+
+    episodes: list[EpisodeRecord]
+    latency: dict[str, Any] | None  # measure_latency on recorded observations (the reported figure)
+    pcd_latency: dict[str, Any] | None  # point-cloud preprocessing per step; None without a point cloud
+    rollout_latency: dict[str, Any] | None  # in-rollout chunk-call times after warm-up (serial runs only)
+    eval_s: float
+    settings: dict[str, Any]
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean([e.success for e in self.episodes]))
+
+    def aggregated(self) -> dict[str, Any]:
+        """The DESIGN §7 ``aggregated`` block plus extra figures (see docs/evaluation.md)."""
+        scores = [e.smoothness for e in self.episodes if e.smoothness is not None]
+
+        def mean_of(name: str) -> float | None:
+            return float(np.mean([s[name] for s in scores])) if scores else None
+
+        smooth = [s["smoothness"] for s in scores]
+        lat, pcd, roll = self.latency or {}, self.pcd_latency or {}, self.rollout_latency or {}
+        return {
+            "pc_success": 100.0 * self.success_rate,
+            "success_rate": self.success_rate,
+            "latency_ms_median": lat.get("median_ms"),
+            "latency_ms_p95": lat.get("p95_ms"),
+            "smoothness_mean": float(np.mean(smooth)) if smooth else None,
+            "smoothness_max": float(np.max(smooth)) if smooth else None,
+            "eval_s": self.eval_s,
+            "smoothness_std": float(np.std(smooth)) if smooth else None,
+            "s_jerk_mean": mean_of("s_jerk"),
+            "s_freq_mean": mean_of("s_freq"),
+            "jerk_phys_mean": mean_of("jerk_phys"),
+            "steps_mean": float(np.mean([e.steps for e in self.episodes])),
+            "latency_ms_mean": lat.get("mean_ms"),
+            "pcd_latency_ms_median": pcd.get("median_ms"),
+            "pcd_latency_ms_p95": pcd.get("p95_ms"),
+            "rollout_latency_ms_median": roll.get("median_ms"),
+            "rollout_latency_ms_p95": roll.get("p95_ms"),
+        }
+
+    def to_json(self, **meta: Any) -> dict[str, Any]:
+        """The results.json document (``meta``: method, task, seed, checkpoint, config)."""
+        from colaflow.eval.results import build_results
+
+        return build_results(self, **meta)
+
+
+def evaluate(
+    env_fn: Callable[[], EnvBase],
+    policy: Policy | None = None,
+    *,
+    seeds: Sequence[int],
+    policy_factory: Callable[[EnvBase], Policy] | None = None,
+    success_mode: SuccessMode = "any",
+    num_envs: int = 1,
+    max_steps: int | None = None,
+    control_dt: float | None = None,
+    batch_policy: bool | None = None,
+    threads: int | None = None,
+    latency_warmup: int = DEFAULT_WARMUP,
+    latency_calls: int = 50,
+    pcd_steps: int = 30,
+    pcd_transforms: Sequence[str] = PCD_TRANSFORMS,
+    record_video: int = 0,
+    video_camera: str | None = None,
+    video_size: tuple[int, int] = (256, 256),
+    progress: bool = True,
+    desc: str = "eval",
+) -> EvalResult:
+    """Run one seeded episode per entry of ``seeds`` and measure latency (module docstring).
+
+    ``env_fn`` builds one unbatched env (called once per process). Give the policy directly or as
+    ``policy_factory(env)`` (e.g. an expert that reads its env's simulator). ``num_envs > 1`` plays
+    episodes in that many spawned worker processes (one torch thread each); the env factory and the
+    policy are sent there with cloudpickle. ``threads`` fixes torch's thread count for the
+    serial rollouts and the latency measurement (None keeps the current count; it is recorded).
+    ``record_video`` episodes (the first ones) keep their frames, from ``pixels`` or a render of
+    ``video_camera``.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("no episodes to run: pass at least one seed (episodes=0 is not an evaluation)")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if success_mode not in ("any", "final"):
+        raise ValueError(f"success_mode must be 'any' or 'final', got {success_mode!r}")
+    t_start = time.perf_counter()
+    spec = {
+        "env_fn": env_fn,
+        "policy": policy,
+        "policy_factory": policy_factory,
+        "success_mode": success_mode,
+        "max_steps": max_steps,
+        "control_dt": control_dt,
+        "batch_policy": batch_policy,
+        "video_camera": video_camera,
+        "video_size": tuple(video_size),
+    }
+    with fixed_threads(threads) as n_threads:
+        episodes, local = _rollouts(spec, seeds, num_envs, record_video, progress, desc)
+        if local is None:
+            local = EpisodeRunner(**spec)  # latency is measured here, in this process, at batch 1
+        try:
+            first = episodes[0]
+            latency = None
+            if first.observations:
+                latency = measure_latency(
+                    local.target,
+                    first.observations,
+                    n=latency_calls,
+                    warmup=latency_warmup,
+                    threads=n_threads,
+                )
+            pcd = measure_env_transforms(
+                local.env,
+                first.actions,
+                seed=first.seed,
+                class_names=pcd_transforms,
+                n=pcd_steps,
+                warmup=latency_warmup,
+                threads=n_threads,
+            )
+        finally:
+            local.close()
+    rollout = None
+    if num_envs == 1:
+        calls = [t for e in episodes for t in e.chunk_latency_ms][latency_warmup:]
+        rollout = {**summarize_ms(calls), "warmup": latency_warmup} if calls else None
+    for e in episodes:
+        e.observations = None  # only needed for the latency measurement
+    settings = {
+        "num_envs": num_envs,
+        "success_mode": success_mode,
+        "control_dt": local.control_dt,
+        "max_steps": local.max_steps,
+        "threads": n_threads,
+        "interop_threads": torch.get_num_interop_threads(),
+        "latency_warmup": latency_warmup,
+        "latency_calls": latency_calls,
+        "latency_batch_size": 1,
+        "policy_batched": local.batched,
+        "latency_target": type(local.target).__name__,
+        "action_low": local.action_low.tolist(),
+        "action_high": local.action_high.tolist(),
+        "seeds": seeds,
+    }
+    return EvalResult(
+        episodes=episodes,
+        latency=latency,
+        pcd_latency=pcd,
+        rollout_latency=rollout,
+        eval_s=time.perf_counter() - t_start,
+        settings=settings,
+    )

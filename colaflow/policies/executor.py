@@ -1,0 +1,69 @@
+"""Receding-horizon chunk execution (DESIGN.md §1, §10) on top of TorchRL's ``MultiStepActorWrapper``.
+
+The chunk policy predicts ``action_chunk`` [.., 16, A]; the executor writes ``action`` one step at a
+time, re-querying the policy every ``replan_interval`` (8) steps and at every reset (the
+``is_init`` flag written by ``InitTracker``). The chunk and a step counter are cached in the rollout
+TensorDict by the wrapper.
+
+``MultiStepActorWrapper`` needs a batch dim (on an unbatched env it reads the chunk's time dim at the
+wrong position), so for a TensorDict of batch size ``[]`` the executor adds a batch dim of 1 around
+the wrapper call and writes the results back without it. Batched envs (``SerialEnv``/``ParallelEnv``,
+with partial resets) go straight through the wrapper.
+"""
+
+from __future__ import annotations
+
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
+
+from colaflow import keys
+
+
+class ChunkExecutor(TensorDictModuleBase):
+    """A TorchRL policy that executes the first ``replan_interval`` actions of each predicted chunk.
+
+    Args:
+        chunk_policy: TensorDict module writing ``chunk_key`` [..., n_steps, A] (e.g. ``method.chunk_policy()``).
+        n_steps: chunk length (16); replan_interval: actions executed before re-planning (8).
+        action_key, chunk_key, init_key: the env's action key, the chunk key, InitTracker's key.
+    """
+
+    def __init__(self, chunk_policy: TensorDictModuleBase, n_steps: int = 16, replan_interval: int = 8, *,
+                 action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK, init_key: str = "is_init"):
+        super().__init__()
+        self.wrapper = MultiStepActorWrapper(
+            chunk_policy, n_steps=n_steps, replan_interval=replan_interval,
+            action_keys=[action_key], chunk_keys=[chunk_key], init_key=init_key,
+        )
+        self.init_key = init_key
+        self.in_keys = list(self.wrapper.in_keys)
+        self.out_keys = list(self.wrapper.out_keys)
+
+    @property
+    def chunk_policy(self) -> TensorDictModuleBase:
+        """The wrapped chunk policy (observations -> chunk); compile or benchmark this one."""
+        return self.wrapper.actor
+
+    @property
+    def n_steps(self) -> int:
+        return self.wrapper.n_steps
+
+    @property
+    def replan_interval(self) -> int:
+        return self.wrapper.replan_interval
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.init_key not in tensordict.keys():
+            raise KeyError(
+                f"ChunkExecutor needs {self.init_key!r} in the observation to know when an episode starts; "
+                "add torchrl.envs.InitTracker() to the env's transforms (envs.make_env does)"
+            )
+        if tensordict.batch_dims > 0:
+            return self.wrapper(tensordict)
+        batched = self.wrapper(tensordict.unsqueeze(0))
+        for key in self.out_keys:
+            value = batched.get(key, None)
+            if value is not None:
+                tensordict.set(key, value.squeeze(0))
+        return tensordict

@@ -1,0 +1,34 @@
+# Seeded evaluation of a trained policy (or of the task's expert); see docs/evaluation.md.
+#   python recipes/evaluate.py checkpoint=outputs/colaflow/metaworld/door-open-v3/seed0/checkpoint episodes=50
+#   python recipes/evaluate.py policy=expert task=metaworld/door-open-v3 episodes=20
+policy: checkpoint         # checkpoint | expert
+checkpoint: null           # checkpoint folder (policy=checkpoint)
+task: null                 # default: the checkpoint's task (required for policy=expert)
+episodes: 50               # paper: 50 rollouts per task
+seed0: 0                   # episode i plays seed seed0 + i (demonstrations use 100000+)
+threads: 1                 # torch intra-op threads, fixed for rollouts and latency; recorded
+out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
+
+env:                       # envs.EnvConfig overrides; null keeps the checkpoint's / the default
+  episode_len: null
+  modalities: null         # e.g. [point_cloud] to time point-cloud preprocessing for the expert
+  n_obs_steps: null
+
+eval:
+  num_envs: 1              # >1: episodes in that many worker processes (same per-episode results)
+  success_mode: null       # any | final; default per suite (MetaWorld any, Adroit final)
+  latency_calls: 50        # timed chunk-policy calls at batch 1 ...
+  latency_warmup: 10       # ... after this many untimed ones
+  pcd_steps: 30            # env steps timed for point-cloud preprocessing
+  video_episodes: 0        # record the first N episodes
+  video_camera: null       # default: the env's `pixels`, else the suite's global camera
+  video_size: [256, 256]
+  plots: true
+  progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,52 @@
+"""Seeded evaluation: success, latency and smoothness of a checkpoint (or an expert) -> results.json.
+
+    python recipes/evaluate.py checkpoint=DIR episodes=50
+    python recipes/evaluate.py checkpoint=DIR eval.num_envs=2 eval.video_episodes=3
+    python recipes/evaluate.py policy=expert task=metaworld/door-open-v3 episodes=20
+
+Writes results.json (DESIGN §7 schema, docs/evaluation.md), actions.npz, plots and videos into
+``out_dir`` and prints a one-line summary and a small table.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from colaflow.eval.recipe import evaluate_checkpoint, evaluate_expert
+
+
+def run(cfg: DictConfig) -> dict:
+    if cfg.episodes < 1:
+        raise ValueError(f"episodes={cfg.episodes}: an evaluation needs at least one episode")
+    torch.set_num_threads(int(cfg.threads))
+    e = cfg.eval
+    env_overrides = {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items() if v is not None}
+    common = dict(
+        episodes=int(cfg.episodes), seed0=int(cfg.seed0), num_envs=int(e.num_envs), threads=int(cfg.threads),
+        latency_calls=int(e.latency_calls), latency_warmup=int(e.latency_warmup), pcd_steps=int(e.pcd_steps),
+        video_episodes=int(e.video_episodes), video_camera=e.video_camera, video_size=tuple(e.video_size),
+        success_mode=e.success_mode, plots=bool(e.plots), progress=bool(e.progress), env_overrides=env_overrides,
+    )
+    if cfg.policy == "expert":
+        if not cfg.task:
+            raise ValueError("policy=expert needs task=..., e.g. task=metaworld/door-open-v3")
+        out = cfg.out_dir or Path("outputs/eval/expert") / cfg.task
+        return evaluate_expert(cfg.task, out_dir=out, config=OmegaConf.to_container(cfg, resolve=True), **common)
+    if cfg.policy != "checkpoint":
+        raise ValueError(f"policy={cfg.policy!r}: choose policy=checkpoint (with checkpoint=DIR) or policy=expert")
+    if not cfg.checkpoint:
+        raise ValueError("checkpoint=DIR is required (a folder written by training), or use policy=expert task=...")
+    return evaluate_checkpoint(cfg.checkpoint, out_dir=cfg.out_dir, task=cfg.task, **common)
+
+
+@hydra.main(version_base=None, config_path="configs", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

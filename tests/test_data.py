@@ -1,0 +1,136 @@
+"""Demonstration datasets: content, windows, SliceSampler, and crash safety with a real kill."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.data.replay_buffers.samplers import SliceSampler
+
+from colaflow import keys
+from colaflow.data.dataset import DatasetError, DemoDataset, DemoWriter, load_demo_meta
+from colaflow.data.windows import WindowIndex, split_episodes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_dataset_holds_successful_episodes_with_all_modalities(tiny_dataset):
+    ds = DemoDataset(tiny_dataset)
+    f = ds.frames
+    assert ds.meta["n_episodes"] == 3 and f.shape[0] == ds.meta["n_frames"] == sum(ds.meta["episode_lengths"])
+    assert f.get(keys.POINT_CLOUD).shape[1:] == (512, 3)
+    assert f.get(keys.WRIST_IMAGE).shape[1:] == (3, 84, 84) and f.get(keys.WRIST_IMAGE).dtype == torch.uint8
+    assert f.get(keys.PIXELS).shape[1:] == (3, 84, 84)
+    assert f.get(keys.AGENT_POS).shape[1:] == (9,)
+    assert f.get(keys.ACTION).shape[1:] == (4,)
+    # only successful episodes: each one's last step reports success
+    ep = f.get(keys.EPISODE)
+    succ = f.get(("next", keys.SUCCESS)).flatten()
+    for e in range(3):
+        assert succ[ep == e].any()
+    assert torch.equal(torch.unique(ep), torch.arange(3))
+    # images are not blank
+    assert f.get(keys.WRIST_IMAGE).float().std() > 5
+
+
+def test_slice_sampler_reads_padded_windows(tiny_dataset):
+    n_obs = 2
+    sampler = SliceSampler(slice_len=n_obs + 16, traj_key=keys.EPISODE, strict_length=False)
+    ds = DemoDataset(tiny_dataset, sampler=sampler, batch_size=4 * (n_obs + 16))
+    batch = ds.sample()
+    assert batch.get(keys.EPISODE).numel() == 4 * (n_obs + 16)
+    # each window is one slice of consecutive frames of a single episode
+    windows = batch.reshape(4, n_obs + 16)
+    for w in range(4):
+        ep = windows[w].get(keys.EPISODE)
+        idx = windows[w].get("index").flatten()
+        assert (ep == ep[0]).all()
+        assert torch.equal(idx, torch.arange(idx[0], idx[0] + n_obs + 16))
+
+
+def test_window_index_pads_start_and_end(tiny_dataset):
+    ds = DemoDataset(tiny_dataset)
+    f = ds.frames
+    lengths = ds.meta["episode_lengths"]
+    w = WindowIndex(f, [keys.AGENT_POS], n_obs_steps=3, horizon=16, episodes=[0])
+    assert len(w) == lengths[0]
+    first = w.get(torch.tensor([0]))
+    pos = f.get(keys.AGENT_POS)
+    # history before the start repeats the first frame
+    assert torch.equal(first.get(keys.AGENT_POS)[0], pos[[0, 0, 0]])
+    assert torch.equal(first.get(keys.ACTION_CHUNK)[0], f.get(keys.ACTION)[:16])
+    last = w.get(torch.tensor([lengths[0] - 1]))
+    pad = last.get(keys.ACTION_IS_PAD)[0]
+    assert not pad[0] and pad[1:].all()
+    assert torch.equal(last.get(keys.ACTION_CHUNK)[0, 5], f.get(keys.ACTION)[lengths[0] - 1])
+
+
+def test_split_is_deterministic_and_disjoint():
+    tr, va = split_episodes(30, 0.1, seed=0)
+    assert split_episodes(30, 0.1, seed=0) == (tr, va)
+    assert len(va) == 3 and not set(tr) & set(va) and sorted(tr + va) == list(range(30))
+
+
+def test_existing_dataset_is_never_overwritten_unless_asked(state_dataset):
+    meta = load_demo_meta(state_dataset)
+    with pytest.raises(FileExistsError, match="overwrite=true"):
+        DemoWriter(state_dataset, task=meta["task"], target_episodes=4)
+
+
+def test_foreign_and_truncated_folders_are_refused(tmp_path, state_dataset):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("my files")
+    with pytest.raises(DatasetError, match="not a colaflow dataset"):
+        DemoWriter(foreign, task="metaworld/door-open-v3", target_episodes=2)
+    assert (foreign / "notes.txt").read_text() == "my files"
+    with pytest.raises(DatasetError, match="not a colaflow dataset"):
+        DemoDataset(foreign)
+    with pytest.raises(FileNotFoundError, match="collect_demos"):
+        DemoDataset(tmp_path / "nothing")
+    # truncated: meta says more frames than the data holds
+    import shutil
+
+    trunc = tmp_path / "trunc"
+    shutil.copytree(state_dataset, trunc)
+    meta = json.loads((trunc / "meta.json").read_text())
+    meta["n_frames"] += 10
+    (trunc / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="truncated"):
+        DemoDataset(trunc)
+
+
+def _run_collect(out: Path, episodes: int) -> subprocess.Popen:
+    cmd = [sys.executable, str(ROOT / "recipes" / "collect_demos.py"), "task=metaworld/door-open-v3",
+           f"episodes={episodes}", f"out={out}", "modalities=[]", "progress=false"]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+
+
+def test_killed_collection_resumes_without_loss_or_duplicates(tmp_path, state_dataset):
+    out = tmp_path / "killed"
+    proc = _run_collect(out, 4)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if len(list((out / "episodes").glob("ep_*"))) >= 2 or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, f"collection finished before the kill: {proc.stdout.read()}"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    with pytest.raises(DatasetError, match="unfinished dataset"):
+        DemoDataset(out)
+    proc = _run_collect(out, 4)
+    log = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 0, log
+    resumed = load_demo_meta(out)
+    full = load_demo_meta(state_dataset)  # the same command, never interrupted
+    assert resumed["n_episodes"] == 4
+    assert resumed["episode_seeds"] == full["episode_seeds"]
+    assert resumed["fingerprint"] == full["fingerprint"]
