@@ -21,7 +21,8 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     if sample_steps is not None and hasattr(method, "set_sample_steps"):
         method.set_sample_steps(sample_steps)
     chunk = method.chunk_policy(seed=seed) if seed is not None else method.chunk_policy()
-    return ChunkExecutor(chunk, n_action_steps=method.shape_meta.n_action_steps)
+    sm = method.shape_meta
+    return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=sm.n_action_steps)
 
 
 def policy_env_kwargs(checkpoint_dir: str | Path) -> dict:

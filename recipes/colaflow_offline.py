@@ -55,7 +55,8 @@ def build(cfg: DictConfig, dataset: DemoDataset):
         n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
         n_obs_steps=cfg.env.n_obs_steps,
     )
-    normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION]))
+    stat_keys = [k for k in (keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD) if k in frames.keys()]  # DP3-family normalise the cloud
+    normalizer = MinMaxNormalizer(minmax_stats(frames, stat_keys))
     method = build_method(method_cls_cfg, shape_meta, normalizer)
     obs_keys = list(method.obs_keys)
     missing = [k for k in obs_keys if k not in frames.keys()]
@@ -69,6 +70,7 @@ def build(cfg: DictConfig, dataset: DemoDataset):
 
 def run(cfg: DictConfig) -> dict:
     torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)  # initial weights; the trainer seeds its own streams
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

@@ -301,3 +301,16 @@ def test_env_specs_and_reset_render():
     finally:
         tenv.close()
     assert depth.__dict__["_renderer"] is None  # closed with the env
+
+
+def test_mujoco_render_lazy_with_model_data(metaworld_env):
+    model, data = gym_model_data(metaworld_env)
+    t = MujocoRender(lambda: (model, data), "gripperPOV", "rgb", 84, 84, out_key="wrist_image")
+    assert t.__dict__["_renderer"] is None  # nothing is created before the first frame
+    td = t._call(TensorDict())
+    assert td["wrist_image"].shape == (3, 84, 84) and td["wrist_image"].dtype == torch.uint8
+    d = MujocoRender(lambda: (model, data), "corner2", "depth", H, W)._call(TensorDict())["depth"]
+    assert d.shape == (H, W) and d.dtype == torch.float32 and 0.1 < d.min() < 3.0
+    t.close()
+    with pytest.raises(ValueError, match="topview"):
+        MujocoRender(lambda: (model, data), "nope", "depth", H, W)._call(TensorDict())

@@ -117,7 +117,7 @@ def plot_report(
     width = 0.8 / len(methods)
     x = np.arange(len(tasks))
     fig_w = max(6.0, 0.55 * len(tasks) * len(methods) + 3.0)
-    fig, axes = plt.subplots(len(metrics), 1, figsize=(fig_w, 2.6 * len(metrics)), squeeze=False)
+    fig, axes = plt.subplots(len(metrics), 1, figsize=(fig_w, 2.2 * len(metrics)), squeeze=False)
     for ax, (key, label) in zip(axes[:, 0], metrics, strict=True):
         for j, m in enumerate(methods):
             mean = [(stats.get((m, t), {}).get(key) or (None, None))[0] for t in tasks]

@@ -41,4 +41,5 @@ def build_method(cfg: Mapping[str, Any], shape_meta: ShapeMeta, normalizer: MinM
     """Build the method named by ``cfg['name']`` (``cfg`` holds its options)."""
     if "name" not in cfg:
         raise ValueError("method config needs a 'name' (one of %s)" % sorted(METHODS))
-    return method_class(cfg["name"]).from_config(dict(cfg), shape_meta, normalizer)
+    opts = {k: v for k, v in cfg.items() if k != "id"}  # ``id`` names the variant (results, folders)
+    return method_class(cfg["name"]).from_config(opts, shape_meta, normalizer)

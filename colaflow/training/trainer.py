@@ -157,7 +157,7 @@ def fit(
             ema.update()
             step += 1
             global_step += 1
-            last = {k: float(v) for k, v in losses.items()}
+            last = {k: float(v.detach()) for k, v in losses.items()}
             if step % cfg.log_every == 0 or step == total:
                 if logger is not None:
                     for k, v in last.items():

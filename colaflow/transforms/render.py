@@ -43,12 +43,16 @@ def _close_open_renderers() -> None:
         r.close()
 
 
+_exit_hook_registered = False
+
+
 def _track(renderer: MujocoCameraRenderer) -> None:
     # Registered after the first GL context exists, so it runs before mujoco.egl's own exit hook
     # (atexit is last-in, first-out) that terminates the EGL display.
-    if not _OPEN and not getattr(_track, "registered", False):
+    global _exit_hook_registered
+    if not _exit_hook_registered:
         atexit.register(_close_open_renderers)
-        _track.registered = True
+        _exit_hook_registered = True
     _OPEN.add(renderer)
 
 

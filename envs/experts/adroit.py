@@ -159,38 +159,53 @@ def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 class DoorExpert(_Expert):
-    """Grab the lever, roll the arm to turn the latch past the frame, swing the door, let it coast open."""
+    """Open the door: grab the lever, roll the arm to turn the latch, pull the door along its arc,
+    then let go, reach round the free edge and push the door's back face until it is fully open."""
 
     ARM = ("ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
     GRIP = np.array([0.0, -0.01, 0.0])  # palm site relative to the handle site when gripping
     LATCH_GOAL = 1.55  # latch angle to turn to (the bolt clears the frame above ~1.3 rad)
     LATCH_PULL = 1.3
-    STEP = 0.05  # max palm-site step per control step (m)
+    STEP = 0.08  # max palm-site step per control step (m)
     PULL_STEP = 0.1
     SWING = 0.3  # lead angle (rad) of the pull target about the hinge
-    RELEASE = 0.8  # door angle at which the hand lets go
-    RETREAT = (0.15, 0.0, 0.0)  # retreat (m): radial, tangential, up
+    RELEASE = 0.9  # door angle at which the hand lets go of the lever
+    # Waypoints in the door's hinge frame (x along the closed door, y its normal; front face at y=-0.05,
+    # free edge at x=-0.56): out in front, past the free edge, round behind it, onto the back face.
+    ROUTE = ((-0.50, -0.22), (-0.66, -0.12), (-0.66, 0.13), (-0.45, 0.13))
+    PUSH = (-0.45, 0.06)  # pushing point on the back face
+    PUSH_LEAD = 0.4  # lead angle (rad) of the push target
+    REACH = 0.035
+
+    def _door_point(self, a: float, b: float, lead: float = 0.0) -> np.ndarray:
+        """World point at (a, b) in the door's hinge frame, rotated on by ``lead`` radians."""
+        r = self.rig
+        hinge_p = r.d.xanchor[r.m.joint("door_hinge").id]
+        phi = r.joint_q("door_hinge") + lead
+        c, s = np.cos(phi), np.sin(phi)
+        return hinge_p + np.array([c * a - s * b, s * a + c * b, 0.0]) + np.array([0.0, 0.0, self.memo["z"]])
 
     def control(self) -> np.ndarray:
         r = self.rig
         handle = r.site("S_handle")
+        grasp = r.site("S_grasp")
         rot = self.memo.setdefault("rot0", r.site_rot("S_grasp"))
         flex, step = 0.2, self.STEP
         if self.phase == 0:  # above the lever
             target = handle + self.GRIP + np.array([0.0, 0.0, 0.06])
-            if np.linalg.norm(target - r.site("S_grasp")) < 0.02 or self.t_phase > 60:
+            if np.linalg.norm(target - grasp) < 0.02 or self.t_phase > 50:
                 self.goto(1)
         elif self.phase == 1:  # descend onto it
             target = handle + self.GRIP
-            if self.t_phase > 15:
+            if self.t_phase > 8:
                 self.goto(2)
         elif self.phase == 2:  # close the hand, then remember the grip in the latch frame
             target = handle + self.GRIP
-            flex = min(1.4, 0.2 + 0.08 * self.t_phase)
-            if self.t_phase > 20:
+            flex = min(1.4, 0.2 + 0.1 * self.t_phase)
+            if self.t_phase > 12:
                 lb = r.d.body("latch")
                 rl = lb.xmat.reshape(3, 3)
-                self.memo["p_l"] = rl.T @ (r.site("S_grasp") - lb.xpos)
+                self.memo["p_l"] = rl.T @ (grasp - lb.xpos)
                 self.memo["r_l"] = rl.T @ r.site_rot("S_grasp")
                 self.goto(3)
         elif self.phase in (3, 4):  # turn the latch, then swing the grip about the door hinge
@@ -208,15 +223,17 @@ class DoorExpert(_Expert):
                 target = hinge_p + _rot_axis(np.array([0.0, 0.0, 1.0]), self.SWING) @ (target - hinge_p)
                 step = self.PULL_STEP
                 if r.joint_q("door_hinge") > self.RELEASE:
-                    out = r.site("S_grasp") - hinge_p
-                    out[2] = 0.0
-                    out /= np.linalg.norm(out)
-                    tan = np.cross([0.0, 0.0, 1.0], out)
-                    a, b, c = self.RETREAT
-                    self.memo["hold"] = r.site("S_grasp") + a * out + b * tan + np.array([0.0, 0.0, c])
+                    self.memo["z"] = grasp[2] - hinge_p[2] + 0.03
                     self.goto(5)
-        if self.phase == 5:  # let go and get out of the door's way: it coasts open
-            flex, target, rot = 0.0, self.memo["hold"], None
+        if self.phase >= 5:  # let go, go round the free edge, push the back face
+            flex, rot = 0.0, None
+            k = self.phase - 5
+            if k < len(self.ROUTE):
+                target = self._door_point(*self.ROUTE[k])
+                if np.linalg.norm(target - grasp) < self.REACH or self.t_phase > 25:
+                    self.goto(self.phase + 1)
+            else:
+                target = self._door_point(*self.PUSH, lead=self.PUSH_LEAD)
         q_cmd = r.q_act()
         dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=step)
         for j, v in zip(self.ARM, dq):

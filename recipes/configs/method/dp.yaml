@@ -1,0 +1,11 @@
+# Diffusion Policy (Chi et al. 2023), CNN: global RGB (random 76x76 crop of 84x84 in training,
+# centre crop at inference), GroupNorm ResNet-18 + state, conditional 1D UNet predicting epsilon,
+# DDPM training, 10-step DDIM. Options: colaflow.policies.diffusion2d.DiffusionPolicyConfig.
+id: dp
+name: dp
+image_key: pixels
+crop_size: 76
+down_dims: [128, 256, 512]   # CPU budget: the paper's widths / 4 (see paper:)
+paper:
+  down_dims: [512, 1024, 2048]
+  num_inference_steps: 100   # DP's own sampler: 100 DDPM steps (the comparison uses DDIM 10)

@@ -1,0 +1,83 @@
+"""recipes/evaluate.py and recipes/report.py end to end, and the evaluation of a real (tiny) checkpoint."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def _cfg(**overrides):
+    cfg = OmegaConf.load(ROOT / "recipes/configs/evaluate.yaml")
+    del cfg["hydra"]
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}" for k, v in overrides.items()]))
+
+
+def test_evaluate_recipe_writes_results_plots_video_and_report(tmp_path):
+    out = tmp_path / "expert"
+    cmd = [PY, "recipes/evaluate.py", "policy=expert", "task=metaworld/reach-v3", "episodes=2", "env.episode_len=30",
+           f"out_dir={out}", "eval.video_episodes=1", "eval.video_size=[64,64]", "eval.latency_calls=5",
+           "eval.progress=false"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "expert on metaworld/reach-v3 (seed None): success" in proc.stdout and "latency median / p95" in proc.stdout
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["schema_version"] == 1 and doc["method"] == "expert" and doc["n_episodes"] == 2
+    assert [e["seed"] for e in doc["per_episode"]] == [0, 1]  # seed0 + i
+    assert doc["settings"]["threads"] == 1 and doc["config"]["eval"]["episodes"] == 2
+    assert doc["latency"]["n_calls"] == 5
+    names = {p.name for p in out.iterdir()}
+    assert {"results.json", "actions.npz", "actions_seed0.png", "smoothness_hist.png"} <= names
+    assert "video_seed0.mp4" in names and "video_seed1.mp4" not in names
+
+    from report import main as report_main
+
+    other = dict(doc, method="dp3", aggregated=dict(doc["aggregated"], pc_success=25.0, latency_ms_median=50.0))
+    (tmp_path / "dp3").mkdir()
+    (tmp_path / "dp3" / "results.json").write_text(json.dumps(other))
+    table = report_main([str(out / "results.json"), str(tmp_path / "dp3"), "--out", str(tmp_path / "rep")])
+    assert "Success in MetaWorld (%)" in table and "| dp3 | 25.0 |" in table
+    assert (tmp_path / "rep" / "report.png").exists()
+    assert table in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_evaluate_recipe_rejects_bad_input():
+    from evaluate import run
+
+    with pytest.raises(ValueError, match="at least one episode"):
+        run(_cfg(policy="expert", task="metaworld/reach-v3", episodes=0))
+    with pytest.raises(ValueError, match="policy=expert needs task"):
+        run(_cfg(policy="expert"))
+    with pytest.raises(ValueError, match="checkpoint=DIR is required"):
+        run(_cfg())
+    with pytest.raises(ValueError, match="choose policy=checkpoint"):
+        run(_cfg(policy="random"))
+
+
+def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_dataset, tmp_path):
+    from test_training import _setup
+
+    from colaflow.eval.recipe import evaluate_checkpoint
+    from colaflow.training.trainer import TrainConfig, fit
+
+    method, windows, run_cfg = _setup(tiny_dataset)
+    ckpt = tmp_path / "run" / "checkpoint"
+    fit(method, windows, TrainConfig(steps={"latent": 2, "flow": 2}, batch_size=4, seed=0), ckpt, run_cfg,
+        {"modalities": ["point_cloud"]}, progress=False)
+    doc = evaluate_checkpoint(ckpt, episodes=2, env_overrides={"episode_len": 16}, latency_calls=3, pcd_steps=3,
+                              progress=False, verbose=False, extra={"train_s": 1.5})
+    assert doc["method"] == "colaflow_nowrist" and doc["task"] == "metaworld/door-open-v3" and doc["seed"] == 0
+    assert doc["train_s"] == 1.5 and Path(doc["checkpoint"]) == ckpt
+    assert (tmp_path / "run" / "eval" / "results.json").exists()  # default: eval/ beside the checkpoint
+    assert doc["settings"]["policy_batched"] is True  # called at batch [1], like a batched env
+    assert doc["latency"]["n_calls"] == 3 and doc["latency"]["median_ms"] > 0
+    assert doc["pcd_latency"]["transforms"] == ["DepthToPointCloud"]
+    for e in doc["per_episode"]:
+        assert e["steps"] == 16 and len(e["chunk_latency_ms"]) == 2  # replans every 8 steps
