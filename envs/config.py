@@ -62,7 +62,7 @@ class EnvConfig:
             object.__setattr__(self, name, (int(size[0]), int(size[1])))
         if (self.crop_min is None) != (self.crop_max is None):
             raise ValueError("Give both EnvConfig.crop_min and crop_max, or neither (task default).")
-        if self.crop_min is not None and any(lo >= hi for lo, hi in zip(self.crop_min, self.crop_max)):
+        if self.crop_min is not None and any(lo >= hi for lo, hi in zip(self.crop_min, self.crop_max, strict=True)):
             raise ValueError(f"crop_min {self.crop_min} must be below crop_max {self.crop_max} on every axis.")
 
     @classmethod

@@ -26,20 +26,36 @@ def run(cfg: DictConfig) -> dict:
     e = cfg.eval
     env_overrides = {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items() if v is not None}
     common = dict(
-        episodes=int(cfg.episodes), seed0=int(cfg.seed0), num_envs=int(e.num_envs), threads=int(cfg.threads),
-        latency_calls=int(e.latency_calls), latency_warmup=int(e.latency_warmup), pcd_steps=int(e.pcd_steps),
-        video_episodes=int(e.video_episodes), video_camera=e.video_camera, video_size=tuple(e.video_size),
-        success_mode=e.success_mode, plots=bool(e.plots), progress=bool(e.progress), env_overrides=env_overrides,
+        episodes=int(cfg.episodes),
+        seed0=int(cfg.seed0),
+        num_envs=int(e.num_envs),
+        threads=int(cfg.threads),
+        latency_calls=int(e.latency_calls),
+        latency_warmup=int(e.latency_warmup),
+        pcd_steps=int(e.pcd_steps),
+        video_episodes=int(e.video_episodes),
+        video_camera=e.video_camera,
+        video_size=tuple(e.video_size),
+        success_mode=e.success_mode,
+        plots=bool(e.plots),
+        progress=bool(e.progress),
+        env_overrides=env_overrides,
     )
     if cfg.policy == "expert":
         if not cfg.task:
             raise ValueError("policy=expert needs task=..., e.g. task=metaworld/door-open-v3")
         out = cfg.out_dir or Path("outputs/eval/expert") / cfg.task
-        return evaluate_expert(cfg.task, out_dir=out, config=OmegaConf.to_container(cfg, resolve=True), **common)
+        return evaluate_expert(
+            cfg.task, out_dir=out, config=OmegaConf.to_container(cfg, resolve=True), **common
+        )
     if cfg.policy != "checkpoint":
-        raise ValueError(f"policy={cfg.policy!r}: choose policy=checkpoint (with checkpoint=DIR) or policy=expert")
+        raise ValueError(
+            f"policy={cfg.policy!r}: choose policy=checkpoint (with checkpoint=DIR) or policy=expert"
+        )
     if not cfg.checkpoint:
-        raise ValueError("checkpoint=DIR is required (a folder written by training), or use policy=expert task=...")
+        raise ValueError(
+            "checkpoint=DIR is required (a folder written by training), or use policy=expert task=..."
+        )
     return evaluate_checkpoint(cfg.checkpoint, out_dir=cfg.out_dir, task=cfg.task, **common)
 
 

@@ -18,10 +18,14 @@ from colaflow.eval.results import group_stats, load_results, paper_table
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("results", nargs="+", help="results.json files (or folders holding one)")
     parser.add_argument("--out", default="outputs/report", help="folder for report.md and report.png")
-    parser.add_argument("--baseline", default="dp3", help="method the Δ columns compare against (default dp3)")
+    parser.add_argument(
+        "--baseline", default="dp3", help="method the Δ columns compare against (default dp3)"
+    )
     args = parser.parse_args(argv)
     docs = [load_results(p) for p in args.results]
     table = paper_table(docs, baseline=args.baseline)

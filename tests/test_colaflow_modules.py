@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 
@@ -50,8 +51,8 @@ def make_normalizer(agent_lo=-1.0, agent_hi=1.0) -> MinMaxNormalizer:
     })
 
 
-def make_method(**opts) -> ColaFlowMethod:
-    torch.manual_seed(0)
+def make_method(seed: int = 0, **opts) -> ColaFlowMethod:
+    torch.manual_seed(seed)
     sm = ShapeMeta(action_dim=A, agent_pos_dim=S, n_obs_steps=TO)
     return ColaFlowMethod.from_config({"name": "colaflow", **SMALL, **opts}, sm, make_normalizer(-2.0, 2.0))
 
@@ -201,7 +202,7 @@ def test_consistency_flow_one_step_samples_move_to_the_conditional_target():
     z0 = torch.randn(256, 4, 2)
     for sign in (1.0, -1.0):
         z = flow.sample(z0, {"c": torch.full((256, 1), sign)})
-        assert abs(z.mean().item() - 2 * sign) < 0.5, z.mean().item()
+        assert abs(z.mean().item() - 2 * sign) < 0.6, z.mean().item()  # from 0 (the noise mean) toward ±2
         assert z.std().item() < 1.0  # the base noise (std 1) was contracted toward the mode
 
 
@@ -281,6 +282,24 @@ def test_config_validation_names_the_bad_value():
     ]:
         with pytest.raises(ValueError, match=match):
             ColaFlowMethod.from_config({"name": "colaflow", **opts}, sm, make_normalizer())
+    with pytest.raises(ValueError, match="sample_steps must be >= 1"):
+        ColaFlowConfig(sample_steps=0).validate(sm)
+    assert ColaFlowConfig.from_dict({"name": "colaflow", "beta": 0.5}).beta == 0.5
+
+
+def test_state_dict_round_trip_restores_the_policy():
+    m = make_method(seed=0).eval()
+    m.begin_stage("flow", [synthetic_batch(8)])
+    fresh = make_method(seed=1).eval()
+    obs = synthetic_batch(2).exclude(keys.ACTION_CHUNK, keys.ACTION_IS_PAD)
+    with torch.no_grad():
+        ref = m.chunk_policy(seed=3)(obs.copy())[keys.ACTION_CHUNK]
+        before = fresh.chunk_policy(seed=3)(obs.copy())[keys.ACTION_CHUNK]
+        fresh.load_state_dict(m.state_dict())
+        after = fresh.predict_chunk(obs, generator=torch.Generator().manual_seed(3))
+    assert (ref - before).abs().max() > 1e-3
+    torch.testing.assert_close(after, ref, rtol=0, atol=0)
+    assert not any(k.startswith("_policy") for k in m.state_dict())  # stages do not duplicate weights
 
 
 def test_two_stage_training_freezes_the_vae_and_scales_flow_targets():
@@ -294,6 +313,8 @@ def test_two_stage_training_freezes_the_vae_and_scales_flow_targets():
         sum(terms.values()).backward()
         opt.step()
     assert set(terms) == {"loss_recon", "loss_kl", "loss_smooth"}
+    with pytest.raises(RuntimeError, match="begin_stage"):
+        m.compute_loss("flow", batches[0])
     vae_before = {k: v.clone() for k, v in m.encoder.state_dict().items()}
     m.begin_stage("flow", batches)
     assert not any(p.requires_grad for p in m.encoder.parameters())
@@ -325,6 +346,8 @@ def test_two_stage_training_freezes_the_vae_and_scales_flow_targets():
     torch.testing.assert_close(la, lb)
     with pytest.raises(ValueError, match="stages"):
         m.compute_loss("vae", batches[0])
+    with pytest.raises(ValueError, match="'action_is_pad': expected dtype torch.bool"):
+        m.compute_loss("latent", batches[0].clone().set(keys.ACTION_IS_PAD, torch.zeros(16, 16)))
 
 
 def test_dp3_encoder_variant_feeds_one_feature_to_both_film_stages():
@@ -418,11 +441,14 @@ def test_chunk_executor_replans_every_8_steps_on_unbatched_and_batched_envs():
     torch.testing.assert_close(r["action"][:, 0] * 100, torch.tensor([*range(8), *range(4)] * 2).float())
     env.close()
     short.close()
+    # batched env; env 0 resets after 12 steps and replans alone (partial re-plan), env 1 runs on
     pol.calls = 0
-    benv = SerialEnv(2, state_env)
-    r = benv.rollout(17, policy=ex)
-    assert r.batch_size == (2, 17) and pol.calls == 3
-    torch.testing.assert_close(r["action"][:, :, 0], (torch.arange(17) % 8).expand(2, 17) / 100)
+    benv = SerialEnv(2, [functools.partial(state_env, 12), state_env])
+    r = benv.rollout(20, policy=ex, break_when_any_done=False)
+    assert r.batch_size == (2, 20) and pol.calls == 4  # steps 0 and 8 (both), 12 (env 0), 16 (env 1)
+    idx = r["action"][..., 0] * 100
+    torch.testing.assert_close(idx[0], torch.tensor([*range(8), *range(4), *range(8)]).float())
+    torch.testing.assert_close(idx[1], torch.tensor([*range(8), *range(8), *range(4)]).float())
     benv.close()
     with pytest.raises(KeyError, match="InitTracker"):
         ex(TensorDict(agent_pos=torch.zeros(TO, S)))

@@ -21,13 +21,32 @@ def _cfg(**overrides):
 
 def test_evaluate_recipe_writes_results_plots_video_and_report(tmp_path):
     out = tmp_path / "expert"
-    cmd = [PY, "recipes/evaluate.py", "policy=expert", "task=metaworld/reach-v3", "episodes=2", "env.episode_len=30",
-           f"out_dir={out}", "eval.video_episodes=1", "eval.video_size=[64,64]", "eval.latency_calls=5",
-           "eval.progress=false"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    cmd = [
+        PY,
+        "recipes/evaluate.py",
+        "policy=expert",
+        "task=metaworld/reach-v3",
+        "episodes=2",
+        "env.episode_len=30",
+        f"out_dir={out}",
+        "eval.video_episodes=1",
+        "eval.video_size=[64,64]",
+        "eval.latency_calls=5",
+        "eval.progress=false",
+    ]
+    proc = subprocess.run(
+        cmd,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "expert on metaworld/reach-v3 (seed None): success" in proc.stdout and "latency median / p95" in proc.stdout
+    assert (
+        "expert on metaworld/reach-v3 (seed None): success" in proc.stdout
+        and "latency median / p95" in proc.stdout
+    )
     doc = json.loads((out / "results.json").read_text())
     assert doc["schema_version"] == 1 and doc["method"] == "expert" and doc["n_episodes"] == 2
     assert [e["seed"] for e in doc["per_episode"]] == [0, 1]  # seed0 + i
@@ -39,7 +58,9 @@ def test_evaluate_recipe_writes_results_plots_video_and_report(tmp_path):
 
     from report import main as report_main
 
-    other = dict(doc, method="dp3", aggregated=dict(doc["aggregated"], pc_success=25.0, latency_ms_median=50.0))
+    other = dict(
+        doc, method="dp3", aggregated=dict(doc["aggregated"], pc_success=25.0, latency_ms_median=50.0)
+    )
     (tmp_path / "dp3").mkdir()
     (tmp_path / "dp3" / "results.json").write_text(json.dumps(other))
     table = report_main([str(out / "results.json"), str(tmp_path / "dp3"), "--out", str(tmp_path / "rep")])
@@ -61,19 +82,64 @@ def test_evaluate_recipe_rejects_bad_input():
         run(_cfg(policy="random"))
 
 
-def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_dataset, tmp_path):
-    from test_training import _setup
+TINY = {
+    "id": "colaflow_nowrist",
+    "name": "colaflow",
+    "wrist": False,
+    "latent_dim": 4,
+    "enc_embed_dim": 8,
+    "enc_hidden_dim": 8,
+    "dec_hidden_dim": 16,
+    "local_dim": 16,
+    "center_dim": 8,
+    "pcd_channels": 8,
+    "pcd_blocks": 1,
+    "n_groups": 8,
+    "group_size": 8,
+    "vel_hidden_dim": 16,
+    "vel_blocks": 1,
+    "time_dim": 8,
+}
 
+
+def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_dataset, tmp_path):
+    from colaflow import keys
+    from colaflow.data.dataset import DemoDataset
+    from colaflow.data.windows import WindowIndex, minmax_stats
     from colaflow.eval.recipe import evaluate_checkpoint
+    from colaflow.modules.normalizer import MinMaxNormalizer
+    from colaflow.policies.base import ShapeMeta
+    from colaflow.policies.registry import build_method
     from colaflow.training.trainer import TrainConfig, fit
 
-    method, windows, run_cfg = _setup(tiny_dataset)
+    frames = DemoDataset(tiny_dataset).frames
+    normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION]))
+    method = build_method(TINY, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), normalizer)
+    windows = WindowIndex(frames, list(method.obs_keys), 2, 16)
+    run_cfg = {"task": "metaworld/door-open-v3", "method": TINY, "seed": 0, "env": {"n_obs_steps": 2}}
     ckpt = tmp_path / "run" / "checkpoint"
-    fit(method, windows, TrainConfig(steps={"latent": 2, "flow": 2}, batch_size=4, seed=0), ckpt, run_cfg,
-        {"modalities": ["point_cloud"]}, progress=False)
-    doc = evaluate_checkpoint(ckpt, episodes=2, env_overrides={"episode_len": 16}, latency_calls=3, pcd_steps=3,
-                              progress=False, verbose=False, extra={"train_s": 1.5})
-    assert doc["method"] == "colaflow_nowrist" and doc["task"] == "metaworld/door-open-v3" and doc["seed"] == 0
+    fit(
+        method,
+        windows,
+        TrainConfig(steps={"latent": 2, "flow": 2}, batch_size=4, seed=0),
+        ckpt,
+        run_cfg,
+        {"modalities": ["point_cloud"]},
+        progress=False,
+    )
+    doc = evaluate_checkpoint(
+        ckpt,
+        episodes=2,
+        env_overrides={"episode_len": 16},
+        latency_calls=3,
+        pcd_steps=3,
+        progress=False,
+        verbose=False,
+        extra={"train_s": 1.5},
+    )
+    assert (
+        doc["method"] == "colaflow_nowrist" and doc["task"] == "metaworld/door-open-v3" and doc["seed"] == 0
+    )
     assert doc["train_s"] == 1.5 and Path(doc["checkpoint"]) == ckpt
     assert (tmp_path / "run" / "eval" / "results.json").exists()  # default: eval/ beside the checkpoint
     assert doc["settings"]["policy_batched"] is True  # called at batch [1], like a batched env

@@ -22,16 +22,29 @@ from colaflow.eval.runner import EpisodeRecord, EvalResult
 def _record(seed, success, steps, score):
     t = np.linspace(0, 1, steps)
     actions = np.stack([np.sin(3 * t), np.cos(2 * t)], axis=1).astype(np.float32)
-    s = None if score is None else {"smoothness": score, "s_jerk": 0.0, "s_freq": score / 0.75, "jerk_phys": 2.0}
-    return EpisodeRecord(seed=seed, success=success, steps=steps, actions=actions, chunk_latency_ms=[1.0, 2.0],
-                         smoothness=s, success_steps=[steps] if success else [])
+    s = (
+        None
+        if score is None
+        else {"smoothness": score, "s_jerk": 0.0, "s_freq": score / 0.75, "jerk_phys": 2.0}
+    )
+    return EpisodeRecord(
+        seed=seed,
+        success=success,
+        steps=steps,
+        actions=actions,
+        chunk_latency_ms=[1.0, 2.0],
+        smoothness=s,
+        success_steps=[steps] if success else [],
+    )
 
 
 def _result():
     eps = [_record(0, True, 30, 0.1), _record(1, False, 50, 0.3), _record(2, True, 3, None)]
     lat = {"median_ms": 7.5, "p95_ms": 9.0, "mean_ms": 7.7, "n_calls": 50, "warmup": 10, "threads": 1}
     settings = {"threads": 1, "control_dt": 0.0125, "action_low": [-1, -1], "action_high": [1, 1]}
-    return EvalResult(episodes=eps, latency=lat, pcd_latency=None, rollout_latency=None, eval_s=12.0, settings=settings)
+    return EvalResult(
+        episodes=eps, latency=lat, pcd_latency=None, rollout_latency=None, eval_s=12.0, settings=settings
+    )
 
 
 def test_aggregated_figures_and_results_roundtrip(tmp_path):
@@ -40,10 +53,16 @@ def test_aggregated_figures_and_results_roundtrip(tmp_path):
     assert agg["success_rate"] == pytest.approx(2 / 3) and agg["pc_success"] == pytest.approx(200 / 3)
     # the 3-step episode has no score; mean and max over the scored ones
     assert agg["smoothness_mean"] == pytest.approx(0.2) and agg["smoothness_max"] == pytest.approx(0.3)
-    assert agg["latency_ms_median"] == 7.5 and agg["latency_ms_p95"] == 9.0 and agg["pcd_latency_ms_median"] is None
+    assert (
+        agg["latency_ms_median"] == 7.5
+        and agg["latency_ms_p95"] == 9.0
+        and agg["pcd_latency_ms_median"] is None
+    )
     assert agg["steps_mean"] == pytest.approx(83 / 3)
 
-    doc = res.to_json(method="colaflow", task="metaworld/reach-v3", seed=0, checkpoint="ckpt", config={"a": 1})
+    doc = res.to_json(
+        method="colaflow", task="metaworld/reach-v3", seed=0, checkpoint="ckpt", config={"a": 1}
+    )
     path = write_results(tmp_path, doc, res)
     raw = json.loads(path.read_text())  # strict JSON (no NaN)
     assert raw["schema_version"] == SCHEMA_VERSION and raw["n_episodes"] == 3
@@ -79,9 +98,22 @@ def test_bad_results_files_raise_clear_errors(tmp_path):
 
 
 def _doc(method, task, seed, success, latency, smooth):
-    return {"schema_version": 1, "method": method, "task": task, "seed": seed, "checkpoint": None, "n_episodes": 50,
-            "aggregated": {"pc_success": success, "latency_ms_median": latency, "smoothness_mean": smooth,
-                           "pcd_latency_ms_median": None}, "per_episode": [], "config": {}}
+    return {
+        "schema_version": 1,
+        "method": method,
+        "task": task,
+        "seed": seed,
+        "checkpoint": None,
+        "n_episodes": 50,
+        "aggregated": {
+            "pc_success": success,
+            "latency_ms_median": latency,
+            "smoothness_mean": smooth,
+            "pcd_latency_ms_median": None,
+        },
+        "per_episode": [],
+        "config": {},
+    }
 
 
 def _docs():
@@ -119,7 +151,9 @@ def test_group_stats_and_duplicates():
 
 def test_plots_are_written(tmp_path):
     a = np.linspace(-0.5, 0.5, 40)[:, None].repeat(5, axis=1)
-    p = plot_actions({"a": a, "b": -a}, tmp_path / "act.png", low=-np.ones(5), high=np.ones(5), dt=0.01, title="t")
+    p = plot_actions(
+        {"a": a, "b": -a}, tmp_path / "act.png", low=-np.ones(5), high=np.ones(5), dt=0.01, title="t"
+    )
     assert p.stat().st_size > 5000
     with pytest.raises(ValueError, match="differ in action dims"):
         plot_actions({"a": a, "b": a[:, :2]}, tmp_path / "x.png", low=-1, high=1, dt=0.01)

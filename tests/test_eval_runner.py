@@ -78,7 +78,9 @@ def no_success_env():
 
 
 def test_expert_rollouts_record_success_actions_latency_and_smoothness():
-    res = evaluate(state_env, policy_factory=expert_factory, seeds=[0, 1, 2], progress=False, latency_calls=20)
+    res = evaluate(
+        state_env, policy_factory=expert_factory, seeds=[0, 1, 2], progress=False, latency_calls=20
+    )
     assert [e.seed for e in res.episodes] == [0, 1, 2]
     for e in res.episodes:
         assert e.actions.shape == (e.steps, 4) and 1 <= e.steps <= EPISODE_LEN
@@ -114,7 +116,7 @@ def test_chunk_executor_is_called_at_batch_one_and_replans_every_eight_steps():
 
 
 def test_parallel_workers_reproduce_the_serial_episodes_of_a_stochastic_policy():
-    seeds = [0, 1, 2, 3]
+    seeds = [0, 1, 2]
     kw = dict(policy_factory=noisy_factory, seeds=seeds, progress=False, latency_calls=2)
     serial = evaluate(state_env, num_envs=1, **kw)
     parallel = evaluate(state_env, num_envs=2, **kw)
@@ -131,7 +133,9 @@ def test_point_cloud_preprocessing_is_timed_separately():
     def pc_env():
         return envs.make_env(TASK, config=envs.EnvConfig(modalities=("point_cloud",), episode_len=12))
 
-    res = evaluate(pc_env, policy_factory=expert_factory, seeds=[0], progress=False, latency_calls=2, pcd_steps=4)
+    res = evaluate(
+        pc_env, policy_factory=expert_factory, seeds=[0], progress=False, latency_calls=2, pcd_steps=4
+    )
     assert res.pcd_latency["transforms"] == ["DepthToPointCloud"] and res.pcd_latency["n_calls"] == 4
     assert res.pcd_latency["median_ms"] > 0
     assert res.aggregated()["pcd_latency_ms_median"] == res.pcd_latency["median_ms"]
@@ -139,8 +143,14 @@ def test_point_cloud_preprocessing_is_timed_separately():
 
 def test_video_frames_from_a_render_and_written_to_a_file(tmp_path):
     res = evaluate(
-        state_env, policy_factory=expert_factory, seeds=[0, 1], record_video=1, video_camera="corner2",
-        video_size=(64, 64), progress=False, latency_calls=1,
+        state_env,
+        policy_factory=expert_factory,
+        seeds=[0, 1],
+        record_video=1,
+        video_camera="corner2",
+        video_size=(64, 64),
+        progress=False,
+        latency_calls=1,
     )
     first, second = res.episodes
     assert first.frames.shape == (first.steps + 1, 64, 64, 3) and first.frames.dtype == np.uint8

@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import importlib
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +19,13 @@ from colaflow.eval.results import build_results, summary_line, summary_table, wr
 from colaflow.eval.runner import EvalResult, evaluate
 from colaflow.eval.video import write_video
 
-GLOBAL_CAMERA_ATTR = {"metaworld": ("envs.metaworld_env", "PC_CAMERA"), "adroit": ("envs.adroit_env", "GLOBAL_CAMERA")}
+GLOBAL_CAMERA_ATTR = {
+    "metaworld": ("envs.metaworld_env", "PC_CAMERA"),
+    "adroit": ("envs.adroit_env", "GLOBAL_CAMERA"),
+}
 """Where each suite names its global camera (the video view when the env writes no ``pixels``)."""
+ACTION_NAMES = {"metaworld": ("hand dx", "hand dy", "hand dz", "gripper")}
+"""Axis titles of the action plot (other suites: ``action[i]``)."""
 
 
 def global_camera(task: str) -> str | None:
@@ -98,12 +103,23 @@ def run_evaluation(
         desc=f"{method} {task}",
     )
     eval_opts = {
-        "episodes": episodes, "seed0": seed0, "num_envs": num_envs, "threads": result.settings["threads"],
-        "latency_calls": latency_calls, "latency_warmup": latency_warmup, "pcd_steps": pcd_steps,
-        "video_episodes": video_episodes, "video_camera": video_camera, "env_kwargs": dict(env_kwargs),
+        "episodes": episodes,
+        "seed0": seed0,
+        "num_envs": num_envs,
+        "threads": result.settings["threads"],
+        "latency_calls": latency_calls,
+        "latency_warmup": latency_warmup,
+        "pcd_steps": pcd_steps,
+        "video_episodes": video_episodes,
+        "video_camera": video_camera,
+        "env_kwargs": dict(env_kwargs),
     }
     doc = build_results(
-        result, method=method, task=task, seed=seed, checkpoint=checkpoint,
+        result,
+        method=method,
+        task=task,
+        seed=seed,
+        checkpoint=checkpoint,
         config={**dict(config or {}), "eval": eval_opts},
     )
     for key, value in (extra or {}).items():
@@ -112,7 +128,13 @@ def run_evaluation(
         doc[key] = value
     out = Path(out_dir)
     write_results(out, doc, result)
-    files = write_artifacts(result, out, title=f"{method} on {task}", plots=plots)
+    files = write_artifacts(
+        result,
+        out,
+        title=f"{method} on {task}",
+        plots=plots,
+        dim_names=ACTION_NAMES.get(task.split("/", 1)[0]),
+    )
     if verbose:
         print(summary_line(doc))
         print(summary_table(doc))
@@ -120,7 +142,14 @@ def run_evaluation(
     return doc
 
 
-def write_artifacts(result: EvalResult, out_dir: Path, *, title: str, plots: bool = True) -> list[Path]:
+def write_artifacts(
+    result: EvalResult,
+    out_dir: Path,
+    *,
+    title: str,
+    plots: bool = True,
+    dim_names: Sequence[str] | None = None,
+) -> list[Path]:
     """Plots of the first episode and of all scores, and the recorded videos."""
     files: list[Path] = []
     s = result.settings
@@ -128,14 +157,21 @@ def write_artifacts(result: EvalResult, out_dir: Path, *, title: str, plots: boo
         first = result.episodes[0]
         files.append(
             plot_actions(
-                first.actions, out_dir / f"actions_seed{first.seed}.png", low=s["action_low"], high=s["action_high"],
-                dt=s["control_dt"], title=f"{title}: executed actions, seed {first.seed} "
+                first.actions,
+                out_dir / f"actions_seed{first.seed}.png",
+                low=s["action_low"],
+                high=s["action_high"],
+                dt=s["control_dt"],
+                dim_names=dim_names,
+                title=f"{title}: executed actions, seed {first.seed} "
                 f"({'success' if first.success else 'failure'}, {first.steps} steps)",
             )
         )
         scores = [e.smoothness["smoothness"] for e in result.episodes if e.smoothness is not None]
         if scores:
-            files.append(plot_smoothness_hist(scores, out_dir / "smoothness_hist.png", title=f"{title}: smoothness"))
+            files.append(
+                plot_smoothness_hist(scores, out_dir / "smoothness_hist.png", title=f"{title}: smoothness")
+            )
     for e in result.episodes:
         if e.frames is not None:
             files.append(write_video(out_dir / f"video_seed{e.seed}", e.frames, fps=1.0 / s["control_dt"]))

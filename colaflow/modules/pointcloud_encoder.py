@@ -20,18 +20,16 @@ from torch import Tensor, nn
 
 
 class PointwiseResBlock(nn.Module):
-    """Residual block of two point-wise convolutions (kernel size 1) with LayerNorm, channels last.
+    """Residual block of two point-wise convolutions (kernel size 1), channels last: ``relu(x + W2 relu(W1 x))``.
 
     A kernel-size-1 ``Conv1d`` over points is the same map as ``nn.Linear`` on channels-last points;
-    ``nn.Linear`` is used because it is several times faster on CPU at these small sizes.
+    ``nn.Linear`` is used because it is several times faster on CPU at these sizes. Normalisation is
+    applied after pooling (per group), not per point, which halves the encoder's CPU time.
     """
 
     def __init__(self, channels: int):
         super().__init__()
-        self.body = nn.Sequential(
-            nn.Linear(channels, channels), nn.LayerNorm(channels), nn.ReLU(),
-            nn.Linear(channels, channels), nn.LayerNorm(channels),
-        )
+        self.body = nn.Sequential(nn.Linear(channels, channels), nn.ReLU(), nn.Linear(channels, channels))
         self.act = nn.ReLU()
 
     def forward(self, x: Tensor) -> Tensor:
@@ -41,11 +39,11 @@ class PointwiseResBlock(nn.Module):
 class LocalGroupEncoder(nn.Module):
     """``offsets [M, G, k, 3] -> [M, out_dim]``: residual point-wise conv per group, max+mean over k, then over G."""
 
-    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 2):
+    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 1):
         super().__init__()
-        self.stem = nn.Sequential(nn.Linear(3, channels), nn.LayerNorm(channels), nn.ReLU())
+        self.stem = nn.Sequential(nn.Linear(3, channels), nn.ReLU())
         self.blocks = nn.Sequential(*[PointwiseResBlock(channels) for _ in range(n_blocks)])
-        self.group_proj = nn.Sequential(nn.Linear(2 * channels, out_dim), nn.ReLU())
+        self.group_proj = nn.Sequential(nn.LayerNorm(2 * channels), nn.Linear(2 * channels, out_dim), nn.ReLU())
         self.out = nn.Sequential(nn.Linear(2 * out_dim, out_dim), nn.LayerNorm(out_dim))
 
     def forward(self, offsets: Tensor) -> Tensor:
@@ -77,7 +75,7 @@ class PointCloudEncoder(nn.Module):
     """
 
     def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
-                 n_blocks: int = 2, center_hidden: int = 64):
+                 n_blocks: int = 1, center_hidden: int = 64):
         super().__init__()
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")

@@ -79,7 +79,7 @@ class ColaFlowConfig:
     local_dim: int = 128
     center_dim: int = 64
     pcd_channels: int = 64
-    pcd_blocks: int = 2
+    pcd_blocks: int = 1
     # velocity network and consistency flow
     vel_hidden_dim: int = 256
     vel_blocks: int = 3
@@ -264,7 +264,8 @@ class ColaFlowMethod(PolicyMethod):
     def _prepare(self, batch: TensorDictBase, stage: str) -> TensorDictBase:
         """Checked batch with the normalised chunk and the stage's features (the frozen ones without grad)."""
         td = batch.copy()
-        ObservationCheck.from_shape_meta(self.shape_meta, (keys.ACTION_CHUNK,))(td)
+        targets = (keys.ACTION_CHUNK,) + ((keys.ACTION_IS_PAD,) if keys.ACTION_IS_PAD in td.keys() else ())
+        ObservationCheck.from_shape_meta(self.shape_meta, targets)(td)
         td.set(keys.ACTION_CHUNK_NORM, self.normalizer.normalize("action", td.get(keys.ACTION_CHUNK)))
         if stage == "latent":
             if self.wrist_encoder is not None:
@@ -287,6 +288,11 @@ class ColaFlowMethod(PolicyMethod):
             pred = self.decoder(z, wrist)
             terms = self.latent_loss(pred, td.get(keys.ACTION_CHUNK_NORM), mean, std, td.get(keys.ACTION_IS_PAD, None))
         else:
+            if not bool(self.standardizer.fitted):
+                raise RuntimeError(
+                    "colaflow: the flow stage needs the latent statistics; call begin_stage('flow', batches) first "
+                    "(it freezes the VAE and fits them)"
+                )
             td = self._prepare(batch, stage)
             with torch.no_grad():
                 target = self.standardizer.scale(self.encoder(td.get(keys.ACTION_CHUNK_NORM))[0])

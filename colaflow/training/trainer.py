@@ -162,7 +162,7 @@ def fit(
                 if logger is not None:
                     for k, v in last.items():
                         logger.log_scalar(f"{stage}/{k}", v, step=global_step)
-                bar.set_postfix(loss=f"{float(loss):.4g}")
+                bar.set_postfix(loss=f"{float(loss.detach()):.4g}")
             bar.update(1)
             if step % cfg.checkpoint_every == 0 and step < total:
                 _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step), True)

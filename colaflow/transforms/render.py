@@ -95,8 +95,8 @@ class MujocoCameraRenderer:
         self.camera_id = camera_id(model, camera)  # ValueError listing the cameras
         self.height, self.width = int(height), int(width)
         _use_requested_gl_backend()
-        # MSAA is fixed when the GL context is made; off, an 84x84 RGB frame costs ~2.5x less on
-        # llvmpipe and depth is unchanged. The model's own setting is restored right after.
+        # MSAA is fixed when the GL context is made; off, llvmpipe rasterises one sample per pixel
+        # instead of the model's offsamples (4 by default). The model's setting is restored after.
         samples = model.vis.quality.offsamples
         if not multisample:
             model.vis.quality.offsamples = 0

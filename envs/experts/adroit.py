@@ -81,10 +81,14 @@ class _Rig:
         rot_weight: float = 0.3,
         damping: float = 1e-4,
     ) -> np.ndarray:
-        """Joint step (for ``joints``) taking ``site`` towards ``target`` (and frame ``rot``), by DLS."""
+        """Joint step (for ``joints``) taking ``site`` towards ``target`` (and frame ``rot``), by DLS.
+
+        Joints at a range limit that the step would push further are dropped and the step re-solved.
+        """
         sid = self.m.site(site).id
         mujoco.mj_jacSite(self.m, self.d, self.jac, self.jacr, sid)
-        cols = [self.act_dadr[self.idx[j]] for j in joints]
+        acts = [self.idx[j] for j in joints]
+        cols = self.act_dadr[acts]
         err = np.asarray(target, dtype=float) - self.d.site_xpos[sid]
         n = np.linalg.norm(err)
         if n > max_step:
@@ -95,7 +99,30 @@ class _Rig:
             werr = 0.5 * sum(np.cross(cur[:, i], rot[:, i]) for i in range(3))
             err = np.concatenate([err, rot_weight * werr])
             jac = np.vstack([jac, rot_weight * self.jacr[:, cols]])
-        return jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(len(err)), err)
+        q = self.d.qpos[self.act_qadr[acts]]
+        lo, hi = self.m.jnt_range[self.m.actuator_trnid[acts, 0]].T
+        free = np.ones(len(acts), dtype=bool)
+        dq = np.zeros(len(acts))
+        for _ in range(3):
+            js = jac[:, free]
+            dq[:] = 0.0
+            dq[free] = js.T @ np.linalg.solve(js @ js.T + damping * np.eye(len(err)), err)
+            stuck = free & (((q <= lo + 0.015) & (dq < 0)) | ((q >= hi - 0.015) & (dq > 0)))
+            if not stuck.any():
+                break
+            free &= ~stuck
+        return dq
+
+    def arm_targets(self, joints: Sequence[str], dq: np.ndarray, gain: float = 3.0,
+                    kd: float = 0.05) -> np.ndarray:
+        """Joint targets (all actuators, current positions elsewhere) stepping ``joints`` by ``gain*dq``,
+        with velocity feedback ``kd`` on the heavy arm joints (``AR*``), whose servos are under-damped;
+        the light wrist would go unstable under the one-step delay."""
+        q_cmd = self.q_act()
+        acts = [self.idx[j] for j in joints]
+        heavy = np.array([j.startswith("AR") for j in joints])
+        q_cmd[acts] += gain * dq - kd * heavy * self.d.qvel[self.act_dadr[acts]]
+        return q_cmd
 
     def site_rot(self, site: str) -> np.ndarray:
         return self.d.site(site).xmat.reshape(3, 3).copy()
@@ -169,21 +196,17 @@ class DoorExpert(_Expert):
     STEP = 0.08  # max palm-site step per control step (m)
     PULL_STEP = 0.1
     SWING = 0.3  # lead angle (rad) of the pull target about the hinge
-    RELEASE = 0.9  # door angle at which the hand lets go of the lever
-    # Waypoints in the door's hinge frame (x along the closed door, y its normal; front face at y=-0.05,
-    # free edge at x=-0.56): out in front, past the free edge, round behind it, onto the back face.
-    ROUTE = ((-0.50, -0.22), (-0.66, -0.12), (-0.66, 0.13), (-0.45, 0.13))
-    PUSH = (-0.45, 0.06)  # pushing point on the back face
-    PUSH_LEAD = 0.4  # lead angle (rad) of the push target
-    REACH = 0.035
+    RELEASE = 0.4  # door angle at which the hand lets go: the door's momentum swings it fully open
+    KD = 0.0
+    CLEAR = (-0.40, -0.32, -0.12)  # where the open hand waits, in the door's hinge frame (in front of it)
 
-    def _door_point(self, a: float, b: float, lead: float = 0.0) -> np.ndarray:
-        """World point at (a, b) in the door's hinge frame, rotated on by ``lead`` radians."""
+    def _door_point(self, a: float, b: float, z: float) -> np.ndarray:
+        """World point at (a, b, z) in the door's hinge frame (x along the closed door, y its normal)."""
         r = self.rig
         hinge_p = r.d.xanchor[r.m.joint("door_hinge").id]
-        phi = r.joint_q("door_hinge") + lead
+        phi = r.joint_q("door_hinge")
         c, s = np.cos(phi), np.sin(phi)
-        return hinge_p + np.array([c * a - s * b, s * a + c * b, 0.0]) + np.array([0.0, 0.0, self.memo["z"]])
+        return hinge_p + np.array([c * a - s * b, s * a + c * b, z])
 
     def control(self) -> np.ndarray:
         r = self.rig
@@ -223,24 +246,68 @@ class DoorExpert(_Expert):
                 target = hinge_p + _rot_axis(np.array([0.0, 0.0, 1.0]), self.SWING) @ (target - hinge_p)
                 step = self.PULL_STEP
                 if r.joint_q("door_hinge") > self.RELEASE:
-                    self.memo["z"] = grasp[2] - hinge_p[2] + 0.03
                     self.goto(5)
-        if self.phase >= 5:  # let go, go round the free edge, push the back face
-            flex, rot = 0.0, None
-            k = self.phase - 5
-            if k < len(self.ROUTE):
-                target = self._door_point(*self.ROUTE[k])
-                if np.linalg.norm(target - grasp) < self.REACH or self.t_phase > 25:
-                    self.goto(self.phase + 1)
-            else:
-                target = self._door_point(*self.PUSH, lead=self.PUSH_LEAD)
-        q_cmd = r.q_act()
+        if self.phase == 5:  # let go and wait out of the door's way
+            flex, rot, target = 0.0, None, self._door_point(*self.CLEAR)
         dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=step)
-        for j, v in zip(self.ARM, dq):
-            q_cmd[r.idx[j]] += 3.0 * v
+        q_cmd = r.arm_targets(self.ARM, dq, kd=self.KD)
         return _finger_posture(r, q_cmd, flex)
 
     def debug(self) -> str:
         r = self.rig
         return (f"grasp {r.site('S_grasp').round(3)} handle {r.site('S_handle').round(3)} "
                 f"latch {r.joint_q('latch'):.2f} hinge {r.joint_q('door_hinge'):.2f} q {r.q_act()[:6].round(2)}")
+
+    def summary(self) -> str:
+        return f"{self.rig.joint_q('door_hinge'):.2f}/{self.phase}"
+
+
+class RelocateExpert(_Expert):
+    """Relocate the ball: palm over it, descend, wrap fingers and thumb round it, carry it to the target."""
+
+    ARM = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
+    ABOVE = 0.07  # approach height above the ball (m)
+    GRIP = np.array([0.0, 0.0, 0.01])  # palm site relative to the ball centre when grasping
+    STEP = 0.06
+    FLEX = 1.2
+    THUMB = {"THJ4": 0.9, "THJ3": 1.1, "THJ2": 0.1, "THJ1": 0.3, "THJ0": -0.4}
+    LIFT = 0.08
+    KD = 0.05
+
+    def control(self) -> np.ndarray:
+        r = self.rig
+        ball, goal, grasp = r.body("Object"), r.site("target"), r.site("S_grasp")
+        rot = self.memo.setdefault("rot0", r.site_rot("S_grasp"))
+        closed = 0.0
+        if self.phase == 0:  # above the ball
+            target = ball + self.GRIP + np.array([0.0, 0.0, self.ABOVE])
+            if np.linalg.norm(target - grasp) < 0.02 or self.t_phase > 50:
+                self.goto(1)
+        elif self.phase == 1:  # descend
+            target = ball + self.GRIP
+            if np.linalg.norm(target - grasp) < 0.015 or self.t_phase > 20:
+                self.goto(2)
+        elif self.phase == 2:  # close
+            target = ball + self.GRIP
+            closed = min(1.0, self.t_phase / 12)
+            if self.t_phase > 15:
+                self.goto(3)
+        else:  # carry: move the palm so the ball goes to the target
+            closed = 1.0
+            lift = np.array([0.0, 0.0, self.LIFT]) if self.phase == 3 else np.zeros(3)
+            target = grasp + (goal - ball) if self.phase == 4 else ball + self.GRIP + lift
+            if self.phase == 3 and (ball[2] > 0.035 + 0.5 * self.LIFT or self.t_phase > 25):
+                self.goto(4)
+        dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=self.STEP)
+        q_cmd = r.arm_targets(self.ARM, dq, kd=self.KD)
+        thumb = {k: closed * v for k, v in self.THUMB.items()}
+        return _finger_posture(r, q_cmd, closed * self.FLEX, thumb)
+
+    def debug(self) -> str:
+        r = self.rig
+        return (f"grasp {r.site('S_grasp').round(3)} ball {r.body('Object').round(3)} goal {r.site('target').round(3)} "
+                f"q {r.q_act()[:8].round(2)}")
+
+    def summary(self) -> str:
+        r = self.rig
+        return f"{np.linalg.norm(r.body('Object') - r.site('target')):.2f}/{self.phase}"

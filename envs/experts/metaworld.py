@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from metaworld.policies import ENV_POLICY_MAP
@@ -46,4 +48,11 @@ class StateExpert(TensorDictModuleBase):
 def make_metaworld_expert(name: str) -> StateExpert:
     """Expert for MetaWorld task `name`: the scripted policy on the env's `observation`."""
     policy = scripted_policy(name)
-    return StateExpert(policy.get_action, action_dim=4)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        # The policies warn on every large P-gain response; the env clips actions to [-1, 1] anyway.
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+            return policy.get_action(obs)
+
+    return StateExpert(act, action_dim=4)

@@ -1,6 +1,10 @@
 # Seeded evaluation of a trained policy (or of the task's expert); see docs/evaluation.md.
 #   python recipes/evaluate.py checkpoint=outputs/colaflow/metaworld/door-open-v3/seed0/checkpoint episodes=50
 #   python recipes/evaluate.py policy=expert task=metaworld/door-open-v3 episodes=20
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout   # no evaluate.log in the working directory
+
 policy: checkpoint         # checkpoint | expert
 checkpoint: null           # checkpoint folder (policy=checkpoint)
 task: null                 # default: the checkpoint's task (required for policy=expert)

@@ -1,0 +1,188 @@
+"""Side-by-side chunk-policy latency of every method config, interleaved in one process.
+
+    python benchmarks/benchmark_latency.py                       # CPU-budget widths (the yaml configs)
+    python benchmarks/benchmark_latency.py --widths paper        # the papers' UNet widths
+    python benchmarks/benchmark_latency.py --write docs/benchmarks.md
+
+Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly initialised weights
+(latency does not depend on the weight values; latent statistics are fitted on random chunks so
+the latent methods can sample). All methods get the same real observation (a MetaWorld
+door-open reset with point cloud, wrist and global RGB, ``n_obs_steps`` frames) at batch 1.
+Timing follows DESIGN.md §7: ``torch.no_grad``, 10 untimed warm-up calls per method, a fixed torch
+thread count, ``time.perf_counter`` around one call of ``method.chunk_policy()`` (observation
+TensorDict in, unnormalised ``action_chunk`` out). Calls are interleaved round-robin, the starting
+method rotating every round, so slow drift of a shared machine hits all methods alike.
+``--widths paper`` replaces each config's ``down_dims`` by its ``paper:`` value (the sampler
+settings stay: 10 DDIM steps for the diffusion methods, one flow step for the flow methods).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+import yaml
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "recipes" / "configs" / "method"
+DEFAULT_METHODS = ("colaflow", "colaflow_nowrist", "colaflow_dp3enc", "vqflow", "flowpolicy", "dp3", "idp3", "dp",
+                   "rdp", "rdp_vq")
+BEGIN, END = "<!-- latency:begin -->", "<!-- latency:end -->"
+
+
+def method_config(cfg_id: str, widths: str) -> dict:
+    cfg = yaml.safe_load((CONFIGS / f"{cfg_id}.yaml").read_text())
+    if widths == "paper" and "down_dims" in cfg.get("paper", {}):
+        cfg["down_dims"] = cfg["paper"]["down_dims"]
+    return cfg
+
+
+def real_observation(task: str, n_obs_steps: int, seed: int) -> TensorDict:
+    """One reset observation of ``task`` with every modality, batch size [1]."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from envs import make_env
+
+    env = make_env(task, n_obs_steps=n_obs_steps, seed=seed)
+    try:
+        td = env.reset()
+    finally:
+        env.close()
+    return td.unsqueeze(0).to_tensordict()
+
+
+def normalizer_for(obs: TensorDict, action_dim: int):
+    """Statistics spanning the observation (latency does not depend on their values)."""
+    from colaflow import keys
+    from colaflow.modules.normalizer import MinMaxNormalizer
+
+    pos = obs[keys.AGENT_POS].reshape(-1, obs[keys.AGENT_POS].shape[-1])
+    pcd = obs[keys.POINT_CLOUD].reshape(-1, 3)
+    return MinMaxNormalizer({
+        keys.AGENT_POS: (pos.min(0).values - 1.0, pos.max(0).values + 1.0),
+        keys.POINT_CLOUD: (pcd.min(0).values, pcd.max(0).values),
+        keys.ACTION: (-torch.ones(action_dim), torch.ones(action_dim)),
+    })
+
+
+def build(cfg_id: str, widths: str, obs: TensorDict, n_obs_steps: int):
+    """A fresh method ready to sample: later stages begun on random chunks (fits latent statistics)."""
+    from colaflow import keys
+    from colaflow.policies.base import ShapeMeta
+    from colaflow.policies.registry import build_method
+
+    a = 4  # MetaWorld action dim
+    sm = ShapeMeta(action_dim=a, agent_pos_dim=obs[keys.AGENT_POS].shape[-1],
+                   n_points=obs[keys.POINT_CLOUD].shape[-2], n_obs_steps=n_obs_steps)
+    method = build_method(method_config(cfg_id, widths), sm, normalizer_for(obs, a))
+    fake = obs.expand(8).clone()
+    fake.set(keys.ACTION_CHUNK, torch.rand(8, sm.horizon, a, generator=torch.Generator().manual_seed(0)) * 2 - 1)
+    for stage in method.stages[1:]:
+        method.begin_stage(stage, [fake])
+    method.eval()
+    policy = method.chunk_policy()
+    n_params = sum(p.numel() for p in method.parameters())
+    return policy, list(method.obs_keys), n_params
+
+
+def measure(policies: dict, obs: dict, rounds: int, warmup: int) -> dict[str, list[float]]:
+    """Interleaved timing: ``warmup`` untimed calls each, then ``rounds`` round-robin timed calls."""
+    names = list(policies)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    with torch.no_grad():
+        for n in names:
+            for _ in range(warmup):
+                policies[n](obs[n].clone())
+        for r in range(rounds):
+            for n in names[r % len(names):] + names[: r % len(names)]:
+                td = obs[n].clone()
+                t0 = time.perf_counter()
+                policies[n](td)
+                times[n].append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def machine() -> str:
+    cpu = platform.processor() or "cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}"
+
+
+def table(results: dict, ref: str) -> str:
+    ref_med = results[ref]["median_ms"] if ref in results else None
+    lines = ["| method | params (M) | median ms | p95 ms | median / colaflow |", "|---|---:|---:|---:|---:|"]
+    for n, r in results.items():
+        ratio = f"{r['median_ms'] / ref_med:.2f}" if ref_med else "n/a"
+        lines.append(f"| {n} | {r['params'] / 1e6:.2f} | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | {ratio} |")
+    return "\n".join(lines)
+
+
+def write_section(path: Path, widths: str, text: str) -> None:
+    """Replace this width preset's block between the latency markers of ``path`` (other blocks kept)."""
+    begin, end = f"{BEGIN[:-4]} {widths} -->", f"{END[:-4]} {widths} -->"
+    old = path.read_text() if path.exists() else "# Benchmarks\n"
+    block = f"{begin}\n{text}\n{end}"
+    if begin in old and end in old:
+        new = old[: old.index(begin)] + block + old[old.index(end) + len(end):]
+    else:
+        new = old.rstrip() + "\n\n" + block + "\n"
+    path.write_text(new)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from colaflow.eval.latency import summarize_ms
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), help="config ids (recipes/configs/method)")
+    p.add_argument("--widths", choices=("cpu", "paper"), default="cpu")
+    p.add_argument("--rounds", type=int, default=30, help="timed calls per method")
+    p.add_argument("--warmup", type=int, default=10)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--n-obs-steps", type=int, default=2)
+    p.add_argument("--task", default="metaworld/door-open-v3")
+    p.add_argument("--write", type=Path, default=None, help="markdown file to write the table into")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    load0 = os.getloadavg()
+    obs_full = real_observation(args.task, args.n_obs_steps, seed=0)
+    policies, obs, params = {}, {}, {}
+    for cfg_id in args.methods:
+        policies[cfg_id], keys_, params[cfg_id] = build(cfg_id, args.widths, obs_full, args.n_obs_steps)
+        obs[cfg_id] = obs_full.select(*keys_)
+    times = measure(policies, obs, args.rounds, args.warmup)
+    load1 = os.getloadavg()
+    results = {n: {**summarize_ms(t), "params": params[n]} for n, t in times.items()}
+    cmd = "python benchmarks/benchmark_latency.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = "\n".join([
+        f"Chunk-policy latency, `--widths {args.widths}` ({dt.date.today().isoformat()}): batch 1, "
+        f"`torch.no_grad`, {args.warmup} warm-up calls per method, {args.rounds} timed calls per method "
+        f"interleaved round-robin, torch threads = {torch.get_num_threads()}, torch {torch.__version__}.",
+        f"Machine: {machine()}; load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end "
+        "(a shared machine: other jobs ran at the same time).",
+        "Weights freshly initialised; observation: one real MetaWorld door-open reset "
+        f"(point cloud 512 x 3, wrist and global RGB 84 x 84, {args.n_obs_steps} frames).",
+        f"Command: `{cmd.strip()}`",
+        "",
+        table(results, "colaflow"),
+    ])
+    print(text)
+    if args.write is not None:
+        write_section(args.write, args.widths, text)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,47 @@
+"""A trained checkpoint as a drop-in TorchRL policy: env.rollout, a collector over a batched env."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import SerialEnv
+
+import colaflow
+import envs
+from colaflow import keys
+from colaflow.training.checkpoint import CheckpointError
+
+
+def test_load_policy_works_with_env_rollout(tiny_checkpoint):
+    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
+    assert kwargs["n_obs_steps"] == 2 and kwargs["modalities"] == ("point_cloud",)
+    env = envs.make_env(**kwargs, episode_len=20)
+    policy = colaflow.load_policy(tiny_checkpoint, env=env)
+    env.set_seed(0)
+    with torch.no_grad():
+        td = env.rollout(20, policy)
+    assert td.shape == (20,)
+    a = td.get(keys.ACTION)
+    assert a.shape == (20, 4) and torch.isfinite(a).all()
+    # actions come from 16-step chunks executed 8 at a time: 3 chunks for 20 steps
+    assert len({tuple(r.flatten().tolist()) for r in td.get(keys.ACTION_CHUNK)}) == 3
+    env.close()
+
+
+def test_load_policy_works_with_a_collector_over_a_batched_env(tiny_checkpoint):
+    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
+    env = SerialEnv(2, lambda: envs.make_env(**kwargs, episode_len=12))
+    policy = colaflow.load_policy(tiny_checkpoint)
+    collector = Collector(env, policy, frames_per_batch=24, total_frames=24)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.get(keys.ACTION).shape[-1] == 4 and batch.numel() == 24
+    assert torch.isfinite(batch.get(keys.ACTION)).all()
+
+
+def test_load_policy_refuses_a_checkpoint_for_another_action_size(tiny_checkpoint):
+    env = envs.make_env("adroit/door", modalities=(), episode_len=5)
+    with pytest.raises(CheckpointError, match="4-dim actions but the env takes"):
+        colaflow.load_policy(tiny_checkpoint, env=env)
+    env.close()
