@@ -1,8 +1,9 @@
 """Side-by-side chunk-policy latency of every method config, interleaved in one process.
 
-    python benchmarks/benchmark_latency.py                       # CPU-budget widths (the yaml configs)
-    python benchmarks/benchmark_latency.py --widths paper        # the papers' UNet widths
+    python benchmarks/benchmark_latency.py                       # CPU-budget widths (the papers' UNet widths / 4)
+    python benchmarks/benchmark_latency.py --widths paper        # the papers' UNet widths (the yaml configs)
     python benchmarks/benchmark_latency.py --write docs/benchmarks.md
+    python benchmarks/benchmark_latency.py --methods colaflow flowpolicy --profile   # where the time goes
 
 Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly initialised weights
 (latency does not depend on the weight values; latent statistics are fitted on random chunks so
@@ -12,8 +13,8 @@ Timing follows DESIGN.md §7: ``torch.no_grad``, 10 untimed warm-up calls per me
 thread count, ``time.perf_counter`` around one call of ``method.chunk_policy()`` (observation
 TensorDict in, unnormalised ``action_chunk`` out). Calls are interleaved round-robin, the starting
 method rotating every round, so slow drift of a shared machine hits all methods alike.
-``--widths paper`` replaces each config's ``down_dims`` by its ``paper:`` value (the sampler
-settings stay: 10 DDIM steps for the diffusion methods, one flow step for the flow methods).
+The yaml configs hold the papers' UNet widths (``--widths paper``); ``--widths cpu`` divides each
+``down_dims`` by 4, the widths of the CPU comparison runs (the sampler settings stay: 10 DDIM steps for the diffusion methods, one flow step for the flow methods).
 """
 
 from __future__ import annotations
@@ -39,8 +40,8 @@ BEGIN, END = "<!-- latency:begin -->", "<!-- latency:end -->"
 
 def method_config(cfg_id: str, widths: str) -> dict:
     cfg = yaml.safe_load((CONFIGS / f"{cfg_id}.yaml").read_text())
-    if widths == "paper" and "down_dims" in cfg.get("paper", {}):
-        cfg["down_dims"] = cfg["paper"]["down_dims"]
+    if widths == "cpu" and "down_dims" in cfg:  # the yaml holds the papers' widths
+        cfg["down_dims"] = [d // 4 for d in cfg["down_dims"]]
     return cfg
 
 
@@ -86,9 +87,7 @@ def build(cfg_id: str, widths: str, obs: TensorDict, n_obs_steps: int):
     for stage in method.stages[1:]:
         method.begin_stage(stage, [fake])
     method.eval()
-    policy = method.chunk_policy()
-    n_params = sum(p.numel() for p in method.parameters())
-    return policy, list(method.obs_keys), n_params
+    return method, method.chunk_policy()
 
 
 def measure(policies: dict, obs: dict, rounds: int, warmup: int) -> dict[str, list[float]]:
@@ -106,6 +105,55 @@ def measure(policies: dict, obs: dict, rounds: int, warmup: int) -> dict[str, li
                 policies[n](td)
                 times[n].append((time.perf_counter() - t0) * 1e3)
     return times
+
+
+def profile(method, policy, obs: TensorDict, calls: int) -> list[tuple[str, float, int]]:
+    """Mean time per chunk-policy call spent in each stage of the policy (``stage:<class>``), in each
+    submodule of the method (two levels deep) and in the whole call.
+
+    Forward hooks time every call of those modules; nested entries are included in their parents.
+    Returns ``(name, ms per chunk-policy call, module calls per chunk-policy call)`` sorted by time.
+    """
+    from collections import defaultdict
+
+    spent: dict[str, float] = defaultdict(float)
+    count: dict[str, int] = defaultdict(int)
+    starts: dict[str, list[float]] = defaultdict(list)
+    handles = []
+    named = [(n, m) for n, m in method.named_modules() if n and n.count(".") <= 1]
+    named += [(f"stage:{type(m).__name__}", m) for m in getattr(policy, "module", [])]
+    for name, mod in named:
+        handles.append(mod.register_forward_pre_hook(lambda m, a, n=name: starts[n].append(time.perf_counter())))
+
+        def done(m, a, out, n=name):
+            spent[n] += (time.perf_counter() - starts[n].pop()) * 1e3
+            count[n] += 1
+
+        handles.append(mod.register_forward_hook(done))
+    total = []
+    with torch.no_grad():
+        for _ in range(3):
+            policy(obs.clone())
+        spent.clear()
+        count.clear()
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            policy(obs.clone())
+            total.append((time.perf_counter() - t0) * 1e3)
+    for h in handles:
+        h.remove()
+    rows = [("(whole call)", sum(total) / calls, 1)]
+    rows += sorted(((n, t / calls, count[n] // calls) for n, t in spent.items()), key=lambda r: -r[1])
+    return rows
+
+
+def profile_table(rows: list[tuple[str, float, int]]) -> str:
+    whole = rows[0][1]
+    lines = ["| module | ms per call | share | calls per chunk |", "|---|---:|---:|---:|"]
+    for name, ms, calls in rows:
+        if ms >= 0.02 * whole:
+            lines.append(f"| {name} | {ms:.2f} | {100 * ms / whole:.0f}% | {calls} |")
+    return "\n".join(lines)
 
 
 def machine() -> str:
@@ -153,19 +201,32 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--n-obs-steps", type=int, default=2)
     p.add_argument("--task", default="metaworld/door-open-v3")
     p.add_argument("--write", type=Path, default=None, help="markdown file to write the table into")
+    p.add_argument("--profile", action="store_true", help="per-module time of each method instead of the table")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     load0 = os.getloadavg()
     obs_full = real_observation(args.task, args.n_obs_steps, seed=0)
-    policies, obs, params = {}, {}, {}
+    methods, policies, obs = {}, {}, {}
     for cfg_id in args.methods:
-        policies[cfg_id], keys_, params[cfg_id] = build(cfg_id, args.widths, obs_full, args.n_obs_steps)
-        obs[cfg_id] = obs_full.select(*keys_)
+        methods[cfg_id], policies[cfg_id] = build(cfg_id, args.widths, obs_full, args.n_obs_steps)
+        obs[cfg_id] = obs_full.select(*methods[cfg_id].obs_keys)
+    params = {n: sum(p.numel() for p in m.parameters()) for n, m in methods.items()}
+    cmd = "python benchmarks/benchmark_latency.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.profile:
+        blocks = [f"Per-module time (forward hooks, mean of {args.rounds} calls after 3 warm-ups, "
+                  f"`--widths {args.widths}`, torch threads = {torch.get_num_threads()}, load average "
+                  f"{os.getloadavg()[0]:.1f}). Command: `{cmd.strip()}`"]
+        for n in args.methods:
+            blocks += ["", f"**{n}**", "", profile_table(profile(methods[n], policies[n], obs[n], args.rounds))]
+        text = "\n".join(blocks)
+        print(text)
+        if args.write is not None:
+            write_section(args.write, f"profile-{args.widths}", text)
+        return {}
     times = measure(policies, obs, args.rounds, args.warmup)
     load1 = os.getloadavg()
     results = {n: {**summarize_ms(t), "params": params[n]} for n, t in times.items()}
-    cmd = "python benchmarks/benchmark_latency.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = "\n".join([
         f"Chunk-policy latency, `--widths {args.widths}` ({dt.date.today().isoformat()}): batch 1, "
         f"`torch.no_grad`, {args.warmup} warm-up calls per method, {args.rounds} timed calls per method "

@@ -234,3 +234,21 @@ def test_chunk_policy_accepts_unbatched_observations(data):
     assert out[keys.ACTION_CHUNK].shape == (SM.horizon, SM.action_dim)
     with pytest.raises(KeyError, match="point_cloud"):
         m.predict_chunk(batch[:1].select(keys.AGENT_POS))
+
+
+def test_latency_benchmark_times_every_method_and_keeps_other_doc_sections(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(CONFIGS.parents[2] / "benchmarks"))
+    import benchmark_latency
+
+    doc = tmp_path / "bench.md"
+    doc.write_text("# Benchmarks\n\nkept section\n")
+    argv = ["--methods", "colaflow_nowrist", "flowpolicy", "--rounds", "2", "--warmup", "1", "--write", str(doc)]
+    res = benchmark_latency.main(argv)
+    assert set(res) == {"colaflow_nowrist", "flowpolicy"}
+    assert all(r["n_calls"] == 2 and 0 < r["median_ms"] <= r["p95_ms"] for r in res.values())
+    text = doc.read_text()
+    assert "kept section" in text and "| flowpolicy |" in text and "torch threads = 1" in text
+    benchmark_latency.main(argv)  # rewriting replaces the block instead of appending a second one
+    assert doc.read_text().count("<!-- latency:begin cpu -->") == 1

@@ -253,7 +253,8 @@ class RDPMethod(ChunkBaseline):
         lo = hi = None
         with torch.no_grad():
             for batch in batches:
-                z, _ = self.encode(self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float()))
+                chunk = self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
+                z, _ = self.encode(chunk, sample=False)  # posterior means: deterministic, draws no RNG
                 z = z.reshape(-1, self.latent_dim)
                 lo = z.amin(0) if lo is None else torch.minimum(lo, z.amin(0))
                 hi = z.amax(0) if hi is None else torch.maximum(hi, z.amax(0))

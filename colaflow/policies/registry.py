@@ -40,6 +40,6 @@ def method_class(name: str) -> type[PolicyMethod]:
 def build_method(cfg: Mapping[str, Any], shape_meta: ShapeMeta, normalizer: MinMaxNormalizer) -> PolicyMethod:
     """Build the method named by ``cfg['name']`` (``cfg`` holds its options)."""
     if "name" not in cfg:
-        raise ValueError("method config needs a 'name' (one of %s)" % sorted(METHODS))
+        raise ValueError(f"method config needs a 'name' (one of {sorted(METHODS)})")
     opts = {k: v for k, v in cfg.items() if k != "id"}  # ``id`` names the variant (results, folders)
     return method_class(cfg["name"]).from_config(opts, shape_meta, normalizer)

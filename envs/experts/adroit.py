@@ -116,11 +116,11 @@ class _Rig:
     def arm_targets(self, joints: Sequence[str], dq: np.ndarray, gain: float = 3.0,
                     kd: float = 0.05) -> np.ndarray:
         """Joint targets (all actuators, current positions elsewhere) stepping ``joints`` by ``gain*dq``,
-        with velocity feedback ``kd`` on the heavy arm joints (``AR*``), whose servos are under-damped;
-        the light wrist would go unstable under the one-step delay."""
+        with velocity feedback ``kd`` on the arm slides (``ART*``), whose servos are under-damped;
+        the lighter rotary joints would go unstable under the one-step delay."""
         q_cmd = self.q_act()
         acts = [self.idx[j] for j in joints]
-        heavy = np.array([j.startswith("AR") for j in joints])
+        heavy = np.array([j.startswith("ART") for j in joints])
         q_cmd[acts] += gain * dq - kd * heavy * self.d.qvel[self.act_dadr[acts]]
         return q_cmd
 
@@ -197,7 +197,7 @@ class DoorExpert(_Expert):
     PULL_STEP = 0.1
     SWING = 0.3  # lead angle (rad) of the pull target about the hinge
     RELEASE = 0.4  # door angle at which the hand lets go: the door's momentum swings it fully open
-    KD = 0.0
+    GAIN, KD = 3.0, 0.0  # joint-step gain and slide velocity feedback (see _Rig.arm_targets)
     CLEAR = (-0.40, -0.32, -0.12)  # where the open hand waits, in the door's hinge frame (in front of it)
 
     def _door_point(self, a: float, b: float, z: float) -> np.ndarray:
@@ -250,7 +250,7 @@ class DoorExpert(_Expert):
         if self.phase == 5:  # let go and wait out of the door's way
             flex, rot, target = 0.0, None, self._door_point(*self.CLEAR)
         dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=step)
-        q_cmd = r.arm_targets(self.ARM, dq, kd=self.KD)
+        q_cmd = r.arm_targets(self.ARM, dq, gain=self.GAIN, kd=self.KD)
         return _finger_posture(r, q_cmd, flex)
 
     def debug(self) -> str:
@@ -267,18 +267,19 @@ class RelocateExpert(_Expert):
 
     ARM = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
     ABOVE = 0.07  # approach height above the ball (m)
-    GRIP = np.array([0.0, 0.0, 0.01])  # palm site relative to the ball centre when grasping
-    STEP = 0.06
-    FLEX = 1.2
-    THUMB = {"THJ4": 0.9, "THJ3": 1.1, "THJ2": 0.1, "THJ1": 0.3, "THJ0": -0.4}
+    GRIP = np.array([0.0, -0.02, 0.01])  # palm site relative to the ball centre when grasping
+    STEP, CARRY_STEP = 0.1, 0.04
+    FLEX = (1.0, 1.3, 1.3)  # MCP, PIP, DIP flexion of the closed fingers
+    THUMB = {"THJ4": 0.0, "THJ3": 1.3, "THJ2": 0.26, "THJ1": -0.26, "THJ0": -1.5}
     LIFT = 0.08
-    KD = 0.05
+    LOST = 0.07  # ball this far from its grip point: grasp again
+    GAIN, KD = 6.0, 0.4
 
     def control(self) -> np.ndarray:
         r = self.rig
         ball, goal, grasp = r.body("Object"), r.site("target"), r.site("S_grasp")
         rot = self.memo.setdefault("rot0", r.site_rot("S_grasp"))
-        closed = 0.0
+        closed, step = 0.0, self.STEP
         if self.phase == 0:  # above the ball
             target = ball + self.GRIP + np.array([0.0, 0.0, self.ABOVE])
             if np.linalg.norm(target - grasp) < 0.02 or self.t_phase > 50:
@@ -289,19 +290,24 @@ class RelocateExpert(_Expert):
                 self.goto(2)
         elif self.phase == 2:  # close
             target = ball + self.GRIP
-            closed = min(1.0, self.t_phase / 12)
-            if self.t_phase > 15:
+            closed = min(1.0, self.t_phase / 10)
+            if self.t_phase > 12:
                 self.goto(3)
-        else:  # carry: move the palm so the ball goes to the target
-            closed = 1.0
-            lift = np.array([0.0, 0.0, self.LIFT]) if self.phase == 3 else np.zeros(3)
-            target = grasp + (goal - ball) if self.phase == 4 else ball + self.GRIP + lift
-            if self.phase == 3 and (ball[2] > 0.035 + 0.5 * self.LIFT or self.t_phase > 25):
-                self.goto(4)
-        dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=self.STEP)
-        q_cmd = r.arm_targets(self.ARM, dq, kd=self.KD)
-        thumb = {k: closed * v for k, v in self.THUMB.items()}
-        return _finger_posture(r, q_cmd, closed * self.FLEX, thumb)
+        else:  # lift, then carry: move the palm so that the ball goes to the target
+            closed, step = 1.0, self.CARRY_STEP
+            if self.phase == 3:
+                target = ball + self.GRIP + np.array([0.0, 0.0, self.LIFT])
+                if ball[2] > 0.035 + 0.5 * self.LIFT or self.t_phase > 25:
+                    self.goto(4)
+            else:
+                target = grasp + (goal - ball)
+            if np.linalg.norm(ball + self.GRIP - grasp) > self.LOST:
+                self.goto(0)
+        dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=step)
+        q_cmd = r.arm_targets(self.ARM, dq, gain=self.GAIN, kd=self.KD)
+        fingers = {f"{f}J{k}": closed * v for f in _FINGERS for k, v in zip("210", self.FLEX)}
+        fingers.update({k: closed * v for k, v in self.THUMB.items()})
+        return r.with_joints(q_cmd, fingers)
 
     def debug(self) -> str:
         r = self.rig

@@ -5,7 +5,5 @@ id: dp
 name: dp
 image_key: pixels
 crop_size: 76
-down_dims: [128, 256, 512]   # CPU budget: the paper's widths / 4 (see paper:)
-paper:
-  down_dims: [512, 1024, 2048]
-  num_inference_steps: 100   # DP's own sampler: 100 DDPM steps (the comparison uses DDIM 10)
+down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)
+#  DP's own sampler: 100 DDPM steps (the comparison uses DDIM 10) (num_inference_steps: 100)

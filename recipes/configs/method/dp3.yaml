@@ -3,6 +3,4 @@
 id: dp3
 name: dp3
 encoder: dp3
-down_dims: [128, 256, 512]   # CPU budget: the paper's widths / 4 (see paper:)
-paper:                       # DP3's own values of the options changed above
-  down_dims: [512, 1024, 2048]
+down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)

@@ -2,6 +2,4 @@
 # consistency flow matching on the raw normalised chunk. Options: colaflow.policies.flowpolicy.FlowPolicyConfig.
 id: flowpolicy
 name: flowpolicy
-down_dims: [128, 256, 512]   # CPU budget: the paper's widths / 4 (see paper:)
-paper:
-  down_dims: [512, 1024, 2048]
+down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)

@@ -5,6 +5,4 @@ name: idp3
 encoder: idp3
 encoder_out: 128
 num_train_timesteps: 50
-down_dims: [64, 128, 256]    # CPU budget: the paper's widths / 4 (see paper:)
-paper:
-  down_dims: [256, 512, 1024]
+down_dims: [256, 512, 1024]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)

@@ -5,7 +5,5 @@ id: rdp
 name: rdp
 use_vq: false                # RDP's default latent is the continuous KL-VAE (rdp_vq: the VQ flag)
 wrist: true
-down_dims: [128, 256, 512]   # CPU budget: the paper's widths / 4 (see paper:)
-paper:
-  down_dims: [512, 1024, 2048]
-  num_inference_steps: 100   # RDP's latent-diffusion config; the comparison uses DDIM 10
+down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)
+#  RDP's latent-diffusion config; the comparison uses DDIM 10 (num_inference_steps: 100)

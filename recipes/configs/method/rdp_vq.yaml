@@ -4,7 +4,5 @@ id: rdp_vq
 name: rdp
 use_vq: true
 wrist: true
-down_dims: [128, 256, 512]   # CPU budget: the paper's widths / 4 (see paper:)
-paper:
-  down_dims: [512, 1024, 2048]
-  num_inference_steps: 100
+down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)
+# RDP latent-diffusion config samples with 100 steps; the comparison uses DDIM 10
