@@ -10,7 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torchrl.envs import SerialEnv
+from torchrl.envs import ParallelEnv, SerialEnv
 
 import envs
 from colaflow import keys
@@ -452,6 +452,18 @@ def test_chunk_executor_replans_every_8_steps_on_unbatched_and_batched_envs():
     benv.close()
     with pytest.raises(KeyError, match="InitTracker"):
         ex(TensorDict(agent_pos=torch.zeros(TO, S)))
+
+
+def test_chunk_executor_keeps_its_chunk_across_parallel_env_steps():
+    """ParallelEnv drops non-spec keys between steps; the executor restores its cache."""
+    pol = CountingChunkPolicy()
+    penv = ParallelEnv(2, [functools.partial(state_env, 12), state_env])
+    r = penv.rollout(20, policy=ChunkExecutor(pol), break_when_any_done=False)
+    penv.close()
+    assert pol.calls == 4
+    idx = r["action"][..., 0] * 100
+    torch.testing.assert_close(idx[0], torch.tensor([*range(8), *range(4), *range(8)]).float())
+    torch.testing.assert_close(idx[1], torch.tensor([*range(8), *range(8), *range(4)]).float())
 
 
 def test_colaflow_chunk_executor_runs_on_a_rendered_metaworld_scene():

@@ -75,6 +75,14 @@ def test_specs_all_tasks(task):
             task.split("/")[1]
         ]
         assert td[keys.AGENT_POS].shape == (2, 2, expected)
+        if task.startswith("metaworld/"):
+            # The workspace box holds the task's object and goal in x, y (in z they may rest on or sink into the table).
+            from envs.metaworld_env import DEFAULT_CROP
+
+            lo, hi = torch.tensor(DEFAULT_CROP[0]), torch.tensor(DEFAULT_CROP[1])
+            obs = td[keys.STATE][0]
+            for p in (obs[4:7], obs[-3:]):
+                assert ((p[:2] >= lo[:2]) & (p[:2] <= hi[:2])).all() and -0.05 <= p[2] <= hi[2], (task, p)
     finally:
         env.close()
 
@@ -238,3 +246,16 @@ def test_expert_batched_tensordict(pick_place):
     single = expert(TensorDict({keys.STATE: obs}, batch_size=[]))
     assert out[keys.ACTION].shape == (3, 4)
     np.testing.assert_allclose(out[keys.ACTION][1].numpy(), single[keys.ACTION].numpy())
+
+
+def test_adroit_expert_wiring():
+    # make_expert hands the env's own gym env to the heuristic controller (envs/experts/adroit.py).
+    env = envs.make_env("adroit/door", seed=0, config=EnvConfig.state_only(episode_len=20))
+    try:
+        expert = envs.make_expert("adroit/door", env)
+        td = env.rollout(20, policy=expert)
+    finally:
+        env.close()
+    assert td["action"].shape == (20, 28) and td["action"].dtype == torch.float32
+    assert td["action"].abs().max() <= 1.0 and td["action"].std(0).max() > 1e-3  # it acts on the state
+    assert (td["next", keys.AGENT_POS][-1, -1] - td[keys.AGENT_POS][0, -1]).abs().max() > 1e-3

@@ -8,7 +8,9 @@ TensorDict by the wrapper.
 ``MultiStepActorWrapper`` needs a batch dim (on an unbatched env it reads the chunk's time dim at the
 wrong position), so for a TensorDict of batch size ``[]`` the executor adds a batch dim of 1 around
 the wrapper call and writes the results back without it. Batched envs (``SerialEnv``/``ParallelEnv``,
-with partial resets) go straight through the wrapper.
+with partial resets) go straight through the wrapper. ``ParallelEnv`` does not carry non-spec keys
+from one step to the next, so the executor also remembers the last cache and restores it when the
+incoming TensorDict lacks it.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ class ChunkExecutor(TensorDictModuleBase):
             chunk_policy, n_steps=n_steps, replan_interval=replan_interval,
             action_keys=[action_key], chunk_keys=[chunk_key], init_key=init_key,
         )
-        self.init_key = init_key
+        self.init_key, self.chunk_key = init_key, chunk_key
+        self._cache: TensorDictBase | None = None
         self.in_keys = list(self.wrapper.in_keys)
         self.out_keys = list(self.wrapper.out_keys)
 
@@ -60,10 +63,21 @@ class ChunkExecutor(TensorDictModuleBase):
                 "add torchrl.envs.InitTracker() to the env's transforms (envs.make_env does)"
             )
         if tensordict.batch_dims > 0:
-            return self.wrapper(tensordict)
-        batched = self.wrapper(tensordict.unsqueeze(0))
+            return self._step(tensordict)
+        batched = self._step(tensordict.unsqueeze(0))
         for key in self.out_keys:
             value = batched.get(key, None)
             if value is not None:
                 tensordict.set(key, value.squeeze(0))
         return tensordict
+
+    def _step(self, td: TensorDictBase) -> TensorDictBase:
+        # ParallelEnv rebuilds each step's TensorDict from its spec keys, dropping the wrapper's cache
+        # (chunk and counter): restore the cache of the previous call for the same batch. A stale cache
+        # is harmless, since the envs flagged by is_init re-plan (all of them at a rollout's start).
+        cache = self._cache
+        if self.chunk_key not in td.keys() and cache is not None and cache.batch_size == td.batch_size:
+            td.update(cache)
+        out = self.wrapper(td)
+        self._cache = out.select(self.chunk_key, self.wrapper.counter_key).copy()
+        return out

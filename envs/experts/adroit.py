@@ -1,15 +1,16 @@
 """Heuristic expert controllers for the Adroit hand tasks (gymnasium-robotics ``AdroitHand*-v1``).
 
-Each controller is a small phase machine that reads privileged simulator state (object, handle, nail and
-target poses from ``gym_env.unwrapped.data``) and returns the env's normalised action: joint position
-targets in [-1, 1], mapped by the env onto each actuator's ctrlrange.
+``make_adroit_expert(task, gym_env)`` returns a callable ``policy(obs) -> action`` (float32 in [-1, 1],
+the env's normalised actuator targets). The controllers read privileged simulator state from
+``gym_env.unwrapped.model/data`` (handle, latch and hinge; ball and target; hammer, nail and board) and
+run a small phase machine: reach, grasp, act on the object, hold. Door, hammer and relocate are scripted;
+pen (in-hand reorientation) searches a fixed posture library with a simulator lookahead.
 
-The arm actuators are stiff affine servos (force = g*ctrl + b1*q) that sag under gravity, so joint
-targets are turned into controls with gravity compensation (``qfrc_bias``); palm motions come from damped
-least-squares steps on the palm site's Jacobian (``mujoco.mj_jacSite``).
-
-Controllers keep a phase; they detect a new episode themselves (simulator time went backwards) and also
-expose ``reset()``, which a caller may use at episode reset.
+Arm actuators are stiff affine servos (force = g*ctrl + b1*q) that sag under gravity: joint targets are
+turned into controls with gravity compensation (``qfrc_bias``). Palm (or held-tool) motions are damped
+least-squares steps on ``mujoco.mj_jacSite`` / ``mj_jac``. A controller keeps its phase between calls and
+starts over by itself when simulator time goes backwards (an env reset); ``policy.reset()`` does it
+explicitly. Given the simulator state the controllers are deterministic.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ class _Rig:
         self.act_dadr = m.jnt_dofadr[jnt]
         self.act_names = [m.actuator(i).name[2:] for i in range(m.nu)]  # strip the "A_" prefix
         self.idx = {n: i for i, n in enumerate(self.act_names)}
+        self.palm_id = m.body("palm").id
         self.jac = np.zeros((3, m.nv))
         self.jacr = np.zeros((3, m.nv))
 
@@ -55,6 +57,11 @@ class _Rig:
 
     def body(self, name: str) -> np.ndarray:
         return self.d.body(name).xpos.copy()
+
+    def body_point(self, body: int | str, offset: np.ndarray) -> np.ndarray:
+        """World position of ``offset`` given in ``body``'s frame."""
+        b = self.d.body(body)
+        return b.xpos + b.xmat.reshape(3, 3) @ np.asarray(offset, dtype=float)
 
     def joint_q(self, name: str) -> float:
         return float(self.d.joint(name).qpos[0])
@@ -73,29 +80,34 @@ class _Rig:
 
     def ik_step(
         self,
-        site: str,
         target: np.ndarray,
         joints: Sequence[str],
+        site: str = "S_grasp",
+        point: np.ndarray | None = None,
         rot: np.ndarray | None = None,
         max_step: float = 0.05,
         rot_weight: float = 0.3,
         damping: float = 1e-4,
     ) -> np.ndarray:
-        """Joint step (for ``joints``) taking ``site`` towards ``target`` (and frame ``rot``), by DLS.
-
-        Joints at a range limit that the step would push further are dropped and the step re-solved.
-        """
-        sid = self.m.site(site).id
-        mujoco.mj_jacSite(self.m, self.d, self.jac, self.jacr, sid)
+        """Joint step (for ``joints``) taking a hand ``site`` towards ``target`` (and its frame towards
+        ``rot``) by damped least squares. ``point``: move this world point instead, as if it were fixed
+        to the palm (a held tool). Joints at a range limit that the step would push further are dropped
+        and the step re-solved."""
+        if point is None:
+            sid = self.m.site(site).id
+            point = self.d.site_xpos[sid]
+            mujoco.mj_jacSite(self.m, self.d, self.jac, self.jacr, sid)
+        else:
+            mujoco.mj_jac(self.m, self.d, self.jac, self.jacr, point, self.palm_id)
         acts = [self.idx[j] for j in joints]
         cols = self.act_dadr[acts]
-        err = np.asarray(target, dtype=float) - self.d.site_xpos[sid]
+        err = np.asarray(target, dtype=float) - point
         n = np.linalg.norm(err)
         if n > max_step:
             err = err * (max_step / n)
         jac = self.jac[:, cols]
         if rot is not None:
-            cur = self.d.site_xmat[sid].reshape(3, 3)
+            cur = self.d.site(site).xmat.reshape(3, 3)
             werr = 0.5 * sum(np.cross(cur[:, i], rot[:, i]) for i in range(3))
             err = np.concatenate([err, rot_weight * werr])
             jac = np.vstack([jac, rot_weight * self.jacr[:, cols]])
@@ -134,20 +146,25 @@ class _Rig:
         return q
 
 
-def _finger_posture(rig: _Rig, q: np.ndarray, flex: float, thumb: dict[str, float] | None = None,
-                    fingers: Sequence[str] = _FINGERS, spread: float = 0.0) -> np.ndarray:
-    """Set MCP/PIP/DIP flexion of ``fingers`` to ``flex`` (radians) and optional thumb joints."""
-    vals: dict[str, float] = {}
-    for f in fingers:
-        vals[f"{f}J3"] = spread
-        for k in ("2", "1", "0"):
-            vals[f"{f}J{k}"] = flex
-    vals.update(thumb or {})
+def _hand(rig: _Rig, q: np.ndarray, flex: Sequence[float], thumb: dict[str, float] | None = None,
+          closed: float = 1.0) -> np.ndarray:
+    """Set the four fingers' MCP/PIP/DIP flexion to ``closed * flex`` (no spread) and the thumb joints to
+    ``closed * thumb``."""
+    vals = {f"{f}J{k}": closed * v for f in _FINGERS for k, v in zip("3210", (0.0, *flex), strict=True)}
+    vals.update({k: closed * v for k, v in (thumb or {}).items()})
     return rig.with_joints(q, vals)
 
 
+def _rot_axis(axis: Sequence[float], angle: float) -> np.ndarray:
+    """Rotation matrix for ``angle`` (rad) about the unit ``axis``."""
+    quat, mat = np.zeros(4), np.zeros(9)
+    mujoco.mju_axisAngle2Quat(quat, np.asarray(axis, dtype=float), float(angle))
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
+
+
 class _Expert:
-    """Base phase machine: detects episode resets from simulator time and maps state to an action."""
+    """Phase machine base: detects episode resets from simulator time and turns joint targets into actions."""
 
     def __init__(self, gym_env) -> None:
         self.rig = _Rig(gym_env)
@@ -164,156 +181,253 @@ class _Expert:
         self.phase, self.t_phase = phase, 0
 
     def __call__(self, obs: np.ndarray | None = None) -> np.ndarray:
+        """Action for the env's current state (``obs`` is not needed: the state is read from the sim)."""
         t = float(self.rig.d.time)
         if t < self._t_last:
             self.reset()
         self._t_last = t
-        q = self.control()
+        action = self.act()
         self.t_phase += 1
-        return self.rig.action(q)
+        return action
 
-    def control(self) -> np.ndarray:  # pragma: no cover - overridden
-        raise NotImplementedError
+    def act(self) -> np.ndarray:
+        """Normalised action for the current state (default: servo the joint targets of ``control``)."""
+        return self.rig.action(self.control())
 
-
-def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix for ``angle`` about unit ``axis`` (Rodrigues)."""
-    quat = np.zeros(4)
-    mujoco.mju_axisAngle2Quat(quat, np.asarray(axis, dtype=float), float(angle))
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, quat)
-    return mat.reshape(3, 3)
+    def control(self) -> np.ndarray:
+        """Joint targets for every actuator (actuator order); advances the phase."""
+        raise NotImplementedError(f"{type(self).__name__} must implement control() or act()")
 
 
 class DoorExpert(_Expert):
-    """Open the door: grab the lever, roll the arm to turn the latch, pull the door along its arc,
-    then let go, reach round the free edge and push the door's back face until it is fully open."""
+    """Open the door: grab the lever, roll the arm to turn the latch past the frame, pull the door along
+    its arc, then let go early: the door's momentum swings it fully open while the hand waits clear."""
 
     ARM = ("ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
     GRIP = np.array([0.0, -0.01, 0.0])  # palm site relative to the handle site when gripping
-    LATCH_GOAL = 1.55  # latch angle to turn to (the bolt clears the frame above ~1.3 rad)
-    LATCH_PULL = 1.3
-    STEP = 0.08  # max palm-site step per control step (m)
-    PULL_STEP = 0.1
+    ABOVE = 0.06
+    LATCH_GOAL, LATCH_PULL = 1.55, 1.3  # the latch bolt clears the frame above ~1.3 rad
+    STEP, PULL_STEP = 0.08, 0.1  # max palm-site step per control step (m)
     SWING = 0.3  # lead angle (rad) of the pull target about the hinge
-    RELEASE = 0.4  # door angle at which the hand lets go: the door's momentum swings it fully open
-    GAIN, KD = 3.0, 0.0  # joint-step gain and slide velocity feedback (see _Rig.arm_targets)
+    RELEASE = 0.4  # door angle (rad) at which the hand lets go
     CLEAR = (-0.40, -0.32, -0.12)  # where the open hand waits, in the door's hinge frame (in front of it)
+    GAIN = 3.0
+    FLEX_OPEN, FLEX_SHUT = 0.2, 1.4
 
     def _door_point(self, a: float, b: float, z: float) -> np.ndarray:
         """World point at (a, b, z) in the door's hinge frame (x along the closed door, y its normal)."""
         r = self.rig
-        hinge_p = r.d.xanchor[r.m.joint("door_hinge").id]
+        hinge = r.d.xanchor[r.m.joint("door_hinge").id]
         phi = r.joint_q("door_hinge")
         c, s = np.cos(phi), np.sin(phi)
-        return hinge_p + np.array([c * a - s * b, s * a + c * b, z])
+        return hinge + np.array([c * a - s * b, s * a + c * b, z])
 
     def control(self) -> np.ndarray:
         r = self.rig
-        handle = r.site("S_handle")
-        grasp = r.site("S_grasp")
+        handle, grasp = r.site("S_handle"), r.site("S_grasp")
         rot = self.memo.setdefault("rot0", r.site_rot("S_grasp"))
-        flex, step = 0.2, self.STEP
+        flex, step = self.FLEX_OPEN, self.STEP
         if self.phase == 0:  # above the lever
-            target = handle + self.GRIP + np.array([0.0, 0.0, 0.06])
+            target = handle + self.GRIP + np.array([0.0, 0.0, self.ABOVE])
             if np.linalg.norm(target - grasp) < 0.02 or self.t_phase > 50:
                 self.goto(1)
-        elif self.phase == 1:  # descend onto it
+        elif self.phase == 1:  # onto it
             target = handle + self.GRIP
             if self.t_phase > 8:
                 self.goto(2)
         elif self.phase == 2:  # close the hand, then remember the grip in the latch frame
             target = handle + self.GRIP
-            flex = min(1.4, 0.2 + 0.1 * self.t_phase)
+            flex = min(self.FLEX_SHUT, self.FLEX_OPEN + 0.1 * self.t_phase)
             if self.t_phase > 12:
                 lb = r.d.body("latch")
                 rl = lb.xmat.reshape(3, 3)
                 self.memo["p_l"] = rl.T @ (grasp - lb.xpos)
                 self.memo["r_l"] = rl.T @ r.site_rot("S_grasp")
                 self.goto(3)
-        elif self.phase in (3, 4):  # turn the latch, then swing the grip about the door hinge
-            flex = 1.4
+        elif self.phase in (3, 4):  # turn the latch (3), then also swing the grip about the hinge (4)
+            flex = self.FLEX_SHUT
             latch = r.joint_q("latch")
             lb = r.d.body("latch")
-            rd = lb.xmat.reshape(3, 3) @ _rot_axis(np.array([0.0, 1.0, 0.0]),
-                                                   min(self.LATCH_GOAL, latch + 0.4) - latch)
-            target = lb.xpos + rd @ self.memo["p_l"]
-            rot = rd @ self.memo["r_l"]
+            turn = _rot_axis((0.0, 1.0, 0.0), min(self.LATCH_GOAL, latch + 0.4) - latch)
+            rd = lb.xmat.reshape(3, 3) @ turn
+            target, rot = lb.xpos + rd @ self.memo["p_l"], rd @ self.memo["r_l"]
             if self.phase == 3 and latch > self.LATCH_PULL:
                 self.goto(4)
-            if self.phase == 4:
-                hinge_p = r.d.xanchor[r.m.joint("door_hinge").id]
-                target = hinge_p + _rot_axis(np.array([0.0, 0.0, 1.0]), self.SWING) @ (target - hinge_p)
+            elif self.phase == 4:
+                hinge = r.d.xanchor[r.m.joint("door_hinge").id]
+                target = hinge + _rot_axis((0.0, 0.0, 1.0), self.SWING) @ (target - hinge)
                 step = self.PULL_STEP
                 if r.joint_q("door_hinge") > self.RELEASE:
                     self.goto(5)
         if self.phase == 5:  # let go and wait out of the door's way
             flex, rot, target = 0.0, None, self._door_point(*self.CLEAR)
-        dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=step)
-        q_cmd = r.arm_targets(self.ARM, dq, gain=self.GAIN, kd=self.KD)
-        return _finger_posture(r, q_cmd, flex)
+        dq = r.ik_step(target, self.ARM, rot=rot, max_step=step)
+        return _hand(r, r.arm_targets(self.ARM, dq, gain=self.GAIN, kd=0.0), (flex,) * 3)
 
-    def debug(self) -> str:
+
+class _Grasper(_Expert):
+    """Shared opening: palm over an object, descend, close a power grasp (fingers round, thumb under)."""
+
+    ARM: tuple[str, ...] = ()
+    OBJECT = "Object"
+    ABOVE = 0.07  # approach height above the grasp pose (m)
+    GRIP = np.zeros(3)  # palm site relative to the object's body origin when grasping
+    STEP = 0.1
+    FLEX = (1.2, 1.2, 1.2)  # MCP, PIP, DIP flexion of the closed fingers
+    THUMB = {"THJ4": 0.0, "THJ3": 1.3, "THJ2": 0.26, "THJ1": -0.26, "THJ0": -1.5}
+    GAIN, KD = 6.0, 0.4
+    GRASPED = 3  # first phase after the grasp
+
+    def grasp_phase(self) -> tuple[np.ndarray, float]:
+        """Palm target and hand closure for phases 0-2; moves on to ``GRASPED`` when closed."""
         r = self.rig
-        return (f"grasp {r.site('S_grasp').round(3)} handle {r.site('S_handle').round(3)} "
-                f"latch {r.joint_q('latch'):.2f} hinge {r.joint_q('door_hinge'):.2f} q {r.q_act()[:6].round(2)}")
+        pose = r.body(self.OBJECT) + self.GRIP
+        grasp = r.site("S_grasp")
+        if self.phase == 0:
+            target = pose + np.array([0.0, 0.0, self.ABOVE])
+            if np.linalg.norm(target - grasp) < 0.02 or self.t_phase > 50:
+                self.goto(1)
+            return target, 0.0
+        if self.phase == 1:
+            if np.linalg.norm(pose - grasp) < 0.015 or self.t_phase > 20:
+                self.goto(2)
+            return pose, 0.0
+        closed = min(1.0, self.t_phase / 10)
+        if self.t_phase > 12:
+            self.goto(self.GRASPED)
+        return pose, closed
 
-    def summary(self) -> str:
-        return f"{self.rig.joint_q('door_hinge'):.2f}/{self.phase}"
+    def command(self, target: np.ndarray, closed: float, step: float, rot: np.ndarray | None = None,
+                point: np.ndarray | None = None) -> np.ndarray:
+        r = self.rig
+        dq = r.ik_step(target, self.ARM, point=point, rot=rot, max_step=step)
+        return _hand(r, r.arm_targets(self.ARM, dq, gain=self.GAIN, kd=self.KD), self.FLEX, self.THUMB, closed)
 
 
-class RelocateExpert(_Expert):
-    """Relocate the ball: palm over it, descend, wrap fingers and thumb round it, carry it to the target."""
+class RelocateExpert(_Grasper):
+    """Relocate the ball: grasp it from above, lift, and move the palm until the ball sits on the target."""
 
     ARM = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
-    ABOVE = 0.07  # approach height above the ball (m)
-    GRIP = np.array([0.0, -0.02, 0.01])  # palm site relative to the ball centre when grasping
-    STEP, CARRY_STEP = 0.1, 0.04
-    FLEX = (1.0, 1.3, 1.3)  # MCP, PIP, DIP flexion of the closed fingers
-    THUMB = {"THJ4": 0.0, "THJ3": 1.3, "THJ2": 0.26, "THJ1": -0.26, "THJ0": -1.5}
+    GRIP = np.array([0.0, -0.02, 0.01])  # the ball sits under the finger roots, in front of the thumb
+    CARRY_STEP = 0.04  # slow enough for the weak finger servos to keep the ball
     LIFT = 0.08
     LOST = 0.07  # ball this far from its grip point: grasp again
-    GAIN, KD = 6.0, 0.4
 
     def control(self) -> np.ndarray:
         r = self.rig
-        ball, goal, grasp = r.body("Object"), r.site("target"), r.site("S_grasp")
+        ball, grasp = r.body("Object"), r.site("S_grasp")
         rot = self.memo.setdefault("rot0", r.site_rot("S_grasp"))
-        closed, step = 0.0, self.STEP
-        if self.phase == 0:  # above the ball
-            target = ball + self.GRIP + np.array([0.0, 0.0, self.ABOVE])
-            if np.linalg.norm(target - grasp) < 0.02 or self.t_phase > 50:
-                self.goto(1)
-        elif self.phase == 1:  # descend
-            target = ball + self.GRIP
-            if np.linalg.norm(target - grasp) < 0.015 or self.t_phase > 20:
-                self.goto(2)
-        elif self.phase == 2:  # close
-            target = ball + self.GRIP
-            closed = min(1.0, self.t_phase / 10)
+        if self.phase < self.GRASPED:
+            target, closed = self.grasp_phase()
+            return self.command(target, closed, self.STEP, rot=rot)
+        if self.phase == 3:  # lift
+            target = ball + self.GRIP + np.array([0.0, 0.0, self.LIFT])
+            if ball[2] > 0.035 + 0.5 * self.LIFT or self.t_phase > 25:
+                self.goto(4)
+        else:  # carry: move the palm by the ball's offset from the target
+            target = grasp + (r.site("target") - ball)
+        if np.linalg.norm(ball + self.GRIP - grasp) > self.LOST:
+            self.goto(0)
+        return self.command(target, 1.0, self.CARRY_STEP, rot=rot)
+
+
+class HammerExpert(_Grasper):
+    """Hammer the nail in: grasp the handle, lift, yaw the hammer face towards the nail, then wind up and
+    strike along the nail's axis until it is flush with the board."""
+
+    ARM = ("ARRx", "ARRy", "WRJ1", "WRJ0")
+    GRIP = np.array([0.0, -0.05, 0.015])  # the handle sits under the finger roots
+    FLEX = (0.9, 1.5, 1.5)
+    GAIN, KD = 4.0, 0.0
+    STEP, STRIKE_STEP = 0.08, 0.1
+    LIFT = 0.1
+    YAW = -0.5  # wrist yaw (WRJ1) from the lift on: turns the hammer face towards the nail
+    BACK, DRIVE = 0.06, 0.05  # wind-up distance in front of the nail head, and aim point past it
+    FACE = np.array([-0.24, 0.0, -0.04])  # centre of the hammer head's striking face, in the hammer frame
+    DONE = 0.005  # nail-to-goal distance (m) at which the hand stops striking (success is < 0.01)
+
+    def control(self) -> np.ndarray:
+        r = self.rig
+        if self.phase < self.GRASPED:
+            target, closed = self.grasp_phase()
+            return self.command(target, closed, self.STEP)
+        head, goal = r.site("S_target"), r.site("nail_goal")
+        out = (head - goal) / max(np.linalg.norm(head - goal), 1e-6)  # nail axis, out of the board
+        face = r.body_point("Object", self.FACE)
+        if self.phase == 3:  # lift and turn the face towards the nail
+            target = self.memo.setdefault("lift", r.site("S_grasp") + np.array([0.0, 0.0, self.LIFT]))
+            q_cmd = self.command(target, 1.0, self.STEP)
+            q_cmd[r.idx["WRJ1"]] = self.YAW * min(1.0, self.t_phase / 15)
+            if self.t_phase > 20:
+                self.goto(4)
+            return q_cmd
+        step = self.STEP
+        if self.phase == 4:  # wind up in front of the nail head (and stay there once the nail is in)
+            target = head + self.BACK * out
+            if np.linalg.norm(head - goal) > self.DONE and (
+                    np.linalg.norm(target - face) < 0.02 or self.t_phase > 30):
+                self.goto(5)
+        else:  # strike through the nail head
+            target, step = head - self.DRIVE * out, self.STRIKE_STEP
             if self.t_phase > 12:
-                self.goto(3)
-        else:  # lift, then carry: move the palm so that the ball goes to the target
-            closed, step = 1.0, self.CARRY_STEP
-            if self.phase == 3:
-                target = ball + self.GRIP + np.array([0.0, 0.0, self.LIFT])
-                if ball[2] > 0.035 + 0.5 * self.LIFT or self.t_phase > 25:
-                    self.goto(4)
-            else:
-                target = grasp + (goal - ball)
-            if np.linalg.norm(ball + self.GRIP - grasp) > self.LOST:
-                self.goto(0)
-        dq = r.ik_step("S_grasp", target, self.ARM, rot=rot, max_step=step)
-        q_cmd = r.arm_targets(self.ARM, dq, gain=self.GAIN, kd=self.KD)
-        fingers = {f"{f}J{k}": closed * v for f in _FINGERS for k, v in zip("210", self.FLEX)}
-        fingers.update({k: closed * v for k, v in self.THUMB.items()})
-        return r.with_joints(q_cmd, fingers)
+                self.goto(4)
+        q_cmd = self.command(target, 1.0, step, point=face)
+        q_cmd[r.idx["WRJ1"]] = self.YAW
+        return q_cmd
 
-    def debug(self) -> str:
-        r = self.rig
-        return (f"grasp {r.site('S_grasp').round(3)} ball {r.body('Object').round(3)} goal {r.site('target').round(3)} "
-                f"q {r.q_act()[:8].round(2)}")
 
-    def summary(self) -> str:
-        r = self.rig
-        return f"{np.linalg.norm(r.body('Object') - r.site('target')):.2f}/{self.phase}"
+class PenExpert(_Expert):
+    """Pen reorientation by posture search (no scripted finger gait reaches it): every ``SEGMENT`` steps,
+    simulate holding each posture of a fixed random library (and the current one) for ``HORIZON`` steps on
+    a scratch copy of the simulator, and hold the posture that ends with the pen best aligned with the
+    target while staying near its goal position. Deterministic given the state; about 3 s per episode."""
+
+    LIBRARY, SEGMENT, HORIZON = 64, 25, 25
+    DRIFT = 0.04  # pen-to-goal distance (m) tolerated before the score is penalised (success is < 0.075)
+
+    def __init__(self, gym_env) -> None:
+        super().__init__(gym_env)
+        m = self.rig.m
+        self.library = np.random.default_rng(0).uniform(-1.0, 1.0, (self.LIBRARY, m.nu))
+        self.scratch = mujoco.MjData(m)
+        self.frame_skip = int(getattr(self.rig.env, "frame_skip", 5))
+
+    def _score(self, d: mujoco.MjData) -> float:
+        pen = d.site("object_top").xpos - d.site("object_bottom").xpos
+        goal = d.site("target_top").xpos - d.site("target_bottom").xpos
+        cos = float(pen @ goal / (np.linalg.norm(pen) * np.linalg.norm(goal)))
+        drift = float(np.linalg.norm(d.body("Object").xpos - d.site("eps_ball").xpos))
+        return cos - 3.0 * max(0.0, drift - self.DRIFT)
+
+    def act(self) -> np.ndarray:
+        r, m, d, sd = self.rig, self.rig.m, self.rig.d, self.scratch
+        if self.t_phase % self.SEGMENT == 0:
+            current = self.memo.get("posture", np.zeros(m.nu))
+            best, best_score = current, -np.inf
+            for a in np.vstack([current[None], self.library]):
+                sd.qpos[:], sd.qvel[:], sd.act[:] = d.qpos, d.qvel, d.act
+                sd.qacc_warmstart[:], sd.time = d.qacc_warmstart, d.time
+                sd.ctrl[:] = r.mean + a * r.rng
+                mujoco.mj_step(m, sd, nstep=self.frame_skip * self.HORIZON)
+                score = self._score(sd)
+                if score > best_score:
+                    best, best_score = a, score
+            self.memo["posture"] = best
+        return self.memo["posture"].astype(np.float32)
+
+
+_EXPERTS: dict[str, type[_Expert]] = {
+    "door": DoorExpert, "hammer": HammerExpert, "relocate": RelocateExpert, "pen": PenExpert,
+}
+
+
+def make_adroit_expert(task: str, gym_env) -> Callable[[np.ndarray], np.ndarray]:
+    """Heuristic expert for an Adroit task: ``policy(obs) -> float32 action`` in [-1, 1].
+
+    ``gym_env`` is the gymnasium env (``gymnasium.make("AdroitHand<Task>-v1")`` or one with the same
+    physics); the controller reads ``gym_env.unwrapped.model/data`` and ignores ``obs``. It keeps a phase
+    and notices a new episode itself (simulator time went backwards); ``policy.reset()`` does it explicitly.
+    """
+    if task not in _EXPERTS:
+        raise ValueError(f"unknown Adroit task {task!r}; expected one of {sorted(_EXPERTS)}")
+    return _EXPERTS[task](gym_env)
