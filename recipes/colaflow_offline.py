@@ -22,7 +22,7 @@ from torchrl.record.loggers.csv import CSVLogger
 
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset, dataset_state
-from colaflow.data.windows import WindowIndex, minmax_stats, split_episodes
+from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats, split_episodes
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.registry import build_method
@@ -63,6 +63,9 @@ def build(cfg: DictConfig, dataset: DemoDataset):
     if missing:
         raise KeyError(f"method {cfg.method.id!r} needs {missing}, which dataset {cfg.data.dir} lacks; "
                        "collect it with those modalities")
+    frames, extra = apply_frame_transforms(frames.select(*obs_keys, keys.ACTION, keys.EPISODE),
+                                           method.frame_transforms())
+    obs_keys += extra
     train = WindowIndex(frames, obs_keys, cfg.env.n_obs_steps, shape_meta.horizon, episodes=train_eps)
     val = WindowIndex(frames, obs_keys, cfg.env.n_obs_steps, shape_meta.horizon, episodes=val_eps) if val_eps else None
     return method, train, val

@@ -47,7 +47,7 @@ def train_tiny(dataset: Path, ckpt: Path, method_cfg: dict = TINY_COLAFLOW, step
     """Train a tiny method for a few steps per stage on a real dataset; returns its checkpoint folder."""
     from colaflow import keys
     from colaflow.data.dataset import DemoDataset
-    from colaflow.data.windows import WindowIndex, minmax_stats
+    from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats
     from colaflow.modules.normalizer import MinMaxNormalizer
     from colaflow.policies.base import ShapeMeta
     from colaflow.policies.registry import build_method
@@ -57,7 +57,8 @@ def train_tiny(dataset: Path, ckpt: Path, method_cfg: dict = TINY_COLAFLOW, step
     frames = DemoDataset(dataset).frames
     normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION]))
     method = build_method(method_cfg, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), normalizer)
-    windows = WindowIndex(frames, list(method.obs_keys), 2, 16)
+    frames, extra = apply_frame_transforms(frames, method.frame_transforms())
+    windows = WindowIndex(frames, list(method.obs_keys) + extra, 2, 16)
     run_cfg = {"task": TASK, "method": method_cfg, "seed": 0, "env": {"n_obs_steps": 2}}
     meta = {"modalities": [k for k in method.obs_keys if k in (keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS)]}
     cfg = TrainConfig(steps={s: steps for s in method.stages}, batch_size=4, seed=0)

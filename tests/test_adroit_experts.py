@@ -72,5 +72,7 @@ def test_unknown_task_and_wrong_env_raise() -> None:
         make_adroit_expert("drawer", env)
     with pytest.raises(TypeError, match="AdroitHand"):
         make_adroit_expert("door", gym.make("CartPole-v1"))
+    with pytest.raises(ValueError, match="S_handle"):
+        make_adroit_expert("door", gym.make(GYM_IDS["relocate"]))  # relocate's model has no door
     env.close()
     assert set(TASKS) == set(GYM_IDS)

@@ -89,3 +89,22 @@ def test_bad_train_config_names_the_value():
         TrainConfig(lr=-1.0)
     with pytest.raises(ValueError, match="train.ema_decay"):
         TrainConfig(ema_decay=1.5)
+
+
+def test_held_out_metrics_are_reported(tiny_dataset, tmp_path):
+    from colaflow.data.windows import apply_frame_transforms
+
+    torch.manual_seed(0)
+    f = DemoDataset(tiny_dataset).frames
+    sm = ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2)
+    method = build_method(SMALL, sm, MinMaxNormalizer(minmax_stats(f, [keys.AGENT_POS, keys.ACTION])))
+    f, extra = apply_frame_transforms(f, method.frame_transforms())
+    obs_keys = list(method.obs_keys) + extra
+    train = WindowIndex(f, obs_keys, 2, 16, episodes=[0, 1])
+    val = WindowIndex(f, obs_keys, 2, 16, episodes=[2])
+    run_cfg = {"task": "metaworld/door-open-v3", "method": SMALL, "seed": 0, "env": {"n_obs_steps": 2}}
+    summary = fit(method, train, TrainConfig(steps={"latent": 30, "flow": 2}, batch_size=16, lr=3e-3), tmp_path / "v",
+                  run_cfg, {}, val_windows=val, progress=False)
+    assert 0.0 < summary["latent/val_recon_mse"] < 1.0  # normalised actions in [-1, 1]
+    assert summary["flow/val_chunk_mse"] > 0.0
+    assert summary["latent/samples_per_s"] > 0

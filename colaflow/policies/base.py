@@ -57,6 +57,14 @@ class PolicyMethod(nn.Module):
         """Parameters trained in ``stage`` (others are frozen during it)."""
         return self.parameters()
 
+    def frame_transforms(self) -> list:
+        """Deterministic per-frame transforms run once over the dataset before training (e.g. FPSGroup).
+
+        Their ``out_keys`` join the observation keys of training batches, so the per-step work is
+        done once instead of every step; the chunk policy runs the same transforms at inference.
+        """
+        return []
+
     def begin_stage(self, stage: str, batches: Iterable[TensorDictBase]) -> None:  # noqa: B027
         """Hook run before a stage trains, e.g. to freeze an encoder and fit latent statistics."""
 

@@ -6,6 +6,7 @@ on replay-buffer samples, and as a module of a `TensorDictSequential` policy.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
@@ -32,6 +33,23 @@ def torch_farthest_point_sample(points: torch.Tensor, n: int, start_idx: int = 0
     return idx
 
 
+FPSAMPLE_MAX_BATCH = 16
+"""Up to this many clouds on the CPU, FPS runs in ``fpsample`` (C++, ~10x faster than the torch loop
+at batch 1); larger batches use the vectorised torch loop. Both are exact FPS from point 0 and pick
+the same indices, so training (batched) and inference (batch 1) see the same groups."""
+
+
+def farthest_point_indices(points: torch.Tensor, n: int) -> torch.Tensor:
+    """Exact FPS indices [B, n] from point 0, by ``fpsample`` for small CPU batches, else in torch."""
+    if points.device.type == "cpu" and points.shape[0] <= FPSAMPLE_MAX_BATCH and n <= points.shape[1]:
+        import fpsample
+
+        pts = points.detach().float().numpy()
+        idx = [fpsample.fps_sampling(pts[i], n, start_idx=0).astype("int64") for i in range(pts.shape[0])]
+        return torch.from_numpy(np.stack(idx))
+    return torch_farthest_point_sample(points, n)
+
+
 def fps_group(points: torch.Tensor, n_groups: int = 64, k: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
     """``points`` [..., N, 3] -> centers [..., G, 3] and neighbour offsets [..., G, k, 3].
 
@@ -45,7 +63,7 @@ def fps_group(points: torch.Tensor, n_groups: int = 64, k: int = 16) -> tuple[to
         raise ValueError(f"k={k} neighbours needs at least {k} points, got {num}")
     flat = points.reshape(-1, num, 3)
     rows = torch.arange(flat.shape[0], device=points.device)[:, None]
-    centers = flat[rows, torch_farthest_point_sample(flat, n_groups)]  # [B, G, 3]
+    centers = flat[rows, farthest_point_indices(flat, n_groups)]  # [B, G, 3]
     # exact distances: the matmul shortcut loses ~1e-4 m to cancellation near zero and can misrank
     dist = torch.cdist(centers, flat, compute_mode="donot_use_mm_for_euclid_dist")
     knn = dist.topk(k, dim=-1, largest=False, sorted=True).indices  # [B, G, k]

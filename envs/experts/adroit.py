@@ -166,8 +166,17 @@ def _rot_axis(axis: Sequence[float], angle: float) -> np.ndarray:
 class _Expert:
     """Phase machine base: detects episode resets from simulator time and turns joint targets into actions."""
 
+    NEEDS: tuple[str, ...] = ()  # sites, bodies or joints of the task's model that the controller reads
+
     def __init__(self, gym_env) -> None:
         self.rig = _Rig(gym_env)
+        m = self.rig.m
+        names = {m.site(i).name for i in range(m.nsite)} | {m.body(i).name for i in range(m.nbody)}
+        names |= {m.joint(i).name for i in range(m.njnt)} | set(self.rig.idx)
+        missing = [n for n in self.NEEDS if n not in names]
+        if missing:
+            raise ValueError(f"{type(self).__name__} needs {missing} in the env's model, which lacks them; "
+                             "pass the gymnasium env of the matching AdroitHand<Task>-v1 task")
         self._t_last = np.inf
         self.reset()
 
@@ -204,6 +213,7 @@ class DoorExpert(_Expert):
     its arc, then let go early: the door's momentum swings it fully open while the hand waits clear."""
 
     ARM = ("ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
+    NEEDS = (*ARM, "S_grasp", "S_handle", "latch", "door_hinge")
     GRIP = np.array([0.0, -0.01, 0.0])  # palm site relative to the handle site when gripping
     ABOVE = 0.06
     LATCH_GOAL, LATCH_PULL = 1.55, 1.3  # the latch bolt clears the frame above ~1.3 rad
@@ -308,6 +318,7 @@ class RelocateExpert(_Grasper):
     """Relocate the ball: grasp it from above, lift, and move the palm until the ball sits on the target."""
 
     ARM = ("ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
+    NEEDS = (*ARM, "S_grasp", "Object", "target")
     GRIP = np.array([0.0, -0.02, 0.01])  # the ball sits under the finger roots, in front of the thumb
     CARRY_STEP = 0.04  # slow enough for the weak finger servos to keep the ball
     LIFT = 0.08
@@ -336,6 +347,7 @@ class HammerExpert(_Grasper):
     strike along the nail's axis until it is flush with the board."""
 
     ARM = ("ARRx", "ARRy", "WRJ1", "WRJ0")
+    NEEDS = (*ARM, "S_grasp", "Object", "S_target", "nail_goal")
     GRIP = np.array([0.0, -0.05, 0.015])  # the handle sits under the finger roots
     FLEX = (0.9, 1.5, 1.5)
     GAIN, KD = 4.0, 0.0
@@ -380,8 +392,9 @@ class PenExpert(_Expert):
     """Pen reorientation by posture search (no scripted finger gait reaches it): every ``SEGMENT`` steps,
     simulate holding each posture of a fixed random library (and the current one) for ``HORIZON`` steps on
     a scratch copy of the simulator, and hold the posture that ends with the pen best aligned with the
-    target while staying near its goal position. Deterministic given the state; about 3 s per episode."""
+    target while staying near its goal position. Deterministic given the state; about 4 s per episode."""
 
+    NEEDS = ("object_top", "object_bottom", "target_top", "target_bottom", "eps_ball", "Object")
     LIBRARY, SEGMENT, HORIZON = 64, 25, 25
     DRIFT = 0.04  # pen-to-goal distance (m) tolerated before the score is penalised (success is < 0.075)
 

@@ -2,7 +2,7 @@
 # Any method of the project: method=dp3 | flowpolicy | vqflow | colaflow_nowrist | ...
 # The paper's full protocol: +preset=paper
 defaults:
-  - method: colaflow
+  - method: colaflow_nowrist   # the paper's simulation protocol uses no wrist camera (Table I); method=colaflow adds it
   - _self_
 
 task: metaworld/door-open-v3
@@ -31,8 +31,8 @@ train:
   epochs: {}
   steps:                   # CPU budget of the default run; +preset=paper trains 150 epochs per stage
     latent: 1500
-    flow: 2000
-    main: 2000
+    flow: 1500
+    main: 1500
   grad_clip: 10.0
   checkpoint_every: 500
   log_every: 50
