@@ -4,7 +4,7 @@
 
 Each run is the main job (`recipes/colaflow_offline.py`) with one method swapped, the same dataset,
 steps, seed and evaluation seeds; UNet baselines get the CPU widths (the papers' `down_dims` / 4,
-said beside the table). Finished runs are reused (the recipe resumes). Then `recipes/report.py`
+said beside the table). A run whose results.json exists is reused. Then `recipes/report.py`
 tabulates every results.json and the table is written between markers in docs/benchmarks.md.
 """
 
@@ -42,14 +42,18 @@ def main() -> None:
             out = Path(args.out) / method / task
             cmd = [sys.executable, "recipes/colaflow_offline.py", f"method={method}", f"task={task}", f"out={out}",
                    *cpu_overrides(method), *args.extra]
-            print("+", " ".join(cmd[1:]), flush=True)
-            subprocess.run(cmd, cwd=ROOT, check=True)
+            if (out / "results.json").exists():
+                print(f"= {out}/results.json exists; reusing it", flush=True)
+            else:
+                print("+", " ".join(cmd[1:]), flush=True)
+                subprocess.run(cmd, cwd=ROOT, check=True)
             results.append(str(out / "results.json"))
     report = Path(args.out) / "report"
     table = subprocess.run([sys.executable, "recipes/report.py", *results, "--out", str(report)], cwd=ROOT,
                            check=True, capture_output=True, text=True).stdout
     table = table.split("\nwrote")[0].strip()
-    cmd_line = "python benchmarks/first_comparison.py --tasks " + " ".join(args.tasks) + " --methods " + " ".join(args.methods)
+    cmd_line = ("python benchmarks/first_comparison.py --tasks " + " ".join(args.tasks) + " --methods "
+                + " ".join(args.methods) + " --extra " + " ".join(args.extra))
     text = (f"Command: `{cmd_line}` (one training seed, 0; 50 seeded evaluation episodes per run; "
             "UNet baselines at the CPU widths, the papers' `down_dims` / 4).\n\n" + table)
     doc = ROOT / args.write

@@ -1,7 +1,7 @@
 """Measure the experts' success rates and write them into docs/experts.md.
 
     python recipes/expert_success.py --suite metaworld --episodes 50
-    python recipes/expert_success.py --suite adroit --episodes 50
+    (Adroit: python recipes/adroit_expert_success.py, which writes the `## Adroit` section)
 
 Each task runs `--episodes` episodes seeded `seed0, seed0+1, ...` in a state-only env (nothing is
 rendered; the experts read the raw state) with the env's default episode length (200 steps) unless
@@ -103,9 +103,7 @@ Not measured yet: run `python recipes/expert_success.py --suite metaworld`.
 
 ADROIT_PLACEHOLDER = """## Adroit
 
-Rows for door, hammer, pen and relocate come from `python recipes/expert_success.py --suite adroit`
-once the heuristic experts in `envs/experts/adroit.py` are in place (that section is replaced by the
-command's output).
+Rows for door, hammer, pen and relocate come from `python recipes/adroit_expert_success.py`.
 """
 
 
@@ -122,7 +120,8 @@ def update_doc(path: Path, suite: str, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--suite", choices=sorted(TITLES), default="metaworld")
+    parser.add_argument("--suite", choices=["metaworld"], default="metaworld",
+                        help="Adroit rows come from recipes/adroit_expert_success.py")
     parser.add_argument("--tasks", nargs="*", help="subset of the suite's tasks (default: all)")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--episode-len", type=int, default=EnvConfig().episode_len)
