@@ -151,6 +151,33 @@ class DP3Conditioner(nn.Module):
         return f, f
 
 
+def build_wrist_encoder(c) -> nn.Module | None:
+    """The wrist ResNet-18 of a latent-flow config (``wrist``, ``wrist_weights``, ...), or None."""
+    if not c.wrist:
+        return None
+    from colaflow.modules.resnet import ResNet18Encoder
+
+    return ResNet18Encoder(c.wrist_weights, c.wrist_group_norm, c.wrist_feature_dim)
+
+
+def build_latent_flow(c, sm: ShapeMeta) -> tuple[nn.Module, ConsistencyFlow]:
+    """Point-cloud conditioner and the consistency flow over the K latent tokens.
+
+    Shared by CoLA-Flow and VQ-Flow (same option names): the geometry-aware encoder feeds the
+    local then center FiLM stages; with ``pcd_encoder: dp3`` the DP3 feature feeds both.
+    """
+    if c.pcd_encoder == "geometry":
+        pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels, c.pcd_blocks)
+        center_dim = c.center_dim
+    else:
+        pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)
+        center_dim = c.local_dim
+    cond_dims = {"local": c.local_dim, "center": center_dim, "state": sm.n_obs_steps * sm.agent_pos_dim}
+    velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
+                                 c.time_dim, c.film_hidden)
+    return pcd_encoder, ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha)
+
+
 class ColaFlowMethod(PolicyMethod):
     """CoLA-Flow Policy as a ``PolicyMethod`` (see the module docstring)."""
 
@@ -171,24 +198,10 @@ class ColaFlowMethod(PolicyMethod):
         self.decoder = LatentActionDecoder(sm.action_dim, cfg.latent_dim, sm.horizon // cfg.n_segments,
                                            cfg.dec_hidden_dim, cfg.dec_layers,
                                            cond_dim=cfg.wrist_feature_dim if cfg.wrist else None)
-        self.wrist_encoder = None
-        if cfg.wrist:
-            from colaflow.modules.resnet import ResNet18Encoder
-
-            self.wrist_encoder = ResNet18Encoder(cfg.wrist_weights, cfg.wrist_group_norm, cfg.wrist_feature_dim)
+        self.wrist_encoder = build_wrist_encoder(cfg)
         self.latent_loss = LatentActionLoss(cfg.beta, cfg.smooth_weight)
         # conditioning and flow
-        if cfg.pcd_encoder == "geometry":
-            self.pcd_encoder = PointCloudEncoder(sm.n_obs_steps, cfg.local_dim, cfg.center_dim, cfg.pcd_channels,
-                                                 cfg.pcd_blocks)
-            center_dim = cfg.center_dim
-        else:
-            self.pcd_encoder = DP3Conditioner(sm.n_obs_steps, cfg.local_dim)
-            center_dim = cfg.local_dim
-        cond_dims = {"local": cfg.local_dim, "center": center_dim, "state": sm.n_obs_steps * sm.agent_pos_dim}
-        velocity = LatentVelocityNet(cfg.latent_dim, cfg.n_segments, cond_dims, cfg.vel_hidden_dim, cfg.vel_blocks,
-                                     cfg.time_dim, cfg.film_hidden)
-        self.flow = ConsistencyFlow(velocity, delta=cfg.delta, alpha=cfg.alpha)
+        self.pcd_encoder, self.flow = build_latent_flow(cfg, sm)
         self.flow_loss = ConsistencyFlowLoss(self.flow)
         self.standardizer = LatentStandardizer(self.latent_shape, cfg.latent_min_std)
         self._frozen_vae = False

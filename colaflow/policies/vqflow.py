@@ -29,15 +29,17 @@ from torch import Tensor, nn
 from vector_quantize_pytorch import VectorQuantize
 
 from colaflow import keys
-from colaflow.modules.consistency_flow import ConsistencyFlow
 from colaflow.modules.latent_vae import LatentActionDecoder, LatentStandardizer
 from colaflow.modules.normalizer import MinMaxNormalizer
-from colaflow.modules.pointcloud_encoder import PointCloudEncoder
-from colaflow.modules.velocity_net import LatentVelocityNet
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.latent_action_loss import masked_mse
 from colaflow.policies.base import PolicyMethod, ShapeMeta
-from colaflow.policies.colaflow_method import COND_KEYS, ColaFlowConfig, DP3Conditioner
+from colaflow.policies.colaflow_method import (
+    COND_KEYS,
+    ColaFlowConfig,
+    build_latent_flow,
+    build_wrist_encoder,
+)
 from colaflow.policies.diffusion3d import check_positive, check_stage, config_from_dict
 from colaflow.policies.stages import (
     ConsistencyFlowSample,
@@ -152,22 +154,8 @@ class VQFlowMethod(PolicyMethod):
                                  dead_code_threshold_ratio=c.dead_code_ratio)
         self.decoder = LatentActionDecoder(sm.action_dim, c.latent_dim, seg, c.dec_hidden_dim, c.dec_layers,
                                            cond_dim=c.wrist_feature_dim if c.wrist else None)
-        self.wrist_encoder = None
-        if c.wrist:
-            from colaflow.modules.resnet import ResNet18Encoder
-
-            self.wrist_encoder = ResNet18Encoder(c.wrist_weights, c.wrist_group_norm, c.wrist_feature_dim)
-        if c.pcd_encoder == "geometry":
-            self.pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels,
-                                                 c.pcd_blocks)
-            center_dim = c.center_dim
-        else:
-            self.pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)
-            center_dim = c.local_dim
-        cond_dims = {"local": c.local_dim, "center": center_dim, "state": sm.n_obs_steps * sm.agent_pos_dim}
-        velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
-                                     c.time_dim, c.film_hidden)
-        self.flow = ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha)
+        self.wrist_encoder = build_wrist_encoder(c)
+        self.pcd_encoder, self.flow = build_latent_flow(c, sm)
         self.flow_loss = ConsistencyFlowLoss(self.flow)
         self.standardizer = LatentStandardizer(self.latent_shape, c.latent_min_std)
 
