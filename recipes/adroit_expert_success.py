@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shlex
 import sys
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import gymnasium_robotics
+from expert_success import update_doc  # sibling recipe: one writer of docs/experts.md sections
 
 from envs.experts.adroit import TASKS, make_adroit_expert
 
@@ -28,7 +28,6 @@ gym.register_envs(gymnasium_robotics)
 GYM_IDS = {"door": "AdroitHandDoor-v1", "hammer": "AdroitHandHammer-v1",
            "relocate": "AdroitHandRelocate-v1", "pen": "AdroitHandPen-v1"}
 DOC = Path(__file__).resolve().parents[1] / "docs" / "experts.md"
-DOC_HEAD = "# Expert demonstrations\n\n"
 
 
 def run_episode(env: gym.Env, expert, seed: int) -> tuple[bool, int | None, int]:
@@ -105,17 +104,6 @@ def section(rows: list[dict], command: str, seed0: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def update_doc(path: Path, text: str) -> None:
-    """Replace (or append) the doc's `## Adroit` section, keeping every other section."""
-    doc = path.read_text() if path.exists() else DOC_HEAD
-    pattern = re.compile(r"^## Adroit\n.*?(?=^## |\Z)", re.S | re.M)
-    if pattern.search(doc):
-        doc = pattern.sub(lambda _: text + "\n", doc, count=1)
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text
-    path.write_text(doc.rstrip("\n") + "\n")
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="*", default=list(TASKS), choices=list(TASKS))
@@ -134,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
         rows.append(row)
         print(f"{task:9s} final {row['final_successes']}/{row['episodes']}  any {row['any_successes']}/"
               f"{row['episodes']}  ({row['seconds_per_episode']:.2f} s/episode)", flush=True)
-    update_doc(args.doc, section(rows, command.strip(), args.seed0))
+    update_doc(args.doc, "adroit", section(rows, command.strip(), args.seed0))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))

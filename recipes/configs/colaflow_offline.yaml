@@ -7,7 +7,7 @@ defaults:
 
 task: metaworld/door-open-v3
 seed: 0
-threads: 2                 # torch intra-op threads (fixed, recorded in results)
+threads: 1                 # torch intra-op threads (fixed, recorded in results; eval workers run 1 each)
 out: outputs/${method.id}/${task}/seed${seed}
 
 env:
