@@ -134,3 +134,15 @@ def test_killed_collection_resumes_without_loss_or_duplicates(tmp_path, state_da
     assert resumed["n_episodes"] == 4
     assert resumed["episode_seeds"] == full["episode_seeds"]
     assert resumed["fingerprint"] == full["fingerprint"]
+
+
+def test_empty_dataset_or_split_is_a_clear_error(tiny_dataset):
+    frames = DemoDataset(tiny_dataset).frames
+    with pytest.raises(ValueError, match="no episodes selected"):
+        WindowIndex(frames, [keys.AGENT_POS], 2, 16, episodes=[])
+    with pytest.raises(ValueError, match="episode 7 is not in the dataset"):
+        WindowIndex(frames, [keys.AGENT_POS], 2, 16, episodes=[7])
+    with pytest.raises(ValueError, match="holds no episodes"):
+        split_episodes(0, 0.1)
+    with pytest.raises(KeyError, match="wrist_camera_typo"):
+        WindowIndex(frames, ["wrist_camera_typo"], 2, 16)
