@@ -1,0 +1,277 @@
+"""Demonstration datasets in TorchRL's offline-dataset convention (memmap TED layout).
+
+On disk::
+
+    ROOT/meta.json        format, version, task, env config, episode count, fingerprint, complete
+    ROOT/data/            one memmap TensorDict of all frames (TED: obs keys, action, episode, next/...)
+    ROOT/progress.json    only while collecting: attempts so far (resume state)
+    ROOT/episodes/ep_*/   only while collecting: one memmap folder per accepted episode
+
+Every piece is written to a temporary name and renamed when complete, so a run killed at any
+point leaves whole episodes only, and ``DemoWriter`` resumes from them. ``meta.json`` is the
+last file written: without it the folder is an incomplete dataset, never a usable one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import TensorStorage
+from torchrl.data.datasets.common import BaseDatasetExperienceReplay
+from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
+
+from colaflow import keys
+from colaflow.data.files import resolve_dir, write_dir_atomic, write_json_atomic
+
+FORMAT = "colaflow-demos"
+VERSION = 1
+
+
+class DatasetError(ValueError):
+    """A dataset folder that cannot be used as asked; the message says why and what to do."""
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"{path} is not valid JSON ({err}); the folder is damaged: collect it again") from err
+
+
+def dataset_state(root: str | Path) -> str:
+    """'missing', 'empty', 'complete', 'incomplete' or 'foreign'."""
+    root = Path(root)
+    if not root.exists():
+        return "missing"
+    if (root / "meta.json").exists():
+        meta = _read_json(root / "meta.json")
+        return "complete" if meta.get("format") == FORMAT and meta.get("complete") else "foreign"
+    if (root / "progress.json").exists():
+        return "incomplete" if _read_json(root / "progress.json").get("format") == FORMAT else "foreign"
+    return "empty" if not any(root.iterdir()) else "foreign"
+
+
+def fingerprint(data: TensorDictBase) -> str:
+    """Content hash of a dataset: episode ids, actions and agent positions (order-sensitive)."""
+    h = hashlib.sha256()
+    for key in (keys.EPISODE, keys.ACTION, keys.AGENT_POS):
+        if key in data.keys():
+            h.update(key.encode())
+            h.update(data.get(key).contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+class DemoWriter:
+    """Resumable, crash-safe writer of successful expert episodes.
+
+    Args:
+        root: dataset folder.
+        task: task name, stored and checked on resume.
+        target_episodes: how many accepted episodes make the dataset complete.
+        info: extra metadata (env config, expert, seeds) saved in ``meta.json``.
+        overwrite: replace an existing complete dataset (otherwise that is an error).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        task: str,
+        target_episodes: int,
+        info: Mapping[str, Any] | None = None,
+        overwrite: bool = False,
+    ):
+        if target_episodes < 1:
+            raise DatasetError(f"episodes must be >= 1, got {target_episodes}")
+        self.root = Path(root)
+        self.task = task
+        self.target = target_episodes
+        self.info = dict(info or {})
+        state = dataset_state(self.root)
+        if state == "complete":
+            if not overwrite:
+                raise FileExistsError(
+                    f"{self.root} already holds a complete dataset; pass overwrite=true to replace it "
+                    "or choose another out= folder"
+                )
+            shutil.rmtree(self.root)
+            state = "missing"
+        if state == "foreign":
+            raise DatasetError(
+                f"{self.root} exists and is not a colaflow dataset (no meta.json/progress.json of format "
+                f"{FORMAT!r}); refusing to write into it. Choose an empty or new out= folder"
+            )
+        self.episodes_dir = self.root / "episodes"
+        self.episodes_dir.mkdir(parents=True, exist_ok=True)
+        self.attempts = 0
+        if state == "incomplete":
+            progress = _read_json(self.root / "progress.json")
+            if progress.get("task") != task:
+                raise DatasetError(
+                    f"{self.root} is an unfinished dataset of task {progress.get('task')!r}, not {task!r}; "
+                    "use another out= folder"
+                )
+            self.attempts = int(progress.get("attempts", 0))
+        for tmp in self.episodes_dir.glob(".*"):  # half-written episodes of a killed run
+            shutil.rmtree(tmp, ignore_errors=True)
+        done = self._episode_dirs()
+        if done:
+            last = _read_json(done[-1] / "episode.json")
+            self.attempts = max(self.attempts, int(last["attempt"]) + 1)
+        self._write_progress()
+
+    def _episode_dirs(self) -> list[Path]:
+        return sorted(p for p in self.episodes_dir.glob("ep_*") if (p / "episode.json").exists())
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self._episode_dirs())
+
+    @property
+    def complete(self) -> bool:
+        return self.n_episodes >= self.target
+
+    def _write_progress(self) -> None:
+        write_json_atomic(
+            self.root / "progress.json",
+            {"format": FORMAT, "version": VERSION, "task": self.task, "attempts": self.attempts,
+             "accepted": self.n_episodes, "target": self.target},
+        )
+
+    def add_episode(self, episode: TensorDictBase, *, attempt: int, seed: int) -> None:
+        """Store one accepted episode (batch size [T]) atomically."""
+        index = self.n_episodes
+        if episode.batch_dims != 1 or episode.shape[0] == 0:
+            raise DatasetError(f"an episode must have batch size [T] with T > 0, got {tuple(episode.shape)}")
+        episode = episode.clone()
+        episode.set(keys.EPISODE, torch.full((episode.shape[0],), index, dtype=torch.int64))
+
+        def fill(tmp: Path) -> None:
+            episode.memmap(tmp / "td")
+            (tmp / "episode.json").write_text(json.dumps({"attempt": attempt, "seed": seed, "steps": episode.shape[0]}))
+
+        write_dir_atomic(self.episodes_dir / f"ep_{index:06d}", fill)
+        self.attempts = max(self.attempts, attempt + 1)
+        self._write_progress()
+
+    def record_attempt(self, attempt: int) -> None:
+        """Count a rejected attempt so a resumed run does not retry the same seed."""
+        self.attempts = max(self.attempts, attempt + 1)
+        self._write_progress()
+
+    def finalize(self) -> Path:
+        """Concatenate the episodes into ``data/``, then write ``meta.json`` (the commit point)."""
+        dirs = self._episode_dirs()
+        if len(dirs) < self.target:
+            raise DatasetError(f"only {len(dirs)} of {self.target} episodes collected; cannot finalize yet")
+        eps = [TensorDict.load_memmap(d / "td") for d in dirs[: self.target]]
+        infos = [_read_json(d / "episode.json") for d in dirs[: self.target]]
+        data = torch.cat([e.to_tensordict() for e in eps], 0)
+        def fill(tmp: Path) -> None:
+            data.memmap(tmp / "td")
+
+        write_dir_atomic(self.root / "data", fill)
+        meta = {
+            "format": FORMAT,
+            "version": VERSION,
+            "task": self.task,
+            "complete": True,
+            "n_episodes": len(eps),
+            "n_frames": int(data.shape[0]),
+            "episode_seeds": [i["seed"] for i in infos],
+            "episode_lengths": [i["steps"] for i in infos],
+            "attempts": self.attempts,
+            "fingerprint": fingerprint(data),
+            "keys": sorted(str(k) for k in data.keys(include_nested=True, leaves_only=True)),
+            **self.info,
+        }
+        write_json_atomic(self.root / "meta.json", meta)
+        shutil.rmtree(self.episodes_dir, ignore_errors=True)
+        (self.root / "progress.json").unlink(missing_ok=True)
+        return self.root
+
+
+def load_demo_meta(root: str | Path) -> dict[str, Any]:
+    """Read and validate ``meta.json`` of a complete dataset, with errors that say what to do."""
+    root = Path(root)
+    state = dataset_state(root)
+    if state == "missing":
+        raise FileNotFoundError(f"no dataset at {root}; collect one with `python recipes/collect_demos.py out={root}`")
+    if state == "empty":
+        raise DatasetError(f"{root} is an empty folder, not a dataset; collect one with recipes/collect_demos.py")
+    if state == "incomplete":
+        p = _read_json(root / "progress.json")
+        raise DatasetError(
+            f"{root} is an unfinished dataset ({p.get('accepted')} of {p.get('target')} episodes); rerun "
+            f"`python recipes/collect_demos.py task={p.get('task')} out={root}` to finish it"
+        )
+    if state == "foreign":
+        raise DatasetError(f"{root} is not a colaflow dataset (format {FORMAT!r} v{VERSION} with meta.json)")
+    meta = _read_json(root / "meta.json")
+    if meta.get("version") != VERSION:
+        raise DatasetError(f"{root} has dataset version {meta.get('version')}, this colaflow reads {VERSION}")
+    if meta.get("n_episodes", 0) < 1:
+        raise DatasetError(f"{root} holds no episodes; collect at least one")
+    return meta
+
+
+class DemoDataset(BaseDatasetExperienceReplay):
+    """A complete demonstration dataset as a TorchRL replay buffer over its memmap storage.
+
+    ``sampler`` may be any TorchRL sampler, e.g.
+    ``SliceSampler(slice_len=n_obs_steps + 16, traj_key="episode", strict_length=False)``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        batch_size: int | None = None,
+        sampler: Sampler | None = None,
+        transform=None,
+    ):
+        self._root = Path(root)
+        self.meta = load_demo_meta(self._root)
+        data_dir = resolve_dir(self._root / "data")
+        try:
+            data = TensorDict.load_memmap(data_dir / "td")
+        except Exception as err:  # damaged or truncated memmap folder
+            raise DatasetError(f"{data_dir} cannot be read ({err}); the dataset is damaged: collect it again") from err
+        if data.shape[0] != self.meta["n_frames"]:
+            raise DatasetError(
+                f"{self._root} is truncated: meta.json lists {self.meta['n_frames']} frames, data/ holds "
+                f"{data.shape[0]}; collect it again"
+            )
+        super().__init__(
+            storage=TensorStorage(data),
+            sampler=sampler if sampler is not None else RandomSampler(),
+            batch_size=batch_size,
+            transform=transform,
+        )
+
+    @property
+    def data_path_root(self) -> Path:
+        return self._root
+
+    @property
+    def data_path(self) -> Path:
+        return self._root / "data"
+
+    def _is_downloaded(self) -> bool:
+        return (self._root / "meta.json").exists()
+
+    @property
+    def frames(self) -> TensorDictBase:
+        """All frames as one TensorDict (memmap-backed)."""
+        return self._storage._storage
+
+    def episode_ids(self) -> torch.Tensor:
+        return self.frames.get(keys.EPISODE)
+
