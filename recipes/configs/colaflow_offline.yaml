@@ -30,7 +30,7 @@ train:
   default_epochs: 150
   epochs: {}
   steps:                   # CPU budget of the default run; +preset=paper trains 150 epochs per stage
-    latent: 1500
+    latent: 4000           # the VAE is cheap (~60 steps/s); held-out recon MSE needs the steps
     flow: 1500
     main: 1500
   grad_clip: 10.0

@@ -1,0 +1,48 @@
+"""Held-out metrics of a trained checkpoint on the episodes its run did not train on.
+
+    python benchmarks/heldout_metrics.py outputs/trial1/checkpoint
+
+Rebuilds the run's train/validation split (``data.val_fraction``, ``seed``) from its config and
+reports ``method.validation_metrics`` per stage (CoLA-Flow: stage-1 reconstruction MSE of the
+posterior mean, stage-2 one-step chunk MSE; normalised actions, padded steps excluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from colaflow.data.dataset import DemoDataset
+from colaflow.data.windows import WindowIndex, apply_frame_transforms, split_episodes
+from colaflow.training.checkpoint import load_checkpoint
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint")
+    args = p.parse_args()
+    method, cfg, meta = load_checkpoint(args.checkpoint)
+    if not hasattr(method, "validation_metrics"):
+        raise SystemExit(f"method {meta['method']!r} reports no validation metrics")
+    ds = DemoDataset(cfg["data"]["dir"])
+    if ds.meta["fingerprint"] != meta.get("dataset_fingerprint"):
+        raise SystemExit("the dataset at data.dir is not the one this checkpoint was trained on (fingerprint differs)")
+    _, val_eps = split_episodes(ds.meta["n_episodes"], cfg["data"]["val_fraction"], seed=cfg["seed"])
+    frames, extra = apply_frame_transforms(ds.frames.select(*method.obs_keys, "action", "episode"),
+                                           method.frame_transforms())
+    val = WindowIndex(frames, list(method.obs_keys) + extra, method.shape_meta.n_obs_steps,
+                      method.shape_meta.horizon, episodes=val_eps)
+    out = {"checkpoint": args.checkpoint, "val_episodes": val_eps, "val_windows": len(val)}
+    with torch.no_grad():
+        for stage in method.stages:
+            vals = [method.validation_metrics(stage, b)
+                    for b in val.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
+            for k in vals[0]:
+                out[f"{stage}/{k}"] = sum(v[k] for v in vals) / len(vals)
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
