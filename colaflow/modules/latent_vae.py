@@ -12,6 +12,8 @@ absent (identity), so the decoder reads the latent only.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 from torch import Tensor, nn
 
@@ -135,6 +137,20 @@ class LatentStandardizer(nn.Module):
         self.mean.copy_(mean)
         self.std.copy_(var.sqrt().clamp(min=self.min_std))
         self.fitted.fill_(True)
+
+    @torch.no_grad()
+    def fit_stream(self, latents: Iterable[Tensor]) -> None:
+        """Fit from an iterable of latent batches ``[B, *latent_shape]`` (accumulated in float64)."""
+        total = total_sq = None
+        count = 0
+        for z in latents:
+            z = z.double().reshape(-1, *self.mean.shape)
+            total = z.sum(0) if total is None else total + z.sum(0)
+            total_sq = z.square().sum(0) if total_sq is None else total_sq + z.square().sum(0)
+            count += z.shape[0]
+        if total is None:
+            raise ValueError("fitting the latent statistics needs training batches; got none")
+        self.fit(total.float(), total_sq.float(), count)
 
     def scale(self, z: Tensor) -> Tensor:
         return (z - self.mean) / self.std

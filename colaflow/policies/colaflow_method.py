@@ -357,17 +357,9 @@ class ColaFlowMethod(PolicyMethod):
     @torch.no_grad()
     def fit_latent_stats(self, batches: Iterable[TensorDictBase]) -> None:
         """Per-dimension mean/std of the posterior means of all chunks in ``batches`` (flow targets' scale)."""
-        total = total_sq = None
-        count = 0
-        for batch in batches:
-            chunk = self.normalizer.normalize("action", batch.get(keys.ACTION_CHUNK))
-            mu = self.encoder(chunk)[0].double().reshape(-1, *self.latent_shape)
-            total = mu.sum(0) if total is None else total + mu.sum(0)
-            total_sq = mu.square().sum(0) if total_sq is None else total_sq + mu.square().sum(0)
-            count += mu.shape[0]
-        if total is None:
-            raise ValueError("begin_stage('flow') needs training batches to fit the latent statistics; got none")
-        self.standardizer.fit(total.float(), total_sq.float(), count)
+        self.standardizer.fit_stream(
+            self.encoder(self.normalizer.normalize("action", batch.get(keys.ACTION_CHUNK)))[0] for batch in batches
+        )
 
     def train(self, mode: bool = True) -> ColaFlowMethod:
         super().train(mode)

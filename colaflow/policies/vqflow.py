@@ -256,18 +256,11 @@ class VQFlowMethod(PolicyMethod):
         self.train(self.training)
         if not frozen:
             return
-        total = total_sq = None
-        count = 0
         with torch.no_grad():
-            for batch in batches:
-                q, _ = self.quantized_latent(self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float()))
-                q = q.double()
-                total = q.sum(0) if total is None else total + q.sum(0)
-                total_sq = q.square().sum(0) if total_sq is None else total_sq + q.square().sum(0)
-                count += q.shape[0]
-        if total is None:
-            raise ValueError("begin_stage('main') needs training batches to fit the latent statistics; got none")
-        self.standardizer.fit(total.float(), total_sq.float(), count)
+            self.standardizer.fit_stream(
+                self.quantized_latent(self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float()))[0]
+                for batch in batches
+            )
 
     def train(self, mode: bool = True) -> VQFlowMethod:
         super().train(mode)
