@@ -178,6 +178,28 @@ def build_latent_flow(c, sm: ShapeMeta) -> tuple[nn.Module, ConsistencyFlow]:
     return pcd_encoder, ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha)
 
 
+def latent_flow_obs_stages(method: PolicyMethod, wrist: bool = True, group: bool = True) -> list:
+    """Observation stages of a latent-flow method (CoLA-Flow, VQ-Flow): check, state normalisation,
+    grouping (FPSGroup, skipped when the batch already holds groups), point-cloud and wrist encoders."""
+    from colaflow.transforms.fps_group import FPSGroup
+
+    cfg = method.config
+    wrist = wrist and method.wrist_encoder is not None
+    obs_keys = [k for k in method.obs_keys if wrist or k != keys.WRIST_IMAGE]
+    st: list = [
+        ObservationCheck.from_shape_meta(method.shape_meta, obs_keys),
+        Normalize(method.normalizer, [keys.AGENT_POS], [keys.AGENT_POS_NORM]),
+    ]
+    if cfg.pcd_encoder == "geometry":
+        st += [FPSGroup(cfg.n_groups, cfg.group_size)] if group else []
+        st.append(PointCloudEncode(method.pcd_encoder))
+    else:
+        st.append(PointCloudEncode(method.pcd_encoder, in_keys=[keys.POINT_CLOUD]))
+    if wrist:
+        st.append(WristEncode(method.wrist_encoder))
+    return st
+
+
 class ColaFlowMethod(PolicyMethod):
     """CoLA-Flow Policy as a ``PolicyMethod`` (see the module docstring)."""
 
@@ -215,24 +237,7 @@ class ColaFlowMethod(PolicyMethod):
         return [m for m in (self.encoder, self.decoder, self.wrist_encoder) if m is not None]
 
     def _obs_stages(self, wrist: bool = True, group: bool = True) -> list:
-        """Observation check, state normalisation, grouping (FPSGroup), point-cloud and wrist encoders."""
-        from colaflow.transforms.fps_group import FPSGroup
-
-        cfg = self.config
-        wrist = wrist and self.wrist_encoder is not None
-        obs_keys = [k for k in self.obs_keys if wrist or k != keys.WRIST_IMAGE]
-        st: list = [
-            ObservationCheck.from_shape_meta(self.shape_meta, obs_keys),
-            Normalize(self.normalizer, [keys.AGENT_POS], [keys.AGENT_POS_NORM]),
-        ]
-        if cfg.pcd_encoder == "geometry":
-            st += [FPSGroup(cfg.n_groups, cfg.group_size)] if group else []
-            st.append(PointCloudEncode(self.pcd_encoder))
-        else:
-            st.append(PointCloudEncode(self.pcd_encoder, in_keys=[keys.POINT_CLOUD]))
-        if wrist:
-            st.append(WristEncode(self.wrist_encoder))
-        return st
+        return latent_flow_obs_stages(self, wrist, group)
 
     def frame_transforms(self) -> list:
         """FPSGroup once per dataset frame (exact, deterministic: the same groups as at inference)."""

@@ -39,14 +39,13 @@ from colaflow.policies.colaflow_method import (
     ColaFlowConfig,
     build_latent_flow,
     build_wrist_encoder,
+    latent_flow_obs_stages,
 )
 from colaflow.policies.diffusion3d import check_positive, check_stage, config_from_dict
 from colaflow.policies.stages import (
     ConsistencyFlowSample,
     FiLMDecode,
-    Normalize,
     ObservationCheck,
-    PointCloudEncode,
     Unnormalize,
     WristEncode,
     gather_conditions,
@@ -168,21 +167,7 @@ class VQFlowMethod(PolicyMethod):
         return [m for m in (self.encoder, self.vq, self.decoder, self.wrist_encoder) if m is not None]
 
     def _obs_stages(self, wrist: bool = True, group: bool = True) -> list:
-        from colaflow.transforms.fps_group import FPSGroup
-
-        c = self.config
-        wrist = wrist and self.wrist_encoder is not None
-        obs_keys = [k for k in self.obs_keys if wrist or k != keys.WRIST_IMAGE]
-        st: list = [ObservationCheck.from_shape_meta(self.shape_meta, obs_keys),
-                    Normalize(self.normalizer, [keys.AGENT_POS], [keys.AGENT_POS_NORM])]
-        if c.pcd_encoder == "geometry":
-            st += [FPSGroup(c.n_groups, c.group_size)] if group else []
-            st.append(PointCloudEncode(self.pcd_encoder))
-        else:
-            st.append(PointCloudEncode(self.pcd_encoder, in_keys=[keys.POINT_CLOUD]))
-        if wrist:
-            st.append(WristEncode(self.wrist_encoder))
-        return st
+        return latent_flow_obs_stages(self, wrist, group)
 
     def chunk_policy(self, seed: int | None = None, steps: int | None = None) -> TensorDictSequential:
         """Raw observations -> ``action_chunk``: check, normalise, group, encode, flow sample, snap to the
