@@ -45,3 +45,11 @@ def test_load_policy_refuses_a_checkpoint_for_another_action_size(tiny_checkpoin
     with pytest.raises(CheckpointError, match="4-dim actions but the env takes"):
         colaflow.load_policy(tiny_checkpoint, env=env)
     env.close()
+
+
+def test_sample_steps_reaches_the_flow_sampler(tiny_checkpoint):
+    from colaflow.policies.stages import ConsistencyFlowSample
+
+    policy = colaflow.load_policy(tiny_checkpoint, sample_steps=3)
+    samplers = [m for m in policy.chunk_policy.module if isinstance(m, ConsistencyFlowSample)]
+    assert len(samplers) == 1 and samplers[0].steps == 3
