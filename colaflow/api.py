@@ -5,6 +5,7 @@ from __future__ import annotations
 import inspect
 from pathlib import Path
 
+from colaflow.policies.action_clip import ActionClip, with_action_clip
 from colaflow.policies.executor import ChunkExecutor
 from colaflow.training.checkpoint import check_compatible, load_checkpoint, read_meta
 
@@ -15,10 +16,14 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     With ``env`` the checkpoint's action size is checked against the env's action spec. The
     env must come from ``envs.make_env(task, n_obs_steps=...)`` with the checkpoint's
     ``env.n_obs_steps`` (``policy_env_kwargs`` returns them).
+
+    The chunk policy's last stage is an ``ActionClip`` to the action box of ``env``'s spec, or,
+    without ``env``, of the spec recorded in the checkpoint's ``meta.json`` (``action_spec``), so
+    every action it returns is inside the spec (docs/reliability.md).
     """
+    if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
+        check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
     method, cfg, meta = load_checkpoint(checkpoint_dir)
-    if env is not None:
-        check_compatible(meta, action_dim=int(env.action_spec.shape[-1]))
     kwargs = {"seed": seed}
     if sample_steps is not None:
         if "steps" not in inspect.signature(method.chunk_policy).parameters:
@@ -29,6 +34,14 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         kwargs["steps"] = sample_steps
     chunk = method.chunk_policy(**kwargs)
     sm = method.shape_meta
+    if env is not None:
+        clip = ActionClip.from_spec(env.action_spec, count_steps=sm.n_action_steps)
+    elif "action_spec" in meta:
+        clip = ActionClip.from_bounds(meta["action_spec"], count_steps=sm.n_action_steps)
+    else:
+        clip = None  # a checkpoint written before action bounds were recorded, loaded without an env
+    if clip is not None and clip.bounded:
+        chunk = with_action_clip(chunk, clip)
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=sm.n_action_steps)
 
 

@@ -9,7 +9,9 @@ On disk::
 
 Every piece is written to a temporary name and renamed when complete, so a run killed at any
 point leaves whole episodes only, and ``DemoWriter`` resumes from them. ``meta.json`` is the
-last file written: without it the folder is an incomplete dataset, never a usable one.
+last file written: without it the folder is an incomplete dataset, never a usable one. It lists
+every file of ``data/`` with its size and SHA-256; ``DemoDataset`` opens the memmaps read-only
+and refuses a dataset whose files, sizes, checksums or fingerprint differ (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -28,14 +30,23 @@ from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
 from colaflow import keys
-from colaflow.data.files import resolve_dir, write_dir_atomic, write_json_atomic
+from colaflow.data.files import existing_dir, write_dir_atomic, write_json_atomic
+from colaflow.errors import ColaflowError
 
 FORMAT = "colaflow-demos"
 VERSION = 1
 
 
-class DatasetError(ValueError):
+class DatasetError(ColaflowError, ValueError):
     """A dataset folder that cannot be used as asked; the message says why and what to do."""
+
+
+class DatasetExistsError(DatasetError, FileExistsError):
+    """A complete dataset is already where a new one would be written."""
+
+
+class DatasetMissingError(DatasetError, FileNotFoundError):
+    """No dataset where one was expected."""
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -68,6 +79,60 @@ def fingerprint(data: TensorDictBase) -> str:
     return h.hexdigest()[:16]
 
 
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_manifest(folder: Path) -> dict[str, dict[str, Any]]:
+    """``{relative path: {bytes, sha256}}`` of every file under ``folder``."""
+    return {
+        str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def _memmap_sizes(td_dir: Path) -> dict[Path, int]:
+    """Expected byte size of every ``*.memmap`` file, from the shapes and dtypes in tensordict's meta.json."""
+    sizes: dict[Path, int] = {}
+    for meta_file in td_dir.rglob("meta.json"):
+        for name, info in _read_json(meta_file).items():
+            if isinstance(info, dict) and "shape" in info and "dtype" in info:
+                dtype = getattr(torch, str(info["dtype"]).removeprefix("torch."), None)
+                if isinstance(dtype, torch.dtype):
+                    numel = 1
+                    for d in info["shape"]:
+                        numel *= int(d)
+                    sizes[meta_file.parent / f"{name}.memmap"] = numel * dtype.itemsize
+    return sizes
+
+
+def verify_files(data_dir: Path, manifest: Mapping[str, Mapping[str, Any]] | None) -> None:
+    """Refuse missing, resized or changed files of ``data_dir`` (before anything maps them).
+
+    Sizes are checked against the shapes tensordict recorded (every dataset) and against
+    ``manifest`` (datasets written with one), then the manifest's SHA-256 of each file.
+    """
+    again = "the dataset is damaged: collect it again (recipes/collect_demos.py) or restore the file"
+    for path, expected in _memmap_sizes(data_dir / "td").items():
+        if not path.exists():
+            raise DatasetError(f"{path} is missing; {again}")
+        if path.stat().st_size != expected:
+            raise DatasetError(f"{path} holds {path.stat().st_size} bytes, its shape needs {expected}; {again}")
+    for rel, info in (manifest or {}).items():
+        path = data_dir / rel
+        if not path.exists():
+            raise DatasetError(f"{path} is missing; {again}")
+        if path.stat().st_size != info["bytes"]:
+            raise DatasetError(f"{path} holds {path.stat().st_size} bytes, meta.json lists {info['bytes']}; {again}")
+        if _sha256(path) != info["sha256"]:
+            raise DatasetError(f"{path} does not match its checksum in meta.json; {again}")
+
+
 class DemoWriter:
     """Resumable, crash-safe writer of successful expert episodes.
 
@@ -97,7 +162,7 @@ class DemoWriter:
         state = dataset_state(self.root)
         if state == "complete":
             if not overwrite:
-                raise FileExistsError(
+                raise DatasetExistsError(
                     f"{self.root} already holds a complete dataset; pass overwrite=true to replace it "
                     "or choose another out= folder"
                 )
@@ -130,6 +195,12 @@ class DemoWriter:
     def _episode_dirs(self) -> list[Path]:
         return sorted(p for p in self.episodes_dir.glob("ep_*") if (p / "episode.json").exists())
 
+    def _next_name(self) -> str:
+        """A name after every existing episode folder: a deleted episode leaves a gap that is never
+        reused, so no accepted episode is overwritten; ``finalize`` numbers the episodes 0..n-1."""
+        taken = [int(p.name[3:]) for p in self.episodes_dir.glob("ep_*") if p.name[3:].isdigit()]
+        return f"ep_{max(taken, default=-1) + 1:06d}"
+
     @property
     def n_episodes(self) -> int:
         return len(self._episode_dirs())
@@ -146,18 +217,18 @@ class DemoWriter:
         )
 
     def add_episode(self, episode: TensorDictBase, *, attempt: int, seed: int) -> None:
-        """Store one accepted episode (batch size [T]) atomically."""
-        index = self.n_episodes
+        """Store one accepted episode (batch size [T]) atomically, under a new folder name."""
         if episode.batch_dims != 1 or episode.shape[0] == 0:
             raise DatasetError(f"an episode must have batch size [T] with T > 0, got {tuple(episode.shape)}")
+        name = self._next_name()
         episode = episode.clone()
-        episode.set(keys.EPISODE, torch.full((episode.shape[0],), index, dtype=torch.int64))
+        episode.set(keys.EPISODE, torch.full((episode.shape[0],), int(name[3:]), dtype=torch.int64))
 
         def fill(tmp: Path) -> None:
             episode.memmap(tmp / "td")
             (tmp / "episode.json").write_text(json.dumps({"attempt": attempt, "seed": seed, "steps": episode.shape[0]}))
 
-        write_dir_atomic(self.episodes_dir / f"ep_{index:06d}", fill)
+        write_dir_atomic(self.episodes_dir / name, fill)
         self.attempts = max(self.attempts, attempt + 1)
         self._write_progress()
 
@@ -171,9 +242,12 @@ class DemoWriter:
         dirs = self._episode_dirs()
         if len(dirs) < self.target:
             raise DatasetError(f"only {len(dirs)} of {self.target} episodes collected; cannot finalize yet")
-        eps = [TensorDict.load_memmap(d / "td") for d in dirs[: self.target]]
+        eps = [TensorDict.load_memmap(d / "td", mode="r").to_tensordict() for d in dirs[: self.target]]
         infos = [_read_json(d / "episode.json") for d in dirs[: self.target]]
-        data = torch.cat([e.to_tensordict() for e in eps], 0)
+        for i, e in enumerate(eps):  # episode ids 0..n-1 in folder order, whatever gaps the folders have
+            e.set(keys.EPISODE, torch.full((e.shape[0],), i, dtype=torch.int64))
+        data = torch.cat(eps, 0)
+
         def fill(tmp: Path) -> None:
             data.memmap(tmp / "td")
 
@@ -190,6 +264,7 @@ class DemoWriter:
             "attempts": self.attempts,
             "fingerprint": fingerprint(data),
             "keys": sorted(str(k) for k in data.keys(include_nested=True, leaves_only=True)),
+            "files": file_manifest(self.root / "data"),
             **self.info,
         }
         write_json_atomic(self.root / "meta.json", meta)
@@ -203,7 +278,7 @@ def load_demo_meta(root: str | Path) -> dict[str, Any]:
     root = Path(root)
     state = dataset_state(root)
     if state == "missing":
-        raise FileNotFoundError(f"no dataset at {root}; collect one with `python recipes/collect_demos.py out={root}`")
+        raise DatasetMissingError(f"no dataset at {root}; collect one with `python recipes/collect_demos.py out={root}`")
     if state == "empty":
         raise DatasetError(f"{root} is an empty folder, not a dataset; collect one with recipes/collect_demos.py")
     if state == "incomplete":
@@ -239,15 +314,21 @@ class DemoDataset(BaseDatasetExperienceReplay):
     ):
         self._root = Path(root)
         self.meta = load_demo_meta(self._root)
-        data_dir = resolve_dir(self._root / "data")
+        data_dir = existing_dir(self._root / "data")
+        verify_files(data_dir, self.meta.get("files"))
         try:
-            data = TensorDict.load_memmap(data_dir / "td")
+            data = TensorDict.load_memmap(data_dir / "td", mode="r")  # copy-on-write: the files never change
         except Exception as err:  # damaged or truncated memmap folder
             raise DatasetError(f"{data_dir} cannot be read ({err}); the dataset is damaged: collect it again") from err
         if data.shape[0] != self.meta["n_frames"]:
             raise DatasetError(
                 f"{self._root} is truncated: meta.json lists {self.meta['n_frames']} frames, data/ holds "
                 f"{data.shape[0]}; collect it again"
+            )
+        if fingerprint(data) != self.meta.get("fingerprint"):
+            raise DatasetError(
+                f"{data_dir} does not match the fingerprint in {self._root / 'meta.json'} (episodes, actions or "
+                "agent positions changed); the dataset is damaged: collect it again"
             )
         super().__init__(
             storage=TensorStorage(data),

@@ -31,9 +31,10 @@ def write_dir_atomic(path: str | Path, fill: Callable[[Path], None]) -> None:
     """Build a folder with ``fill(tmp_dir)`` beside ``path``, then swap it in.
 
     The previous folder (if any) is kept as ``<path>.old`` until the new one is in place, so
-    a crash leaves either the old or the new folder whole; ``resolve_dir`` recovers it.
+    a crash leaves either the old or the new folder whole. Readers find the survivor with
+    ``existing_dir`` (read-only); this writer is the one that moves ``.old`` back (``recover_dir``).
     """
-    path = Path(path)
+    path = recover_dir(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     old = path.with_name(path.name + ".old")
@@ -51,8 +52,16 @@ def write_dir_atomic(path: str | Path, fill: Callable[[Path], None]) -> None:
         raise
 
 
-def resolve_dir(path: str | Path) -> Path:
-    """Return ``path``, or its ``.old`` copy when a crash happened between the two renames."""
+def existing_dir(path: str | Path) -> Path:
+    """The folder to read for ``path``: itself, or its ``.old`` copy when a write was interrupted
+    between the two renames of ``write_dir_atomic``. Changes nothing on disk."""
+    path = Path(path)
+    old = path.with_name(path.name + ".old")
+    return old if not path.exists() and old.exists() else path
+
+
+def recover_dir(path: str | Path) -> Path:
+    """Writer side of ``existing_dir``: move an interrupted write's ``.old`` copy back to ``path``."""
     path = Path(path)
     old = path.with_name(path.name + ".old")
     if not path.exists() and old.exists():

@@ -193,13 +193,11 @@ def evaluate_checkpoint(
     """Evaluate a checkpoint folder on its own task (or ``task``); results go to ``out_dir``
     (default: ``eval/`` beside the checkpoint). ``kwargs`` go to `run_evaluation`."""
     import colaflow
-    from colaflow.training.checkpoint import read_meta
+    from colaflow.training.checkpoint import read_config, read_meta
 
     ckpt = str(Path(checkpoint))
     meta = read_meta(ckpt)
-    from omegaconf import OmegaConf
-
-    cfg = OmegaConf.to_container(OmegaConf.load(Path(ckpt) / "config.yaml"), resolve=True)
+    cfg = read_config(ckpt)  # interpolations resolved: results.json never holds a ``${...}``
     env_kwargs = colaflow.policy_env_kwargs(ckpt)
     ckpt_task = env_kwargs.pop("task")
     train_env = cfg.get("env") or {}

@@ -80,6 +80,8 @@ def build_results(
                 "jerk_phys": s.get("jerk_phys"),
                 "success_steps": e.success_steps,
                 "chunk_latency_ms": [round(t, 4) for t in e.chunk_latency_ms],
+                "clipped_actions": e.clipped_actions,
+                "counted_actions": e.counted_actions,
             }
         )
     return _clean(
@@ -160,6 +162,10 @@ def _fmt(x: float | None, spec: str = ".1f") -> str:
     return "n/a" if x is None else format(x, spec)
 
 
+def _pct(x: float | None) -> str:
+    return "n/a (no ActionClip stage)" if x is None else f"{100.0 * x:.2f} %"
+
+
 def summary_line(doc: Mapping[str, Any]) -> str:
     """One line: method, task, success, latency, smoothness, time."""
     a = doc["aggregated"]
@@ -194,6 +200,7 @@ def summary_table(doc: Mapping[str, Any]) -> str:
         ),
         ("mean sq. jerk (env units/s^3)^2", _fmt(a.get("jerk_phys_mean"), ".3g")),
         ("steps mean", _fmt(a.get("steps_mean"))),
+        ("actions clipped to the spec", _pct(a.get("action_clip_fraction"))),
         ("threads", str(doc.get("settings", {}).get("threads", "n/a"))),
         ("eval time", f"{_fmt(a['eval_s'])} s"),
     ]

@@ -47,6 +47,7 @@ from colaflow.eval.latency import (
 )
 from colaflow.eval.metrics import MIN_STEPS, smoothness
 from colaflow.eval.video import FrameSource
+from colaflow.policies.action_clip import clip_counts, reset_clip_counts
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 SuccessMode = Literal["any", "final"]
@@ -66,6 +67,8 @@ class EpisodeRecord:
     success_steps: list[int] = field(default_factory=list)  # steps (1-based) whose success flag was set
     frames: np.ndarray | None = None  # [steps + 1, H, W, 3] uint8 when recorded
     observations: list[TensorDictBase] | None = None  # recorded chunk-policy inputs (first episode)
+    clipped_actions: int | None = None  # actions the policy's ActionClip stage had to clip (None: no such stage)
+    counted_actions: int | None = None  # actions that stage saw (the executed part of each chunk)
 
 
 def env_control_dt(env: EnvBase) -> float:
@@ -177,6 +180,7 @@ class EpisodeRunner:
         """Play the episode of ``seed`` to its end (done or ``max_steps``)."""
         seed = int(seed)
         seed_everything(seed, self.policy)
+        reset_clip_counts(self.policy)
         self.env.set_seed(seed)
         times: list[float] = []
         observations: list[TensorDictBase] | None = [] if record_obs else None
@@ -198,6 +202,7 @@ class EpisodeRunner:
                 td = step_mdp(td, keep_other=True)
         acts = np.stack(actions).astype(np.float32)
         success = any(flags) if self.success_mode == "any" else flags[-1]
+        clipped, counted = clip_counts(self.policy) or (None, None)
         score = None
         if len(acts) >= MIN_STEPS:
             score = smoothness(acts, self.action_low, self.action_high, fs=1.0 / self.control_dt)
@@ -211,6 +216,8 @@ class EpisodeRunner:
             success_steps=[i + 1 for i, f in enumerate(flags) if f],
             frames=np.stack(frames) if frames is not None else None,
             observations=observations,
+            clipped_actions=clipped,
+            counted_actions=counted,
         )
 
     def _act(self, td: TensorDictBase, timer: _CallTimes) -> TensorDictBase:
@@ -384,6 +391,9 @@ class EvalResult:
             return float(np.mean([s[name] for s in scores])) if scores else None
 
         smooth = [s["smoothness"] for s in scores]
+        counted = [e for e in self.episodes if e.counted_actions]
+        clip_fraction = (sum(e.clipped_actions for e in counted) / sum(e.counted_actions for e in counted)
+                         if counted else None)
         lat, pcd, roll = self.latency or {}, self.pcd_latency or {}, self.rollout_latency or {}
         return {
             "pc_success": 100.0 * self.success_rate,
@@ -403,6 +413,7 @@ class EvalResult:
             "pcd_latency_ms_p95": pcd.get("p95_ms"),
             "rollout_latency_ms_median": roll.get("median_ms"),
             "rollout_latency_ms_p95": roll.get("p95_ms"),
+            "action_clip_fraction": clip_fraction,
         }
 
     def to_json(self, **meta: Any) -> dict[str, Any]:

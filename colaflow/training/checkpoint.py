@@ -9,6 +9,8 @@
     CKPT/train_state/         live weights, EMA, optimizer, RNG and step, for resuming
 
 Nothing here is unpickled on load: tensors come from safetensors, the rest from JSON/YAML.
+Reading never changes the folder (an interrupted write's ``.old`` copy is read in place; the
+writer recovers it), and a damaged or mismatched file is a ``CheckpointError`` naming the file.
 """
 
 from __future__ import annotations
@@ -20,10 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import OmegaConf
+import yaml
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from safetensors.torch import load_file, save_file
 
-from colaflow.data.files import resolve_dir, write_dir_atomic
+from colaflow.data.files import existing_dir, write_dir_atomic
+from colaflow.errors import ColaflowError
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import PolicyMethod, ShapeMeta
 from colaflow.policies.registry import build_method
@@ -32,8 +36,60 @@ CHECKPOINT_FORMAT = "colaflow-checkpoint"
 CHECKPOINT_VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ColaflowError, ValueError):
     """A checkpoint that cannot be used as asked; the message says why."""
+
+
+DAMAGED = "the checkpoint is damaged or was edited: train again, or copy the checkpoint folder again"
+
+
+def _load_tensors(file: Path) -> dict[str, torch.Tensor]:
+    """``load_file`` with a ``CheckpointError`` naming the file (missing, truncated, not safetensors)."""
+    if not file.exists():
+        raise CheckpointError(f"{file} is missing; {DAMAGED}")
+    try:
+        return load_file(str(file))
+    except Exception as err:  # safetensors raises its own error type for a bad header or a short file
+        raise CheckpointError(f"{file} is not a readable safetensors file ({err}); {DAMAGED}") from err
+
+
+def _decode_interpolated(node: DictConfig | ListConfig, resolved: Any) -> Any:
+    """Interpolated leaves resolve to strings (``${oc.env:SEED}`` -> '3'): parse those as YAML
+    scalars, as the value would have been read had it been written in the file."""
+    items = node.items() if isinstance(node, DictConfig) else enumerate(node)
+    for key, _ in items:
+        child = node._get_node(key)
+        value = resolved[key]
+        if isinstance(child, (DictConfig, ListConfig)) and not OmegaConf.is_interpolation(node, key):
+            _decode_interpolated(child, value)
+        elif OmegaConf.is_interpolation(node, key) and isinstance(value, str):
+            try:
+                parsed = yaml.safe_load(value)
+            except yaml.YAMLError:
+                continue
+            if parsed is None or isinstance(parsed, (bool, int, float)):
+                resolved[key] = parsed
+    return resolved
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    """``config.yaml`` of a checkpoint as a plain dict with every interpolation resolved.
+
+    A file edited by hand may hold ``${...}`` interpolations (``${oc.env:VAR}``); they are resolved
+    here, once, so no caller sees or stores an unresolved value. An interpolation that cannot be
+    resolved is a ``CheckpointError`` naming the file.
+    """
+    file = existing_dir(path) / "config.yaml"
+    if not file.exists():
+        raise CheckpointError(f"{file} is missing; {DAMAGED}")
+    try:
+        node = OmegaConf.load(file)
+        resolved = OmegaConf.to_container(node, resolve=True, throw_on_missing=True)
+    except Exception as err:  # YAML syntax, unknown resolver, unset environment variable, missing value
+        raise CheckpointError(f"{file} cannot be read or resolved ({err}); fix the edited value or {DAMAGED}") from err
+    if not isinstance(resolved, dict):
+        raise CheckpointError(f"{file} does not hold a mapping; {DAMAGED}")
+    return _decode_interpolated(node, resolved)
 
 
 def _tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -127,16 +183,25 @@ def save_checkpoint(
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:
-    path = resolve_dir(path)
+    """``meta.json`` of a checkpoint folder, checked for format and version (reads only)."""
+    path = existing_dir(path)
     if not (path / "meta.json").exists():
         raise CheckpointError(
             f"{path} is not a colaflow checkpoint (no meta.json); point checkpoint= at a folder written by training"
         )
-    meta = json.loads((path / "meta.json").read_text())
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{path / 'meta.json'} is not valid JSON ({err}); {DAMAGED}") from err
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path / 'meta.json'} does not hold a JSON object; {DAMAGED}")
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} has format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
     if meta.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} is checkpoint version {meta.get('version')}; this colaflow reads {CHECKPOINT_VERSION}")
+    missing = [k for k in ("method", "method_name", "shape_meta", "normalizer_keys") if k not in meta]
+    if missing:
+        raise CheckpointError(f"{path / 'meta.json'} lacks {missing}; {DAMAGED}")
     return meta
 
 
@@ -154,15 +219,35 @@ def check_compatible(meta: dict[str, Any], *, method: str | None = None, task: s
 
 
 def build_from_checkpoint(path: str | Path) -> tuple[PolicyMethod, dict[str, Any], dict[str, Any]]:
-    """Rebuild the method from ``config.yaml`` + ``meta.json`` and load ``model.safetensors``."""
-    path = resolve_dir(path)
+    """Rebuild the method from ``config.yaml`` + ``meta.json`` and load ``model.safetensors``.
+
+    The weights' shapes are compared with the method that ``meta.json`` describes before they are
+    loaded, so an edited or mixed-up file is a ``CheckpointError`` naming it, not a torch error.
+    """
+    path = existing_dir(path)
     meta = read_meta(path)
-    cfg = OmegaConf.to_container(OmegaConf.load(path / "config.yaml"), resolve=True)
-    weights = load_file(str(path / "model.safetensors"))
+    cfg = read_config(path)
+    file = path / "model.safetensors"
+    weights = _load_tensors(file)
     normalizer = MinMaxNormalizer()
     for key in meta["normalizer_keys"]:
+        if f"normalizer.{key}__min" not in weights or f"normalizer.{key}__max" not in weights:
+            raise CheckpointError(f"{file} lacks the normaliser statistics of {key!r} listed in meta.json; {DAMAGED}")
         normalizer.set_stats(key, weights[f"normalizer.{key}__min"], weights[f"normalizer.{key}__max"])
-    method = build_method(cfg["method"], ShapeMeta(**meta["shape_meta"]), normalizer)
+    try:
+        method = build_method(cfg["method"], ShapeMeta(**meta["shape_meta"]), normalizer)
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(
+            f"{path} describes a method that cannot be built ({err}); check meta.json and config.yaml, or {DAMAGED}"
+        ) from err
+    expected = method.state_dict()
+    wrong = [f"{k} {list(v.shape)} (meta.json/config.yaml need {list(expected[k].shape)})"
+             for k, v in weights.items() if k in expected and expected[k].shape != v.shape]
+    if wrong:
+        raise CheckpointError(
+            f"{file} does not fit the method that meta.json describes (shape_meta {meta['shape_meta']}): "
+            f"{wrong[:3]}; {DAMAGED}"
+        )
     missing, unexpected = method.load_state_dict(weights, strict=False)
     if missing or unexpected:
         raise CheckpointError(
@@ -179,16 +264,20 @@ def load_checkpoint(path: str | Path) -> tuple[PolicyMethod, dict[str, Any], dic
 
 
 def load_train_state(path: str | Path) -> dict[str, Any] | None:
-    path = resolve_dir(path)
+    """The resumable train state of a checkpoint folder, None when it has none (reads only)."""
+    path = existing_dir(path)
     ts = path / "train_state"
     if not (ts / "state.json").exists():
         return None
-    state = json.loads((ts / "state.json").read_text())
+    try:
+        state = json.loads((ts / "state.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{ts / 'state.json'} is not valid JSON ({err}); {DAMAGED}") from err
     return {
-        "live": load_file(str(ts / "live.safetensors")),
-        "ema": {k: v for k, v in load_file(str(ts / "ema.safetensors")).items() if k != "empty"},
-        "optimizer": ({k: v for k, v in load_file(str(ts / "optimizer.safetensors")).items() if k != "empty"},
+        "live": _load_tensors(ts / "live.safetensors"),
+        "ema": {k: v for k, v in _load_tensors(ts / "ema.safetensors").items() if k != "empty"},
+        "optimizer": ({k: v for k, v in _load_tensors(ts / "optimizer.safetensors").items() if k != "empty"},
                       state.pop("optimizer")),
-        "rng": load_file(str(ts / "rng.safetensors")),
+        "rng": _load_tensors(ts / "rng.safetensors"),
         "progress": state,
     }
