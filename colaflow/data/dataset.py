@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -356,3 +356,24 @@ class DemoDataset(BaseDatasetExperienceReplay):
     def episode_ids(self) -> torch.Tensor:
         return self.frames.get(keys.EPISODE)
 
+
+
+def check_dataset_for_run(root: str | Path, meta: Mapping[str, Any], *, task: str, episodes: int,
+                          obs_keys: Sequence[str] = ()) -> None:
+    """Refuse a dataset that is not the one a run asks for: another task, another episode count,
+    or without an observation key the method reads. The message names the mismatch and the fix."""
+    fix = "point data.dir= at a dataset of this run, or collect one (recipes/collect_demos.py)"
+    if meta.get("task") != task:
+        raise DatasetError(f"data.dir={root} holds demonstrations of {meta.get('task')!r}, but task={task!r}; {fix}")
+    if meta.get("n_episodes") != episodes:
+        raise DatasetError(
+            f"data.dir={root} holds {meta.get('n_episodes')} episodes, but data.episodes={episodes}; set "
+            f"data.episodes={meta.get('n_episodes')} to use them all, or {fix}"
+        )
+    stored = {str(k) for k in meta.get("keys", [])}
+    missing = [k for k in obs_keys if k not in stored]
+    if missing:
+        raise DatasetError(
+            f"data.dir={root} has no {missing} (it holds {sorted(k for k in stored if not k.startswith('('))}), "
+            f"which the method reads; collect with those modalities, or {fix}"
+        )

@@ -184,9 +184,9 @@ def fit(
                         for b in val_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
             for k in vals[0] if vals else []:
                 summary[f"{stage}/val_{k}"] = float(sum(v[k] for v in vals) / len(vals))
-        if logger is not None:
+        if logger is not None:  # the stage's figures; its final losses were logged at its last step
             for k, v in summary.items():
-                if k.startswith(stage):
+                if k.startswith(f"{stage}/") and k.removeprefix(f"{stage}/") not in last:
                     logger.log_scalar(k, v, step=global_step)
         _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si + 1, 0), False)
     return summary

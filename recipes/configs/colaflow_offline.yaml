@@ -4,6 +4,7 @@
 defaults:
   - method: colaflow_nowrist   # the paper's simulation protocol uses no wrist camera (Table I); method=colaflow adds it
   - _self_
+  - override hydra/job_logging: stdout   # no log file: hydra makes no folder before the settings are checked
 
 task: metaworld/door-open-v3
 seed: 0
@@ -48,7 +49,7 @@ eval:
 
 hydra:
   run:
-    dir: ${out}/hydra
+    dir: .                 # nothing is created before validation (docs/reliability.md); out= is locked by the run
   output_subdir: null
   job:
     chdir: false

@@ -1,0 +1,106 @@
+"""Resume only the same run: compare a checkpoint's config and dataset with the run about to start.
+
+Training resumes from ``OUT/checkpoint`` when it exists. That is right only when the run is the
+same one: the same settings (method, env, data split, optimisation, seed) and the same dataset
+(its fingerprint). ``check_resume`` refuses anything else with the keys that differ and how to
+start fresh. The step budget is the one thing that may change: a stage that has not finished
+trains to the new budget (the result equals an uninterrupted run with that budget, since the
+batches come from the same seeded streams); a finished stage cannot be extended or cut exactly
+(its EMA weights replaced the live ones and later stages were trained on it), so that is refused
+too (docs/reliability.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from colaflow.errors import ColaflowError
+from colaflow.training.checkpoint import read_config, read_meta
+
+NOT_COMPARED = ("out", "threads", "eval", "hydra", "train.resume", "train.checkpoint_every", "train.log_every",
+                "data.dir", "data.overwrite", "data.max_attempts", "data.seed0", "data.episodes")
+"""Settings that do not change what training computes (the dataset itself is compared by fingerprint)."""
+BUDGET = ("train.steps", "train.epochs", "train.default_epochs")
+"""Settings that set the step budget of each stage, compared as per-stage step counts."""
+
+
+class ResumeError(ColaflowError):
+    """The checkpoint in ``out=`` belongs to another run; the message names the differences."""
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping) and v:
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _skipped(key: str) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in NOT_COMPARED + BUDGET)
+
+
+def config_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """``key: old -> new`` for every compared setting that differs."""
+    a, b = _flatten(old), _flatten(new)
+    return [f"{k}: {a.get(k, '<unset>')!r} -> {b.get(k, '<unset>')!r}"
+            for k in sorted(set(a) | set(b)) if not _skipped(k) and a.get(k) != b.get(k)]
+
+
+def check_resume(
+    ckpt_dir: str | Path,
+    run_cfg: Mapping[str, Any],
+    dataset_fingerprint: str,
+    stage_steps: Callable[[Mapping[str, Any]], Mapping[str, int]],
+) -> str | None:
+    """Refuse to resume ``ckpt_dir`` for another run; say what happens when it may resume.
+
+    Args:
+        ckpt_dir: the run's checkpoint folder (absent: a fresh run, nothing to compare).
+        run_cfg: the resolved config of the run about to start.
+        dataset_fingerprint: the fingerprint of the dataset it trains on.
+        stage_steps: ``train config -> {stage: steps}`` (the trainer's budget rule for this dataset).
+
+    Returns a line for the log (resuming, and any budget change), or None for a fresh run.
+    Raises ``ResumeError`` naming the differing settings and how to start fresh.
+    """
+    ckpt_dir = Path(ckpt_dir)
+    if not (ckpt_dir / "meta.json").exists() and not (ckpt_dir.with_name(ckpt_dir.name + ".old") / "meta.json").exists():
+        return None
+    meta = read_meta(ckpt_dir)
+    old_cfg = read_config(ckpt_dir)
+    fresh = (f"start fresh with another out= folder, or delete {ckpt_dir} (its results go with it), "
+             "or set the settings back to resume it")
+    diffs = config_differences(old_cfg, run_cfg)
+    if meta.get("dataset_fingerprint") != dataset_fingerprint:
+        diffs.append(f"dataset fingerprint: {meta.get('dataset_fingerprint')!r} -> {dataset_fingerprint!r}")
+    if diffs:
+        raise ResumeError(f"{ckpt_dir} was trained by another run ({'; '.join(diffs)}); resuming would mix the two: {fresh}")
+    progress = meta.get("progress") or {}
+    stages = list(progress.get("stages", []))
+    at, step = int(progress.get("stage_index", 0)), int(progress.get("step", 0))
+    done = dict(progress.get("done_steps", {}))
+    old_steps, new_steps = stage_steps(old_cfg.get("train", {})), stage_steps(run_cfg.get("train", {}))
+    notes = []
+    for i, stage in enumerate(stages):
+        new = int(new_steps[stage])
+        if i < at and new != int(done.get(stage, new)):
+            raise ResumeError(
+                f"{ckpt_dir}: stage {stage!r} finished with {done[stage]} steps, the run asks for {new}; a finished "
+                f"stage cannot be extended or cut exactly (its EMA weights replaced the live ones): {fresh}"
+            )
+        if i == at and step > 0 and new < step:
+            raise ResumeError(
+                f"{ckpt_dir}: stage {stage!r} has already trained {step} steps, more than the {new} the run asks for: {fresh}"
+            )
+        if i >= at and new != int(old_steps[stage]):
+            notes.append(f"stage {stage!r} budget {old_steps[stage]} -> {new} steps")
+    if at >= len(stages):
+        return f"resuming {ckpt_dir}: training is complete, evaluating it"
+    where = f"stage {stages[at]!r} step {step}"
+    return f"resuming {ckpt_dir} at {where}" + (f"; training on with the new budget: {', '.join(notes)}" if notes else "")

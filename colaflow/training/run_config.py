@@ -1,0 +1,93 @@
+"""Every setting of the main job checked before any work starts (no folder, no data, no training).
+
+``validate_run_config`` takes the resolved config of ``recipes/colaflow_offline.py`` and raises a
+``ConfigError`` naming the first bad setting, why it is bad and what to set instead. It runs
+before the run folder is made, so a typo never leaves a folder behind, and a task name can never
+be a path (``task=../../x``): it must be one of ``envs.list_tasks()`` (docs/reliability.md).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from typing import Any
+
+from colaflow.errors import ConfigError
+
+SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def _get(cfg: Mapping[str, Any], dotted: str) -> Any:
+    node: Any = cfg
+    for part in dotted.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            raise ConfigError(f"setting {dotted} is missing from the config; restore it in recipes/configs/")
+        node = node[part]
+    return node
+
+
+def _int(cfg: Mapping[str, Any], key: str, low: int, *, optional: bool = False, hint: str = "") -> int | None:
+    value = _get(cfg, key)
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ConfigError(f"{key}={value!r} must be an integer >= {low}{hint}")
+    return value
+
+
+def check_task(task: Any) -> str:
+    """A known task name (``metaworld/reach-v3``); anything else, paths included, is a ``ConfigError``."""
+    import envs
+
+    if not isinstance(task, str) or task not in envs.list_tasks():
+        try:
+            envs.parse_task(str(task))
+        except ValueError as err:
+            raise ConfigError(f"task={task!r}: {err}") from None
+        raise ConfigError(f"task={task!r} is not a task name; see envs.list_tasks()")
+    return task
+
+
+def validate_run_config(cfg: Mapping[str, Any]) -> None:
+    """Check the main job's settings (module docstring); the first bad one raises ``ConfigError``."""
+    from colaflow.policies.registry import method_class
+    from colaflow.training.trainer import TrainConfig
+
+    check_task(_get(cfg, "task"))
+    method_id = _get(cfg, "method.id")
+    if not isinstance(method_id, str) or not SAFE_NAME.match(method_id):
+        raise ConfigError(f"method.id={method_id!r} must be a plain name (letters, digits, _ . -); it names the run folder")
+    try:
+        method_class(str(_get(cfg, "method.name")))
+    except ValueError as err:
+        raise ConfigError(f"method.name: {err}") from None
+    out = _get(cfg, "out")
+    if not isinstance(out, str) or not out.strip():
+        raise ConfigError(f"out={out!r} must name a folder")
+    _int(cfg, "seed", 0)
+    _int(cfg, "threads", 1)
+    _int(cfg, "env.n_obs_steps", 1)
+    _int(cfg, "env.episode_len", 1)
+    episodes = _int(cfg, "data.episodes", 1, hint=" (demonstrations to collect and train on)")
+    _int(cfg, "data.seed0", 0)
+    _int(cfg, "data.max_attempts", episodes, optional=True, hint=" (at least data.episodes), or null for the default")
+    val = _get(cfg, "data.val_fraction")
+    if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0 <= val < 1:
+        raise ConfigError(f"data.val_fraction={val!r} must be a number in [0, 1) (the held-out share of episodes)")
+    n_eval = _int(cfg, "eval.episodes", 1, hint=": an evaluation needs at least one episode")
+    _int(cfg, "eval.num_envs", 1)
+    _int(cfg, "eval.seed0", 0)
+    _int(cfg, "eval.latency_calls", 1)
+    video = _int(cfg, "eval.video_episodes", 0)
+    if video > n_eval:
+        raise ConfigError(f"eval.video_episodes={video} exceeds eval.episodes={n_eval}; record at most every episode")
+    train = dict(_get(cfg, "train"))
+    train.pop("resume", None)
+    for group in ("steps", "epochs"):
+        for stage, n in (train.get(group) or {}).items():
+            if n is not None and (isinstance(n, bool) or not isinstance(n, (int, float)) or n < 0):
+                raise ConfigError(f"train.{group}.{stage}={n!r} must be a number >= 0 (or null)")
+    try:
+        TrainConfig(**train, seed=_get(cfg, "seed"))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"train: {err}; fix it in recipes/configs/colaflow_offline.yaml or on the command line") from None

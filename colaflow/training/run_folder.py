@@ -1,0 +1,92 @@
+"""One writer per run folder (``out=``), and no writing over files colaflow did not make.
+
+``RunFolderLock`` takes an exclusive ``fcntl.flock`` on ``OUT/.colaflow-run.lock`` for the
+whole run and records the holder's pid in it: a second run on the same folder fails at once,
+naming that pid. The lock belongs to the process, so a killed run (SIGKILL included) frees it
+and the next run simply takes it. A folder that exists, is not empty and carries no
+``.colaflow-run`` marker (nor a colaflow checkpoint from before the marker) holds somebody
+else's files and is refused before anything is written (docs/reliability.md).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from pathlib import Path
+from types import TracebackType
+
+from colaflow.errors import RunFolderError
+
+MARKER = ".colaflow-run"
+LOCK = ".colaflow-run.lock"
+
+
+def _is_colaflow_folder(folder: Path) -> bool:
+    if (folder / MARKER).exists():
+        return True
+    meta = folder / "checkpoint" / "meta.json"  # a run folder written before the marker existed
+    try:
+        return json.loads(meta.read_text()).get("format") == "colaflow-checkpoint"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_not_foreign(folder: str | Path) -> None:
+    """Refuse an existing, non-empty folder that is not a colaflow run folder (changes nothing)."""
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise RunFolderError(f"out={folder} is a file, not a folder; choose another out=")
+    entries = sorted(p.name for p in folder.iterdir() if p.name != LOCK)
+    if entries and not _is_colaflow_folder(folder):
+        shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
+        raise RunFolderError(
+            f"out={folder} holds files colaflow did not write ({shown}); refusing to write over them: "
+            "choose an empty or new out= folder"
+        )
+
+
+class RunFolderLock:
+    """Context manager: check ``folder`` is ours (or new), lock it, mark it; unlock on exit."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self._fd: int | None = None
+
+    def acquire(self) -> RunFolderLock:
+        check_not_foreign(self.folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.folder / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 64).decode(errors="replace").strip() or "not yet recorded"
+            os.close(fd)
+            raise RunFolderError(
+                f"out={self.folder} is in use by another run (pid {holder}); wait for it to finish, "
+                "or choose another out= folder"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        os.fsync(fd)
+        self._fd = fd
+        marker = self.folder / MARKER
+        if not marker.exists():
+            marker.write_text(json.dumps({"format": "colaflow-run", "version": 1}) + "\n")
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> RunFolderLock:
+        return self.acquire()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.release()
