@@ -17,18 +17,23 @@ from omegaconf import DictConfig
 
 import envs
 from colaflow.data.collect import collect_demos
-from colaflow.data.dataset import DemoWriter, dataset_state, load_demo_meta
+from colaflow.data.dataset import DatasetExistsError, DemoWriter, dataset_state, load_demo_meta
+from colaflow.errors import ConfigError, report_user_errors
+from colaflow.training.run_config import check_task
 
 
 def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
             seed0: int = 100000, episode_len: int | None = None,
             modalities=("point_cloud", "wrist_image", "pixels"), progress: bool = True) -> dict:
     """Collect ``episodes`` successful expert episodes of ``task`` into ``out``; returns the dataset meta."""
+    check_task(task)  # before any folder is made
+    if episodes < 1:
+        raise ConfigError(f"episodes={episodes} must be >= 1")
     out = Path(out)
     if dataset_state(out) == "complete" and not overwrite:
         meta = load_demo_meta(out)
         if meta["task"] != task or meta["n_episodes"] < episodes:
-            raise FileExistsError(
+            raise DatasetExistsError(
                 f"{out} holds a complete dataset of {meta['task']} with {meta['n_episodes']} episodes; "
                 "pass overwrite=true to replace it or choose another out="
             )
@@ -58,6 +63,7 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="collect_demos")
+@report_user_errors
 def main(cfg: DictConfig) -> None:
     collect(cfg.task, cfg.episodes, cfg.out, overwrite=cfg.overwrite, max_attempts=cfg.max_attempts,
             seed0=cfg.seed0, episode_len=cfg.episode_len, modalities=list(cfg.modalities), progress=cfg.progress)

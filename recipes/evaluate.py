@@ -16,12 +16,14 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from colaflow.errors import ConfigError, report_user_errors
 from colaflow.eval.recipe import evaluate_checkpoint, evaluate_expert
+from colaflow.training.run_config import check_task
 
 
 def run(cfg: DictConfig) -> dict:
     if cfg.episodes < 1:
-        raise ValueError(f"episodes={cfg.episodes}: an evaluation needs at least one episode")
+        raise ConfigError(f"episodes={cfg.episodes}: an evaluation needs at least one episode")
     torch.set_num_threads(int(cfg.threads))
     e = cfg.eval
     env_overrides = {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items() if v is not None}
@@ -41,25 +43,28 @@ def run(cfg: DictConfig) -> dict:
         progress=bool(e.progress),
         env_overrides=env_overrides,
     )
+    if cfg.task is not None:
+        check_task(cfg.task)
     if cfg.policy == "expert":
         if not cfg.task:
-            raise ValueError("policy=expert needs task=..., e.g. task=metaworld/door-open-v3")
+            raise ConfigError("policy=expert needs task=..., e.g. task=metaworld/door-open-v3")
         out = cfg.out_dir or Path("outputs/eval/expert") / cfg.task
         return evaluate_expert(
             cfg.task, out_dir=out, config=OmegaConf.to_container(cfg, resolve=True), **common
         )
     if cfg.policy != "checkpoint":
-        raise ValueError(
+        raise ConfigError(
             f"policy={cfg.policy!r}: choose policy=checkpoint (with checkpoint=DIR) or policy=expert"
         )
     if not cfg.checkpoint:
-        raise ValueError(
+        raise ConfigError(
             "checkpoint=DIR is required (a folder written by training), or use policy=expert task=..."
         )
     return evaluate_checkpoint(cfg.checkpoint, out_dir=cfg.out_dir, task=cfg.task, **common)
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="evaluate")
+@report_user_errors
 def main(cfg: DictConfig) -> None:
     run(cfg)
 

@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from colaflow import keys
-from colaflow.data.dataset import DemoWriter
+from colaflow.data.dataset import DatasetError, DemoWriter
 
 FRAME_KEYS = (keys.STATE, keys.AGENT_POS, keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS, keys.ACTION)
 NEXT_KEYS = (keys.REWARD, keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.SUCCESS)
@@ -61,7 +61,7 @@ def collect_demos(
         attempt = writer.attempts
         if attempt >= max_attempts:
             bar.close()
-            raise RuntimeError(
+            raise DatasetError(
                 f"expert reached only {writer.n_episodes} successful episodes in {attempt} attempts "
                 f"(max_attempts={max_attempts}); raise max_attempts or check the expert"
             )
