@@ -18,8 +18,9 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     ``env.n_obs_steps`` (``policy_env_kwargs`` returns them).
 
     The chunk policy's last stage is an ``ActionClip`` to the action box of ``env``'s spec, or,
-    without ``env``, of the spec recorded in the checkpoint's ``meta.json`` (``action_spec``), so
-    every action it returns is inside the spec (docs/reliability.md).
+    without ``env``, of the spec recorded in the checkpoint's ``meta.json`` (``action_spec``; older
+    checkpoints: of their task's env), so every action it returns is inside the spec
+    (docs/reliability.md).
     """
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
@@ -38,11 +39,21 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         clip = ActionClip.from_spec(env.action_spec, count_steps=sm.n_action_steps)
     elif "action_spec" in meta:
         clip = ActionClip.from_bounds(meta["action_spec"], count_steps=sm.n_action_steps)
-    else:
-        clip = None  # a checkpoint written before action bounds were recorded, loaded without an env
-    if clip is not None and clip.bounded:
+    else:  # a checkpoint written before the bounds were recorded: read them from its task's env
+        clip = ActionClip.from_spec(_task_action_spec(meta["task"]), count_steps=sm.n_action_steps)
+    if clip.bounded:
         chunk = with_action_clip(chunk, clip)
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=sm.n_action_steps)
+
+
+def _task_action_spec(task: str):
+    import envs
+
+    env = envs.make_env(task, modalities=())
+    try:
+        return env.action_spec.clone()
+    finally:
+        env.close()
 
 
 def policy_env_kwargs(checkpoint_dir: str | Path) -> dict:
