@@ -71,6 +71,22 @@ def build(cfg: DictConfig, dataset: DemoDataset):
     return method, train, val
 
 
+def make_probe(cfg: DictConfig, modalities, val_windows):
+    """The learning-curve probe of ``train.curve`` (None when off): fixed seeds, EMA weights, last stage."""
+    c = cfg.train.get("curve")
+    if c is None or not c.episodes or not (c.every_steps or c.every_s):
+        return None
+    import functools
+
+    import envs
+    from colaflow.eval.curves import CurveProbe
+
+    env_fn = functools.partial(envs.make_env, cfg.task, n_obs_steps=cfg.env.n_obs_steps,
+                               modalities=tuple(modalities))
+    return CurveProbe(env_fn, [int(c.seed0) + i for i in range(int(c.episodes))], envs.success_mode(cfg.task),
+                      val_windows, int(c.every_steps), float(c.every_s))
+
+
 def run(cfg: DictConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)  # initial weights; the trainer seeds its own streams
@@ -82,15 +98,22 @@ def run(cfg: DictConfig) -> dict:
     run_cfg = OmegaConf.to_container(cfg, resolve=True)
     meta = {"dataset": str(cfg.data.dir), "dataset_fingerprint": dataset.meta["fingerprint"],
             "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys)}
-    tcfg = TrainConfig(**{k: v for k, v in OmegaConf.to_container(cfg.train, resolve=True).items() if k != "resume"},
-                       seed=cfg.seed)
+    tcfg = TrainConfig(**{k: v for k, v in OmegaConf.to_container(cfg.train, resolve=True).items()
+                          if k not in ("resume", "curve")}, seed=cfg.seed)
+    probe = make_probe(cfg, meta["modalities"], val_windows)
     ckpt = out / "checkpoint"
     if not cfg.train.resume and ckpt.exists():
         raise FileExistsError(f"{ckpt} exists and train.resume=false; remove it or choose another out=")
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     t_train = time.perf_counter()
-    summary = fit(method, train_windows, tcfg, ckpt, run_cfg, meta, val_windows=val_windows, logger=logger)
+    try:
+        summary = fit(method, train_windows, tcfg, ckpt, run_cfg, meta, val_windows=val_windows, logger=logger,
+                      probe=probe)
+    finally:
+        if probe is not None:
+            probe.close()
     train_s = time.perf_counter() - t_train
+    curve = probe.points if probe is not None else []
     print("training:", json.dumps({k: round(v, 6) for k, v in summary.items()}))
 
     from colaflow.eval.recipe import evaluate_checkpoint
@@ -98,7 +121,7 @@ def run(cfg: DictConfig) -> dict:
     results = evaluate_checkpoint(ckpt, episodes=cfg.eval.episodes, seed0=cfg.eval.seed0, num_envs=cfg.eval.num_envs,
                                   out_dir=out, video_episodes=cfg.eval.video_episodes,
                                   latency_calls=cfg.eval.latency_calls, progress=cfg.eval.progress,
-                                  extra={"train_summary": summary, "train_s": train_s})
+                                  extra={"train_summary": summary, "train_s": train_s, "learning_curve": curve})
     total = time.perf_counter() - t_start
     agg = results["aggregated"]
     print(f"[{cfg.method.id} | {cfg.task} | seed {cfg.seed}] success {agg['success_rate']:.2f} "

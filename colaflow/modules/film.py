@@ -1,8 +1,9 @@
 """Feature-wise linear modulation (FiLM, Perez et al. 2018) and its hierarchical chain (paper §III-C).
 
-``FiLM`` maps a condition vector to a per-channel scale and shift, ``h' = gamma * h + beta``, with the
-last layer zero-initialised and ``gamma = 1 + delta`` so a fresh layer is the identity: conditioning
-starts as a no-op and is learned. ``HierarchicalFiLM`` applies one FiLM per condition in a fixed order;
+``FiLM`` maps a condition vector to a per-channel scale and shift, ``h' = gamma * h + beta`` with
+``gamma = 1 + delta``. With ``zero_init`` (the default) the last layer starts at zero, so a fresh layer is
+the identity and conditioning starts as a no-op; without it the head keeps PyTorch's default init (as
+DP3's conditional UNet does), so the condition, and the gradient to its encoder, act from the first step. ``HierarchicalFiLM`` applies one FiLM per condition in a fixed order;
 CoLA-Flow uses (local geometry feature, center feature): local modulation first, then center-level.
 """
 
@@ -23,16 +24,18 @@ class FiLM(nn.Module):
         cond_dim: size of the condition vector.
         channels: number of channels ``C`` of the modulated activation.
         hidden: width of the MLP's hidden layer (``None``: a single linear layer).
+        zero_init: start the head at zero (identity FiLM) instead of PyTorch's default init.
     """
 
-    def __init__(self, cond_dim: int, channels: int, hidden: int | None = None):
+    def __init__(self, cond_dim: int, channels: int, hidden: int | None = None, zero_init: bool = True):
         super().__init__()
         if cond_dim <= 0 or channels <= 0:
             raise ValueError(f"FiLM needs positive cond_dim and channels, got {cond_dim}, {channels}")
         self.channels = channels
         head = nn.Linear(hidden or cond_dim, 2 * channels)
-        nn.init.zeros_(head.weight)
-        nn.init.zeros_(head.bias)
+        if zero_init:
+            nn.init.zeros_(head.weight)
+            nn.init.zeros_(head.bias)
         layers: list[nn.Module] = [nn.Linear(cond_dim, hidden), nn.GELU()] if hidden else []
         self.mlp = nn.Sequential(*layers, head)
 
@@ -52,14 +55,14 @@ class HierarchicalFiLM(nn.Module):
 
     With ``cond_dims=(F_l, F_c)`` this is the paper's two-stage geometric conditioning:
     ``h' = gamma_l * h + beta_l`` from ``MLP_l(f_l)``, then ``h'' = gamma_c * h' + beta_c`` from
-    ``MLP_c(f_c)``. Identity at initialisation.
+    ``MLP_c(f_c)``. Identity at initialisation when ``zero_init``.
     """
 
-    def __init__(self, cond_dims: Sequence[int], channels: int, hidden: int | None = None):
+    def __init__(self, cond_dims: Sequence[int], channels: int, hidden: int | None = None, zero_init: bool = True):
         super().__init__()
         if not cond_dims:
             raise ValueError("HierarchicalFiLM needs at least one condition size")
-        self.stages = nn.ModuleList(FiLM(d, channels, hidden) for d in cond_dims)
+        self.stages = nn.ModuleList(FiLM(d, channels, hidden, zero_init) for d in cond_dims)
 
     def forward(self, h: Tensor, *conds: Tensor) -> Tensor:
         if len(conds) != len(self.stages):

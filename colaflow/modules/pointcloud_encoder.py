@@ -9,6 +9,10 @@ Input: the output of ``FPSGroup`` for each observation frame, ``pcd_groups`` [..
 - Center branch ``f_c``: a light point-wise MLP over the G center coordinates, max-pooled to a
   compact global context vector.
 
+With ``cloud_range=(lo, hi)`` (the dataset's per-axis bounds of the cloud) the centers are mapped to
+[-1, 1] and the offsets scaled by the same per-axis factor before encoding, as DP3 and Flow Policy
+normalise their clouds; without it the world-frame metres go in as they are (the original encoder).
+
 Each of the To frames is encoded with shared weights; the per-frame features are concatenated and
 projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim].
 """
@@ -72,10 +76,11 @@ class PointCloudEncoder(nn.Module):
         local_dim, center_dim: output sizes of the two branches.
         channels: width of the local residual point-wise backbone; n_blocks: its residual blocks.
         center_hidden: hidden width of the center MLP.
+        cloud_range: optional per-axis ``(lo [3], hi [3])`` bounds; maps the cloud to [-1, 1] per axis.
     """
 
     def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
-                 n_blocks: int = 1, center_hidden: int = 64):
+                 n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None):
         super().__init__()
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
@@ -85,6 +90,11 @@ class PointCloudEncoder(nn.Module):
         self.center = CenterEncoder(center_dim, center_hidden)
         self.local_proj = nn.Linear(n_obs_steps * local_dim, local_dim) if n_obs_steps > 1 else nn.Identity()
         self.center_proj = nn.Linear(n_obs_steps * center_dim, center_dim) if n_obs_steps > 1 else nn.Identity()
+        self.normalize = cloud_range is not None
+        if self.normalize:
+            lo, hi = (torch.as_tensor(b, dtype=torch.float32).reshape(3) for b in cloud_range)
+            self.register_buffer("cloud_mid", (lo + hi) / 2)
+            self.register_buffer("cloud_scale", 2.0 / (hi - lo).clamp(min=1e-6))
 
     def forward(self, groups: Tensor, centers: Tensor) -> tuple[Tensor, Tensor]:
         if groups.dim() < 4 or groups.shape[-1] != 3 or centers.shape[-1] != 3:
@@ -99,6 +109,8 @@ class PointCloudEncoder(nn.Module):
                 f"expected {self.n_obs_steps} frames of G groups: groups {tuple(groups.shape)}, "
                 f"centers {tuple(centers.shape)}"
             )
+        if self.normalize:
+            groups, centers = groups * self.cloud_scale, (centers - self.cloud_mid) * self.cloud_scale
         f_l = self.local(groups.reshape(-1, g, k, 3))  # [M*To, local_dim]
         f_c = self.center(centers.reshape(-1, g, 3))
         f_l = self.local_proj(f_l.reshape(*lead, to * self.local_dim))

@@ -4,7 +4,8 @@ Used by ``ConsistencyFlow`` for CoLA-Flow's latent trajectory ``Z`` [B, K, Dz] a
 token latent (VQ-Flow). Each residual block mixes the K tokens with a 1D convolution, adds a
 sinusoidal time embedding, then applies a chain of FiLM stages in the order of ``cond_dims``: for
 CoLA-Flow ``{"local": f_l, "center": f_c, "state": s}`` — the paper's hierarchical geometric FiLM
-(local first, then center), then the proprioceptive state.
+(local first, then center), then the proprioceptive state. ``cond_input=True`` also adds a projection
+of all conditions to every token's input embedding (a direct path that does not wait for the FiLM heads).
 """
 
 from __future__ import annotations
@@ -60,12 +61,12 @@ class TokenConv1d(nn.Module):
 
 
 class _Block(nn.Module):
-    def __init__(self, hidden: int, cond_dims: list[int], film_hidden: int | None):
+    def __init__(self, hidden: int, cond_dims: list[int], film_hidden: int | None, film_zero_init: bool = True):
         super().__init__()
         self.norm = nn.LayerNorm(hidden)
         self.mix = TokenConv1d(hidden, 3)  # across the K tokens
         self.time = nn.Linear(hidden, hidden)
-        self.film = HierarchicalFiLM(cond_dims, hidden, film_hidden)
+        self.film = HierarchicalFiLM(cond_dims, hidden, film_hidden, film_zero_init)
         self.act = nn.GELU()
         self.out = nn.Linear(hidden, hidden)
 
@@ -87,10 +88,13 @@ class LatentVelocityNet(nn.Module):
         cond_dims: ordered ``{name: size}`` of the conditioning features.
         hidden_dim: token width; n_blocks: residual blocks; time_dim: sinusoidal embedding size.
         film_hidden: hidden width of each FiLM MLP (``None``: linear FiLM).
+        film_zero_init: FiLM heads start at zero (identity) or at PyTorch's default init.
+        cond_input: also add a linear projection of the concatenated conditions to the token inputs.
     """
 
     def __init__(self, latent_dim: int, n_tokens: int, cond_dims: Mapping[str, int], hidden_dim: int = 256,
-                 n_blocks: int = 3, time_dim: int = 64, film_hidden: int | None = None):
+                 n_blocks: int = 3, time_dim: int = 64, film_hidden: int | None = None,
+                 film_zero_init: bool = True, cond_input: bool = False):
         super().__init__()
         if not cond_dims:
             raise ValueError("LatentVelocityNet needs at least one conditioning feature in cond_dims")
@@ -102,7 +106,8 @@ class LatentVelocityNet(nn.Module):
         self.time = nn.Sequential(SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, hidden_dim), nn.GELU(),
                                   nn.Linear(hidden_dim, hidden_dim))
         dims = [int(cond_dims[n]) for n in self.cond_names]
-        self.blocks = nn.ModuleList(_Block(hidden_dim, dims, film_hidden) for _ in range(n_blocks))
+        self.blocks = nn.ModuleList(_Block(hidden_dim, dims, film_hidden, film_zero_init) for _ in range(n_blocks))
+        self.cond_in = nn.Linear(sum(dims), hidden_dim) if cond_input else None
         self.out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, latent_dim))
 
     def _conds(self, cond: Tensor | Mapping[str, Tensor]) -> list[Tensor]:
@@ -120,6 +125,8 @@ class LatentVelocityNet(nn.Module):
             raise ValueError(f"x must be [B, {self.n_tokens}, {self.latent_dim}], got {tuple(x.shape)}")
         conds = self._conds(cond)
         h = self.inp(x) + self.pos
+        if self.cond_in is not None:
+            h = h + self.cond_in(torch.cat(conds, dim=-1))[:, None]
         t_emb = self.time(tau.expand(x.shape[0]) if tau.dim() == 0 else tau)
         for block in self.blocks:
             h = block(h, t_emb, conds)

@@ -88,6 +88,13 @@ class ColaFlowConfig:
     delta: float = 0.01
     alpha: float = 1e-5
     sample_steps: int = 1
+    # switches of the diagnosis (docs/architecture.md, "Flow objective and conditioning")
+    objective: str = "consistency"  # consistency (paper) | consistency_2seg | flow_matching | consistency_fm
+    fm_weight: float = 1.0  # flow-matching term of consistency_fm
+    sampler: str = "consistency"  # how sample_steps > 1 are taken: euler | consistency
+    normalize_point_cloud: bool = False  # map the cloud to [-1, 1] per axis (dataset bounds), as DP3 does
+    film_zero_init: bool = True  # FiLM heads start as the identity
+    cond_input: bool = False  # also project the conditions into the velocity net's token inputs
     latent_min_std: float = 1e-3  # floor of the fitted latent std
     seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
 
@@ -123,6 +130,10 @@ class ColaFlowConfig:
                 )
         if self.time_dim % 2:
             raise ValueError(f"colaflow: time_dim must be even (sin/cos pairs), got {self.time_dim}")
+        if self.objective not in ConsistencyFlow.OBJECTIVES:
+            raise ValueError(f"colaflow: objective must be one of {ConsistencyFlow.OBJECTIVES}, got {self.objective!r}")
+        if self.sampler not in ConsistencyFlow.SAMPLERS:
+            raise ValueError(f"colaflow: sampler must be one of {ConsistencyFlow.SAMPLERS}, got {self.sampler!r}")
 
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any]) -> ColaFlowConfig:
@@ -160,22 +171,31 @@ def build_wrist_encoder(c) -> nn.Module | None:
     return ResNet18Encoder(c.wrist_weights, c.wrist_group_norm, c.wrist_feature_dim)
 
 
-def build_latent_flow(c, sm: ShapeMeta) -> tuple[nn.Module, ConsistencyFlow]:
+def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = None) -> tuple[nn.Module, ConsistencyFlow]:
     """Point-cloud conditioner and the consistency flow over the K latent tokens.
 
     Shared by CoLA-Flow and VQ-Flow (same option names): the geometry-aware encoder feeds the
     local then center FiLM stages; with ``pcd_encoder: dp3`` the DP3 feature feeds both.
+    ``normalize_point_cloud`` takes the cloud's bounds from ``normalizer`` (key ``point_cloud``).
     """
+    cloud_range = None
+    if c.normalize_point_cloud:
+        if normalizer is None or keys.POINT_CLOUD not in normalizer.keys:
+            raise ValueError("normalize_point_cloud needs the point cloud's statistics in the normaliser; "
+                             "fit them on the dataset (the main recipe does) or set normalize_point_cloud=false")
+        cloud_range = normalizer.stats(keys.POINT_CLOUD)
     if c.pcd_encoder == "geometry":
-        pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels, c.pcd_blocks)
+        pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels, c.pcd_blocks,
+                                        cloud_range=cloud_range)
         center_dim = c.center_dim
     else:
         pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)
         center_dim = c.local_dim
     cond_dims = {"local": c.local_dim, "center": center_dim, "state": sm.n_obs_steps * sm.agent_pos_dim}
     velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
-                                 c.time_dim, c.film_hidden)
-    return pcd_encoder, ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha)
+                                 c.time_dim, c.film_hidden, c.film_zero_init, c.cond_input)
+    return pcd_encoder, ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha, objective=c.objective,
+                                        fm_weight=c.fm_weight, sampler=c.sampler)
 
 
 def latent_flow_obs_stages(method: PolicyMethod, wrist: bool = True, group: bool = True) -> list:
@@ -223,7 +243,7 @@ class ColaFlowMethod(PolicyMethod):
         self.wrist_encoder = build_wrist_encoder(cfg)
         self.latent_loss = LatentActionLoss(cfg.beta, cfg.smooth_weight)
         # conditioning and flow
-        self.pcd_encoder, self.flow = build_latent_flow(cfg, sm)
+        self.pcd_encoder, self.flow = build_latent_flow(cfg, sm, normalizer)
         self.flow_loss = ConsistencyFlowLoss(self.flow)
         self.standardizer = LatentStandardizer(self.latent_shape, cfg.latent_min_std)
         self._frozen_vae = False

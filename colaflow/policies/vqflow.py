@@ -87,6 +87,12 @@ class VQFlowConfig:
     delta: float = _CF.delta
     alpha: float = _CF.alpha
     sample_steps: int = _CF.sample_steps
+    objective: str = _CF.objective
+    fm_weight: float = _CF.fm_weight
+    sampler: str = _CF.sampler
+    normalize_point_cloud: bool = _CF.normalize_point_cloud
+    film_zero_init: bool = _CF.film_zero_init
+    cond_input: bool = _CF.cond_input
     latent_min_std: float = _CF.latent_min_std
     seed: int | None = _CF.seed
 
@@ -154,7 +160,7 @@ class VQFlowMethod(PolicyMethod):
         self.decoder = LatentActionDecoder(sm.action_dim, c.latent_dim, seg, c.dec_hidden_dim, c.dec_layers,
                                            cond_dim=c.wrist_feature_dim if c.wrist else None)
         self.wrist_encoder = build_wrist_encoder(c)
-        self.pcd_encoder, self.flow = build_latent_flow(c, sm)
+        self.pcd_encoder, self.flow = build_latent_flow(c, sm, normalizer)
         self.flow_loss = ConsistencyFlowLoss(self.flow)
         self.standardizer = LatentStandardizer(self.latent_shape, c.latent_min_std)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +41,11 @@ class TrainConfig:
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
+    ema_power: float | None = None  # None: constant ema_decay (paper); 0.75: warm-up EMA of the reference recipes
+    ema_max: float = 0.9999
+    lr_schedule: str = "constant"  # constant (paper) | cosine (with warm-up, the reference recipes)
+    warmup_steps: int = 0
+    budget_s: float | None = None  # wall-clock training budget over all stages (probes excluded)
 
     def __post_init__(self) -> None:
         checks = {
@@ -48,6 +54,9 @@ class TrainConfig:
             "ema_decay": 0.0 <= self.ema_decay < 1.0,
             "checkpoint_every": self.checkpoint_every >= 1,
             "grad_clip": self.grad_clip > 0,
+            "lr_schedule": self.lr_schedule in ("constant", "cosine"),
+            "warmup_steps": self.warmup_steps >= 0,
+            "budget_s": self.budget_s is None or self.budget_s > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -61,6 +70,19 @@ class TrainConfig:
             return int(self.steps[stage])
         epochs = self.epochs.get(stage, self.default_epochs)
         return int(math.ceil(epochs * n_windows / self.batch_size))
+
+
+def lr_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig, total: int, start: int):
+    """diffusers' schedule for ``cfg.lr_schedule`` over ``total`` steps, advanced to step ``start`` (resume)."""
+    from diffusers.optimization import get_scheduler
+
+    sched = get_scheduler(cfg.lr_schedule if cfg.lr_schedule == "cosine" else "constant_with_warmup", opt,
+                          num_warmup_steps=cfg.warmup_steps, num_training_steps=max(total, 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # stepping the schedule before the optimizer on resume
+        for _ in range(start):
+            sched.step()
+    return sched
 
 
 class TrainingInterrupted(RuntimeError):
@@ -96,10 +118,14 @@ def fit(
     logger=None,
     progress: bool = True,
     stop_after: int | None = None,
+    probe=None,
 ) -> dict[str, float]:
     """Train every stage of ``method``; resume from ``ckpt_dir`` if it holds a train state.
 
-    Returns summary metrics (final losses, samples/s per stage, validation metrics).
+    ``probe`` (a ``colaflow.eval.curves.CurveProbe``) is called on the EMA weights during the last stage
+    when it is due, and once at the end of it. ``cfg.budget_s`` ends training (any stage) once that many
+    seconds of optimisation have been spent; the steps actually run are recorded in the summary.
+    Returns summary metrics (final losses, samples/s per stage, steps run, validation metrics).
     """
     if len(train_windows) == 0:
         raise ValueError("the training set is empty: collect demonstrations first")
@@ -117,6 +143,7 @@ def fit(
         summary = dict(state["progress"].get("summary", {}))
     global_step = sum(state["progress"].get("done_steps", {}).values()) + start_step if state else 0
     done_steps: dict[str, int] = dict(state["progress"].get("done_steps", {})) if state else {}
+    train_s = float(state["progress"].get("train_s", 0.0)) if state else 0.0  # optimisation time so far
 
     for si in range(start_stage, len(method.stages)):
         stage = method.stages[si]
@@ -128,21 +155,38 @@ def fit(
         for _, p in method.named_parameters():
             p.requires_grad_(id(p) in trainable)
         opt = torch.optim.AdamW([p for _, p in named], lr=cfg.lr, weight_decay=cfg.weight_decay)
-        ema = ParamEMA(named, cfg.ema_decay)
+        ema = ParamEMA(named, cfg.ema_decay, cfg.ema_power, cfg.ema_max)
         step = 0
         if state is not None and si == start_stage and start_step > 0:
             optimizer_from_safetensors(opt, *state["optimizer"])
             ema.load_state_dict(state["ema"])
             step = start_step
         state = None
+        sched = lr_scheduler(opt, cfg, total, step) if cfg.lr_schedule != "constant" or cfg.warmup_steps else None
+        last_stage = si == len(method.stages) - 1
+        probing = probe is not None and probe.enabled and last_stage
 
         def progress_info(stage_index: int, step_in_stage: int) -> dict:
             return {"stage_index": stage_index, "step": step_in_stage, "done_steps": dict(done_steps),
-                    "summary": dict(summary), "stages": list(method.stages)}
+                    "summary": dict(summary), "stages": list(method.stages), "train_s": train_s}
+
+        def run_probe() -> None:
+            ema.swap()  # the EMA weights are what a checkpoint of this moment would hold
+            try:
+                point = probe(method, stage, step, global_step, train_s)
+            finally:
+                ema.swap()
+                method.train()
+            if logger is not None:
+                for k in ("success_rate", "val_chunk_mse"):
+                    if k in point:
+                        logger.log_scalar(f"curve/{k}", point[k], step=global_step)
 
         bar = tqdm(total=total, initial=step, desc=f"train[{stage}]", disable=not progress)
         t0, s0, last = time.perf_counter(), step, {}
-        while step < total:
+        out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
+        while step < total and not out_of_time:
+            t_step = time.perf_counter()
             idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
             batch = train_windows.get(idx)
             losses = method.compute_loss(stage, batch)
@@ -154,9 +198,13 @@ def fit(
             loss.backward()
             torch.nn.utils.clip_grad_norm_([p for _, p in named], cfg.grad_clip)
             opt.step()
-            ema.update()
+            if sched is not None:
+                sched.step()
+            ema.update(step + 1)
             step += 1
             global_step += 1
+            train_s += time.perf_counter() - t_step
+            out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
             last = {k: float(v.detach()) for k, v in losses.items()}
             if step % cfg.log_every == 0 or step == total:
                 if logger is not None:
@@ -164,6 +212,8 @@ def fit(
                         logger.log_scalar(f"{stage}/{k}", v, step=global_step)
                 bar.set_postfix(loss=f"{float(loss.detach()):.4g}")
             bar.update(1)
+            if probing and step < total and not out_of_time and probe.due(step, train_s):
+                run_probe()
             if step % cfg.checkpoint_every == 0 and step < total:
                 _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step), True)
             if stop_after is not None and global_step >= stop_after and step < total:
@@ -175,8 +225,13 @@ def fit(
         if step > s0:
             summary[f"{stage}/samples_per_s"] = (step - s0) * cfg.batch_size / max(elapsed, 1e-9)
         summary.update({f"{stage}/{k}": v for k, v in last.items()})
+        if cfg.budget_s is not None:
+            summary[f"{stage}/steps_run"] = step
+            summary["train_s"] = train_s
+        if probing and step > 0:
+            run_probe()  # the end point: the weights this stage hands over
         ema.copy_to_model()
-        done_steps[stage] = total
+        done_steps[stage] = step if cfg.budget_s is not None else total
         method.eval()
         if val_windows is not None and len(val_windows) and hasattr(method, "validation_metrics"):
             with torch.no_grad():

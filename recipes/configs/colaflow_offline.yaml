@@ -34,6 +34,16 @@ train:
     flow: 1500
     main: 1500
   grad_clip: 10.0
+  ema_power: null          # null: constant ema_decay (paper); 0.75: warm-up EMA (reference recipes)
+  ema_max: 0.9999
+  lr_schedule: constant    # constant (paper) | cosine (with warm-up)
+  warmup_steps: 0
+  budget_s: null           # wall-clock budget over all stages (equal-time comparisons; probes excluded)
+  curve:                   # learning curve: EMA weights probed during the last stage
+    episodes: 0            # closed-loop episodes per point (0: off)
+    every_steps: 0
+    every_s: 0
+    seed0: 10000           # probe seeds, disjoint from the final evaluation's (eval.seed0)
   checkpoint_every: 500
   log_every: 50
   resume: true
