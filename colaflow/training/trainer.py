@@ -106,6 +106,21 @@ def _save(ckpt_dir, method, run_cfg, meta, ema: ParamEMA, opt, gen, progress_inf
     )
 
 
+def _run_probe(probe, ema: ParamEMA, method: PolicyMethod, logger, stage: str, step: int, global_step: int,
+               train_s: float) -> None:
+    """One learning-curve point on the EMA weights (what a checkpoint of this moment would hold)."""
+    ema.swap()
+    try:
+        point = probe(method, stage, step, global_step, train_s)
+    finally:
+        ema.swap()
+        method.train()
+    if logger is not None:
+        for k in ("success_rate", "val_chunk_mse"):
+            if k in point:
+                logger.log_scalar(f"curve/{k}", point[k], step=global_step)
+
+
 def fit(
     method: PolicyMethod,
     train_windows: WindowIndex,
@@ -166,21 +181,9 @@ def fit(
         last_stage = si == len(method.stages) - 1
         probing = probe is not None and probe.enabled and last_stage
 
-        def progress_info(stage_index: int, step_in_stage: int) -> dict:
+        def progress_info(stage_index: int, step_in_stage: int, seconds: float) -> dict:
             return {"stage_index": stage_index, "step": step_in_stage, "done_steps": dict(done_steps),
-                    "summary": dict(summary), "stages": list(method.stages), "train_s": train_s}
-
-        def run_probe() -> None:
-            ema.swap()  # the EMA weights are what a checkpoint of this moment would hold
-            try:
-                point = probe(method, stage, step, global_step, train_s)
-            finally:
-                ema.swap()
-                method.train()
-            if logger is not None:
-                for k in ("success_rate", "val_chunk_mse"):
-                    if k in point:
-                        logger.log_scalar(f"curve/{k}", point[k], step=global_step)
+                    "summary": dict(summary), "stages": list(method.stages), "train_s": seconds}
 
         bar = tqdm(total=total, initial=step, desc=f"train[{stage}]", disable=not progress)
         t0, s0, last = time.perf_counter(), step, {}
@@ -213,11 +216,11 @@ def fit(
                 bar.set_postfix(loss=f"{float(loss.detach()):.4g}")
             bar.update(1)
             if probing and step < total and not out_of_time and probe.due(step, train_s):
-                run_probe()
+                _run_probe(probe, ema, method, logger, stage, step, global_step, train_s)
             if step % cfg.checkpoint_every == 0 and step < total:
-                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step), True)
+                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step, train_s), True)
             if stop_after is not None and global_step >= stop_after and step < total:
-                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step), True)
+                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step, train_s), True)
                 bar.close()
                 raise TrainingInterrupted(f"stopped after {global_step} steps (stop_after); resume to continue")
         bar.close()
@@ -229,7 +232,7 @@ def fit(
             summary[f"{stage}/steps_run"] = step
             summary["train_s"] = train_s
         if probing and step > 0:
-            run_probe()  # the end point: the weights this stage hands over
+            _run_probe(probe, ema, method, logger, stage, step, global_step, train_s)  # the end point: the weights this stage hands over
         ema.copy_to_model()
         done_steps[stage] = step if cfg.budget_s is not None else total
         method.eval()
@@ -243,5 +246,5 @@ def fit(
             for k, v in summary.items():
                 if k.startswith(stage):
                     logger.log_scalar(k, v, step=global_step)
-        _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si + 1, 0), False)
+        _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si + 1, 0, train_s), False)
     return summary
