@@ -1,0 +1,159 @@
+"""The latent flow's diagnosis switches (objective, sampler, FiLM init, cloud normalisation, EMA warm-up,
+wall-clock budget, learning-curve probe): known answers and real training on small real data."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from colaflow.modules.consistency_flow import ConsistencyFlow
+from colaflow.modules.film import FiLM
+from colaflow.modules.pointcloud_encoder import PointCloudEncoder
+from colaflow.modules.velocity_net import LatentVelocityNet
+from colaflow.training.ema import ParamEMA
+
+
+class _Oracle(nn.Module):
+    """Returns ``cond`` as the velocity: the straight-path velocity when ``cond = x1 - x0``."""
+
+    def forward(self, x, tau, cond):
+        return cond
+
+
+def _noise(shape, seed):
+    return torch.randn(shape, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("objective", ConsistencyFlow.OBJECTIVES)
+def test_straight_velocity_has_zero_loss_and_a_wrong_one_does_not(objective):
+    x1 = torch.randn(64, 4, 3)
+    x0 = _noise(x1.shape, 7)  # the loss draws x0 first from the generator, so this is its x0
+    flow = ConsistencyFlow(_Oracle(), objective=objective, scale_input=False)
+    exact = flow.loss(x1, x1 - x0, generator=torch.Generator().manual_seed(7))
+    assert all(float(v) < 1e-10 for v in exact.values()), exact
+    wrong = flow.loss(x1, torch.zeros_like(x1), generator=torch.Generator().manual_seed(7))
+    main = "loss_fm" if objective == "flow_matching" else "loss_flow"
+    assert float(wrong[main]) > 1e-5  # consistency: ~delta^2 |x1 - x0|^2, the weak signal of issue 8
+
+
+def test_euler_sampler_integrates_a_time_dependent_velocity():
+    class TimeVel(nn.Module):
+        def forward(self, x, tau, cond):
+            return tau.reshape(-1, 1).expand_as(x).clone()
+
+    x0 = torch.zeros(3, 2)
+    euler = ConsistencyFlow(TimeVel(), scale_input=False, sampler="euler")
+    # 4 Euler steps of dx/dtau = tau from 0: sum_i 0.25 * (i / 4) = 0.375 (the exact ODE gives 0.5)
+    assert torch.allclose(euler.sample(x0, None, steps=4), torch.full_like(x0, 0.375))
+    assert torch.allclose(euler.sample(x0, None, steps=1), torch.zeros_like(x0))  # f(0, x0) = x0 + v(0)
+
+
+def test_flow_matching_learns_a_conditional_map_faster_than_one_segment_consistency():
+    """Same net, optimiser, data and steps: the one-step error of flow matching is the lowest."""
+    torch.manual_seed(0)
+    w = torch.randn(8, 2 * 4)
+
+    def data(n, gen):
+        c = torch.randn(n, 8, generator=gen)
+        return (c @ w).reshape(n, 2, 4), c
+
+    errors = {}
+    for objective in ("consistency", "flow_matching"):
+        torch.manual_seed(1)
+        net = LatentVelocityNet(4, 2, {"c": 8}, hidden_dim=64, n_blocks=2, time_dim=16)
+        flow = ConsistencyFlow(net, objective=objective)
+        opt = torch.optim.AdamW(flow.parameters(), lr=1e-3)
+        gen = torch.Generator().manual_seed(2)
+        for _ in range(300):
+            x1, c = data(64, gen)
+            loss = sum(flow.loss(x1, c, generator=gen).values())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        x1, c = data(256, torch.Generator().manual_seed(3))
+        z = flow.sample(_noise(x1.shape, 4), c)
+        errors[objective] = float((z - x1).square().mean())
+    assert errors["flow_matching"] < 0.5 * errors["consistency"], errors
+
+
+def test_film_zero_init_is_identity_and_default_init_is_not():
+    h, c = torch.randn(5, 3, 16), torch.randn(5, 8)
+    assert torch.equal(FiLM(8, 16)(h, c), h)
+    assert not torch.allclose(FiLM(8, 16, zero_init=False)(h, c), h)
+
+
+def test_cloud_normalisation_equals_encoding_the_normalised_cloud():
+    lo, hi = torch.tensor([-0.5, 0.2, 0.0]), torch.tensor([0.5, 1.0, 0.4])
+    torch.manual_seed(0)
+    plain = PointCloudEncoder(2, 16, 8, 8)
+    torch.manual_seed(0)
+    scaled = PointCloudEncoder(2, 16, 8, 8, cloud_range=(lo, hi))
+    groups, centers = torch.randn(3, 2, 4, 5, 3) * 0.02, lo + torch.rand(3, 2, 4, 3) * (hi - lo)
+    s = 2 / (hi - lo)
+    want = plain(groups * s, (centers - (lo + hi) / 2) * s)
+    got = scaled(groups, centers)
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(got, want, strict=True))
+    assert ((centers - (lo + hi) / 2) * s).abs().max() <= 1.0 + 1e-6
+
+
+def test_ema_warmup_decay_follows_the_reference_schedule():
+    p = nn.Parameter(torch.zeros(1))
+    ema = ParamEMA([("p", p)], 0.95, power=0.75, max_decay=0.999)
+    assert math.isclose(ema.decay_at(10), 1 - 11 ** -0.75)
+    assert ema.decay_at(10 ** 6) == 0.999
+    assert ParamEMA([("p", p)], 0.95).decay_at(10) == 0.95
+    with torch.no_grad():
+        p.fill_(1.0)
+    ema.update(1)  # decay 1 - 2 ** -0.75 = 0.405: shadow moves 59.5 % of the way
+    assert math.isclose(float(ema.shadow["p"]), 2 ** -0.75, rel_tol=1e-6)
+
+
+def _setup(dataset: Path, cfg: dict):
+    from colaflow import keys
+    from colaflow.data.dataset import DemoDataset
+    from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats
+    from colaflow.modules.normalizer import MinMaxNormalizer
+    from colaflow.policies.base import ShapeMeta
+    from colaflow.policies.registry import build_method
+
+    torch.manual_seed(0)
+    frames = DemoDataset(dataset).frames
+    normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD]))
+    method = build_method(cfg, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), normalizer)
+    frames, extra = apply_frame_transforms(frames, method.frame_transforms())
+    return method, WindowIndex(frames, list(method.obs_keys) + extra, 2, 16)
+
+
+def test_budget_and_probe_on_real_data(tiny_dataset, tmp_path):
+    """A wall-clock budget ends the last stage early; the probe scores EMA weights in closed loop."""
+    import functools
+
+    import envs
+    from colaflow.eval.curves import CurveProbe
+    from colaflow.training.trainer import TrainConfig, fit
+    from conftest import TASK, TINY_COLAFLOW
+
+    cfg = {**TINY_COLAFLOW, "objective": "flow_matching", "normalize_point_cloud": True, "film_zero_init": False,
+           "cond_input": True}
+    method, windows = _setup(tiny_dataset, cfg)
+    env_fn = functools.partial(envs.make_env, TASK, n_obs_steps=2, modalities=("point_cloud",), episode_len=20)
+    probe = CurveProbe(env_fn, [5], "any", windows, every_steps=2)
+    run_cfg = {"task": TASK, "method": cfg, "seed": 0, "env": {"n_obs_steps": 2}}
+    tcfg = TrainConfig(steps={"latent": 2, "flow": 10 ** 6}, batch_size=4, budget_s=3.0, ema_power=0.75,
+                       lr_schedule="cosine", warmup_steps=1)
+    try:
+        summary = fit(method, windows, tcfg, tmp_path / "ckpt", run_cfg, {"modalities": ["point_cloud"]},
+                      progress=False, probe=probe)
+    finally:
+        probe.close()
+    assert 0 < summary["flow/steps_run"] < 10 ** 6
+    assert summary["train_s"] >= 3.0
+    steps = [p["step"] for p in probe.points]
+    assert steps[:2] == [2, 4] and steps[-1] == summary["flow/steps_run"]
+    assert all(0.0 <= p["success_rate"] <= 1.0 and p["episodes"] == 1 and p["val_chunk_mse"] > 0
+               for p in probe.points)
+    assert all(b["train_s"] > a["train_s"] for a, b in zip(probe.points, probe.points[1:], strict=False))
