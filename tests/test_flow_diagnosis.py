@@ -132,10 +132,11 @@ def test_budget_and_probe_on_real_data(tiny_dataset, tmp_path):
     """A wall-clock budget ends the last stage early; the probe scores EMA weights in closed loop."""
     import functools
 
+    from conftest import TASK, TINY_COLAFLOW
+
     import envs
     from colaflow.eval.curves import CurveProbe
     from colaflow.training.trainer import TrainConfig, fit
-    from conftest import TASK, TINY_COLAFLOW
 
     cfg = {**TINY_COLAFLOW, "objective": "flow_matching", "normalize_point_cloud": True, "film_zero_init": False,
            "cond_input": True}
