@@ -1,0 +1,93 @@
+"""The ceiling a latent space allows: replay the expert's demonstrations through the VAE, closed loop.
+
+    python benchmarks/latent_oracle.py CHECKPOINT [--episodes 30] [--out FILE.json]
+
+For each demonstration of the checkpoint's dataset the env is reset with that demonstration's seed and
+played with the policy's protocol (replan every ``n_action_steps``): at step ``t`` the demonstrated chunk
+``a[t : t + horizon]`` is encoded by the checkpoint's latent encoder (posterior mean), decoded, and its
+first ``n_action_steps`` actions are executed. A second replay executes the raw demonstrated actions (the
+control: it must reproduce the expert's success, or the env is not replayable). The gap between the two
+is what the latent space alone costs; a flow that generated perfect latents could not beat the first.
+Only methods with a state-free decoder (no wrist camera) and the ``encoder``/``decoder`` attributes of
+the latent-flow methods are supported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import envs
+from colaflow import keys
+from colaflow.data.dataset import DemoDataset
+from colaflow.training.checkpoint import load_checkpoint
+
+
+@torch.no_grad()
+def reconstruct(method, chunk: torch.Tensor) -> torch.Tensor:
+    """Unnormalised VAE reconstruction (posterior mean) of one chunk ``[H, A]``."""
+    norm = method.normalizer.normalize(keys.ACTION, chunk[None])
+    mean = method.encoder(norm)[0]
+    return method.normalizer.unnormalize(keys.ACTION, method.decoder(mean, None))[0]
+
+
+def replay(env, actions: np.ndarray, seed: int, success_mode: str, method=None, horizon: int = 16,
+           replan: int = 8) -> bool:
+    """Play ``actions`` (raw, or through ``method``'s VAE chunk by chunk) from the reset of ``seed``."""
+    env.set_seed(seed)
+    td = env.reset()
+    flags = []
+    acts = torch.as_tensor(actions, dtype=torch.float32)
+    t, n = 0, len(acts)
+    while t < n:
+        chunk = acts[t : t + horizon]
+        if len(chunk) < horizon:  # pad the last chunk with its final action, as the training windows do
+            chunk = torch.cat([chunk, chunk[-1:].expand(horizon - len(chunk), -1)])
+        run = reconstruct(method, chunk) if method is not None else chunk
+        for a in run[: min(replan, n - t)]:
+            td.set(keys.ACTION, a)
+            td = env.step(td)
+            nxt = td.get("next")
+            flags.append(bool(nxt.get(keys.SUCCESS).any()))
+            td = nxt
+            t += 1
+    return any(flags) if success_mode == "any" else flags[-1]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint")
+    p.add_argument("--episodes", type=int, default=30, help="demonstrations to replay (from the first)")
+    p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
+    args = p.parse_args()
+    method, cfg, meta = load_checkpoint(args.checkpoint)
+    if getattr(method, "wrist_encoder", None) is not None or not hasattr(method, "decoder"):
+        raise SystemExit(f"method {meta['method']!r}: the oracle needs a latent VAE without wrist camera")
+    method.eval()
+    ds = DemoDataset(cfg["data"]["dir"])
+    task = ds.meta["task"]
+    env = envs.make_env(task, n_obs_steps=1, modalities=())
+    mode = envs.success_mode(task)
+    ep = ds.frames.get(keys.EPISODE)
+    act = ds.frames.get(keys.ACTION)
+    seeds = ds.meta["episode_seeds"]
+    raw, latent = [], []
+    sm = method.shape_meta
+    for e in range(min(args.episodes, ds.meta["n_episodes"])):
+        a = act[ep == e].numpy()
+        raw.append(replay(env, a, seeds[e], mode))
+        latent.append(replay(env, a, seeds[e], mode, method, sm.horizon, sm.n_action_steps))
+    env.close()
+    out = {"checkpoint": str(args.checkpoint), "task": task, "episodes": len(raw),
+           "raw_replay_success": float(np.mean(raw)), "latent_replay_success": float(np.mean(latent))}
+    print(json.dumps(out, indent=1))
+    if args.out is not None:
+        args.out.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
