@@ -41,18 +41,26 @@ class PointwiseResBlock(nn.Module):
 
 
 class LocalGroupEncoder(nn.Module):
-    """``offsets [M, G, k, 3] -> [M, out_dim]``: residual point-wise conv per group, max+mean over k, then over G."""
+    """``offsets [M, G, k, 3] -> [M, out_dim]``: residual point-wise conv per group, max+mean over k, then over G.
 
-    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 1):
+    With ``center_aware`` each group's feature gets a linear embedding of its center added before the
+    pooling over groups (as PointNet++'s set abstraction keeps where each local shape is); otherwise the
+    branch is translation invariant and says what shapes the scene holds, not where.
+    """
+
+    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 1, center_aware: bool = False):
         super().__init__()
         self.stem = nn.Sequential(nn.Linear(3, channels), nn.ReLU())
         self.blocks = nn.Sequential(*[PointwiseResBlock(channels) for _ in range(n_blocks)])
         self.group_proj = nn.Sequential(nn.LayerNorm(2 * channels), nn.Linear(2 * channels, out_dim), nn.ReLU())
+        self.center_pos = nn.Linear(3, out_dim) if center_aware else None
         self.out = nn.Sequential(nn.Linear(2 * out_dim, out_dim), nn.LayerNorm(out_dim))
 
-    def forward(self, offsets: Tensor) -> Tensor:
+    def forward(self, offsets: Tensor, centers: Tensor | None = None) -> Tensor:
         x = self.blocks(self.stem(offsets))  # [M, G, k, C]
         x = self.group_proj(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the k points
+        if self.center_pos is not None:
+            x = x + self.center_pos(centers)
         return self.out(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the G groups
 
 
@@ -77,16 +85,18 @@ class PointCloudEncoder(nn.Module):
         channels: width of the local residual point-wise backbone; n_blocks: its residual blocks.
         center_hidden: hidden width of the center MLP.
         cloud_range: optional per-axis ``(lo [3], hi [3])`` bounds; maps the cloud to [-1, 1] per axis.
+        center_aware: the local branch adds each group's center embedding before pooling over groups.
     """
 
     def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
-                 n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None):
+                 n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None,
+                 center_aware: bool = False):
         super().__init__()
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
         self.n_obs_steps = n_obs_steps
         self.local_dim, self.center_dim = local_dim, center_dim
-        self.local = LocalGroupEncoder(local_dim, channels, n_blocks)
+        self.local = LocalGroupEncoder(local_dim, channels, n_blocks, center_aware)
         self.center = CenterEncoder(center_dim, center_hidden)
         self.local_proj = nn.Linear(n_obs_steps * local_dim, local_dim) if n_obs_steps > 1 else nn.Identity()
         self.center_proj = nn.Linear(n_obs_steps * center_dim, center_dim) if n_obs_steps > 1 else nn.Identity()
@@ -111,7 +121,7 @@ class PointCloudEncoder(nn.Module):
             )
         if self.normalize:
             groups, centers = groups * self.cloud_scale, (centers - self.cloud_mid) * self.cloud_scale
-        f_l = self.local(groups.reshape(-1, g, k, 3))  # [M*To, local_dim]
+        f_l = self.local(groups.reshape(-1, g, k, 3), centers.reshape(-1, g, 3))  # [M*To, local_dim]
         f_c = self.center(centers.reshape(-1, g, 3))
         f_l = self.local_proj(f_l.reshape(*lead, to * self.local_dim))
         f_c = self.center_proj(f_c.reshape(*lead, to * self.center_dim))

@@ -95,6 +95,7 @@ class ColaFlowConfig:
     normalize_point_cloud: bool = False  # map the cloud to [-1, 1] per axis (dataset bounds), as DP3 does
     film_zero_init: bool = True  # FiLM heads start as the identity
     cond_input: bool = False  # also project the conditions into the velocity net's token inputs
+    local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
     latent_min_std: float = 1e-3  # floor of the fitted latent std
     seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
 
@@ -186,7 +187,7 @@ def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = No
         cloud_range = normalizer.stats(keys.POINT_CLOUD)
     if c.pcd_encoder == "geometry":
         pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels, c.pcd_blocks,
-                                        cloud_range=cloud_range)
+                                        cloud_range=cloud_range, center_aware=c.local_center_aware)
         center_dim = c.center_dim
     else:
         pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)

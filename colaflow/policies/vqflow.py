@@ -93,6 +93,7 @@ class VQFlowConfig:
     normalize_point_cloud: bool = _CF.normalize_point_cloud
     film_zero_init: bool = _CF.film_zero_init
     cond_input: bool = _CF.cond_input
+    local_center_aware: bool = _CF.local_center_aware
     latent_min_std: float = _CF.latent_min_std
     seed: int | None = _CF.seed
 
