@@ -46,6 +46,7 @@ class TrainConfig:
     lr_schedule: str = "constant"  # constant (paper) | cosine (with warm-up, the reference recipes)
     warmup_steps: int = 0
     budget_s: float | None = None  # wall-clock training budget over all stages (probes excluded)
+    stage_lr: Mapping[str, float] = field(default_factory=dict)  # per-stage learning rate, overrides lr
 
     def __post_init__(self) -> None:
         checks = {
@@ -57,6 +58,7 @@ class TrainConfig:
             "lr_schedule": self.lr_schedule in ("constant", "cosine"),
             "warmup_steps": self.warmup_steps >= 0,
             "budget_s": self.budget_s is None or self.budget_s > 0,
+            "stage_lr": all(v is None or v > 0 for v in self.stage_lr.values()),
         }
         for name, ok in checks.items():
             if not ok:
@@ -169,7 +171,8 @@ def fit(
         named = [(n, p) for n, p in method.named_parameters() if id(p) in trainable]
         for _, p in method.named_parameters():
             p.requires_grad_(id(p) in trainable)
-        opt = torch.optim.AdamW([p for _, p in named], lr=cfg.lr, weight_decay=cfg.weight_decay)
+        lr = cfg.stage_lr.get(stage) or cfg.lr
+        opt = torch.optim.AdamW([p for _, p in named], lr=lr, weight_decay=cfg.weight_decay)
         ema = ParamEMA(named, cfg.ema_decay, cfg.ema_power, cfg.ema_max)
         step = 0
         if state is not None and si == start_stage and start_step > 0:

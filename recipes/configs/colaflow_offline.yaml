@@ -38,6 +38,7 @@ train:
   ema_max: 0.9999
   lr_schedule: constant    # constant (paper) | cosine (with warm-up)
   warmup_steps: 0
+  stage_lr: {}             # per-stage learning rate, e.g. {latent: 1.0e-3}; unset stages use lr
   budget_s: null           # wall-clock budget over all stages (equal-time comparisons; probes excluded)
   curve:                   # learning curve: EMA weights probed during the last stage
     episodes: 0            # closed-loop episodes per point (0: off)
