@@ -47,6 +47,7 @@ class TrainConfig:
     warmup_steps: int = 0
     budget_s: float | None = None  # wall-clock training budget over all stages (probes excluded)
     stage_lr: Mapping[str, float] = field(default_factory=dict)  # per-stage learning rate, overrides lr
+    budget_clock: str = "wall"  # what train_s counts: wall (perf_counter) | cpu (this process's CPU time)
 
     def __post_init__(self) -> None:
         checks = {
@@ -58,6 +59,7 @@ class TrainConfig:
             "lr_schedule": self.lr_schedule in ("constant", "cosine"),
             "warmup_steps": self.warmup_steps >= 0,
             "budget_s": self.budget_s is None or self.budget_s > 0,
+            "budget_clock": self.budget_clock in ("wall", "cpu"),
             "stage_lr": all(v is None or v > 0 for v in self.stage_lr.values()),
         }
         for name, ok in checks.items():
@@ -161,6 +163,8 @@ def fit(
     global_step = sum(state["progress"].get("done_steps", {}).values()) + start_step if state else 0
     done_steps: dict[str, int] = dict(state["progress"].get("done_steps", {})) if state else {}
     train_s = float(state["progress"].get("train_s", 0.0)) if state else 0.0  # optimisation time so far
+    # cpu: this process's CPU seconds, which other jobs on a shared machine do not inflate (threads=1)
+    clock = time.process_time if cfg.budget_clock == "cpu" else time.perf_counter
 
     for si in range(start_stage, len(method.stages)):
         stage = method.stages[si]
@@ -192,7 +196,7 @@ def fit(
         t0, s0, last = time.perf_counter(), step, {}
         out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
         while step < total and not out_of_time:
-            t_step = time.perf_counter()
+            t_step = clock()
             idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
             batch = train_windows.get(idx)
             losses = method.compute_loss(stage, batch)
@@ -209,7 +213,7 @@ def fit(
             ema.update(step + 1)
             step += 1
             global_step += 1
-            train_s += time.perf_counter() - t_step
+            train_s += clock() - t_step
             out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
             last = {k: float(v.detach()) for k, v in losses.items()}
             if step % cfg.log_every == 0 or step == total:

@@ -39,7 +39,8 @@ train:
   lr_schedule: constant    # constant (paper) | cosine (with warm-up)
   warmup_steps: 0
   stage_lr: {}             # per-stage learning rate, e.g. {latent: 1.0e-3}; unset stages use lr
-  budget_s: null           # wall-clock budget over all stages (equal-time comparisons; probes excluded)
+  budget_s: null           # training-time budget over all stages (equal-time comparisons; probes excluded)
+  budget_clock: wall       # wall | cpu (process CPU seconds: fair on a machine other jobs share, threads=1)
   curve:                   # learning curve: EMA weights probed during the last stage
     episodes: 0            # closed-loop episodes per point (0: off)
     every_steps: 0
