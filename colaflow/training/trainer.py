@@ -196,7 +196,7 @@ def fit(
         t0, s0, last = time.perf_counter(), step, {}
         out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
         while step < total and not out_of_time:
-            t_step = clock()
+            t_step, c_step = clock(), time.process_time()
             idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
             batch = train_windows.get(idx)
             losses = method.compute_loss(stage, batch)
@@ -214,6 +214,7 @@ def fit(
             step += 1
             global_step += 1
             train_s += clock() - t_step
+            summary["train_cpu_s"] = summary.get("train_cpu_s", 0.0) + time.process_time() - c_step
             out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
             last = {k: float(v.detach()) for k, v in losses.items()}
             if step % cfg.log_every == 0 or step == total:
