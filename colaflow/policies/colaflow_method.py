@@ -96,6 +96,7 @@ class ColaFlowConfig:
     film_zero_init: bool = True  # FiLM heads start as the identity
     cond_input: bool = False  # also project the conditions into the velocity net's token inputs
     local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
+    latent_scale: str = "per_dim"  # flow targets: per_dim (unit variance per dim) | global (one std, unused dims stay small)
     latent_min_std: float = 1e-3  # floor of the fitted latent std
     seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
 
@@ -133,6 +134,8 @@ class ColaFlowConfig:
             raise ValueError(f"colaflow: time_dim must be even (sin/cos pairs), got {self.time_dim}")
         if self.objective not in ConsistencyFlow.OBJECTIVES:
             raise ValueError(f"colaflow: objective must be one of {ConsistencyFlow.OBJECTIVES}, got {self.objective!r}")
+        if self.latent_scale not in ("per_dim", "global"):
+            raise ValueError(f"colaflow: latent_scale must be 'per_dim' or 'global', got {self.latent_scale!r}")
         if self.sampler not in ConsistencyFlow.SAMPLERS:
             raise ValueError(f"colaflow: sampler must be one of {ConsistencyFlow.SAMPLERS}, got {self.sampler!r}")
 
@@ -246,7 +249,7 @@ class ColaFlowMethod(PolicyMethod):
         # conditioning and flow
         self.pcd_encoder, self.flow = build_latent_flow(cfg, sm, normalizer)
         self.flow_loss = ConsistencyFlowLoss(self.flow)
-        self.standardizer = LatentStandardizer(self.latent_shape, cfg.latent_min_std)
+        self.standardizer = LatentStandardizer(self.latent_shape, cfg.latent_min_std, cfg.latent_scale == "per_dim")
         self._frozen_vae = False
 
     @classmethod

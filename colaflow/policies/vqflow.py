@@ -94,6 +94,7 @@ class VQFlowConfig:
     film_zero_init: bool = _CF.film_zero_init
     cond_input: bool = _CF.cond_input
     local_center_aware: bool = _CF.local_center_aware
+    latent_scale: str = _CF.latent_scale
     latent_min_std: float = _CF.latent_min_std
     seed: int | None = _CF.seed
 
@@ -163,7 +164,7 @@ class VQFlowMethod(PolicyMethod):
         self.wrist_encoder = build_wrist_encoder(c)
         self.pcd_encoder, self.flow = build_latent_flow(c, sm, normalizer)
         self.flow_loss = ConsistencyFlowLoss(self.flow)
-        self.standardizer = LatentStandardizer(self.latent_shape, c.latent_min_std)
+        self.standardizer = LatentStandardizer(self.latent_shape, c.latent_min_std, c.latent_scale == "per_dim")
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], shape_meta: ShapeMeta, normalizer: MinMaxNormalizer) -> VQFlowMethod:
