@@ -1,6 +1,7 @@
 """Fixed-seed behaviour fingerprint of every method: per-step training losses and one chunk.
 
-    nice -n 19 .venv/bin/python benchmarks/behaviour_fingerprint.py DATASET OUT.json [--steps 3]
+    PYTHONPATH=. nice -n 19 .venv/bin/python benchmarks/behaviour_fingerprint.py DATASET OUT.json [--steps 3]
+    .venv/bin/python benchmarks/behaviour_fingerprint.py --compare BEFORE.json AFTER.json
 
 For each method config in ``recipes/configs/method/`` (with tiny widths, as the tests use), builds
 the method on a real demonstration dataset, trains ``--steps`` steps per stage at batch 4 (seed 0,
@@ -83,15 +84,21 @@ def fingerprint(cfg_id: str, frames, steps: int) -> dict:
 
 
 def compare(a: Path, b: Path) -> int:
-    """Print each method's first loss, last loss and chunk sum from both files; exit 1 on any difference."""
+    """Print each method's first loss, last loss and chunk sums; exit 1 on any difference (stage names aside)."""
     fa, fb = json.loads(a.read_text()), json.loads(b.read_text())
+
+    def values(rows: list) -> list:  # (term, value, step): a renamed stage keeps its numbers
+        return [(n.split("/", 1)[1], v, s) for n, v, s in rows]
+
     bad = 0
     for m in fa:
-        same = fa[m]["losses"] == fb.get(m, {}).get("losses") and fa[m]["chunk"] == fb.get(m, {}).get("chunk")
+        after = fb.get(m, {})
+        same = values(fa[m]["losses"]) == values(after.get("losses", [])) and fa[m]["chunk"] == after.get("chunk")
         bad += not same
         print(f"{m:18s} steps {len(fa[m]['losses']):3d}  first {fa[m]['losses'][0][1]:.9g}  "
               f"last {fa[m]['losses'][-1][1]:.9g}  chunk_sum {fa[m]['chunk_sum']:.9g} | "
-              f"after chunk_sum {fb.get(m, {}).get('chunk_sum', float('nan')):.9g}  {'identical' if same else 'DIFFERENT'}")
+              f"after chunk_sum {after.get('chunk_sum', float('nan')):.9g}  {'identical' if same else 'DIFFERENT'}"
+              + (f" (stages {fa[m]['stages']} -> {after.get('stages')})" if fa[m]["stages"] != after.get("stages") else ""))
     return int(bad > 0)
 
 

@@ -16,7 +16,7 @@ import torch
 
 from colaflow.data.dataset import DemoDataset
 from colaflow.data.windows import WindowIndex, apply_frame_transforms, split_episodes
-from colaflow.training.checkpoint import load_checkpoint
+from colaflow.io.checkpoint import load_checkpoint
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """colaflow: CoLA-Flow Policy (continuous latent action flow matching) as TorchRL components."""
 
-__version__ = "0.1.0"
+from colaflow.version import __version__
 
 
 def load_policy(checkpoint_dir, **kwargs):
@@ -15,3 +15,6 @@ def policy_env_kwargs(checkpoint_dir):
     from colaflow.api import policy_env_kwargs as _kw
 
     return _kw(checkpoint_dir)
+
+
+__all__ = ["__version__", "load_policy", "policy_env_kwargs"]

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 
+from colaflow.io.checkpoint import check_compatible, load_checkpoint, read_meta
 from colaflow.policies.executor import ChunkExecutor
-from colaflow.training.checkpoint import check_compatible, load_checkpoint, read_meta
 
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None):
@@ -19,15 +18,7 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     method, cfg, meta = load_checkpoint(checkpoint_dir)
     if env is not None:
         check_compatible(meta, action_dim=int(env.action_spec.shape[-1]))
-    kwargs = {"seed": seed}
-    if sample_steps is not None:
-        if "steps" not in inspect.signature(method.chunk_policy).parameters:
-            raise ValueError(
-                f"method {meta['method']!r} has no sample_steps option (its sampler's step count is part of "
-                "its config); leave sample_steps unset"
-            )
-        kwargs["steps"] = sample_steps
-    chunk = method.chunk_policy(**kwargs)
+    chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     sm = method.shape_meta
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=sm.n_action_steps)
 

@@ -37,7 +37,7 @@ def state_dataset(tmp_path_factory) -> Path:
     return out
 
 
-TINY_COLAFLOW = {"id": "colaflow_nowrist", "name": "colaflow", "wrist": False, "latent_dim": 4, "enc_embed_dim": 16,
+TINY_COLAFLOW = {"id": "colaflow_nowrist", "variant_of": "colaflow", "wrist": False, "latent_dim": 4, "enc_embed_dim": 16,
                  "enc_hidden_dim": 16, "dec_hidden_dim": 32, "local_dim": 32, "center_dim": 16, "pcd_channels": 16,
                  "pcd_blocks": 1, "n_groups": 16, "group_size": 8, "vel_hidden_dim": 32, "vel_blocks": 1,
                  "time_dim": 16}

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from colaflow.policies.dp import crop_images
 from tensordict import TensorDict
 
 from colaflow import keys
@@ -24,7 +25,6 @@ from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
 from colaflow.policies.base import ShapeMeta
-from colaflow.policies.diffusion2d import crop_images
 from colaflow.policies.registry import build_method
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "method"
@@ -121,22 +121,22 @@ def test_baseline_trains_predicts_and_steps_a_real_env(cfg_id, data, env):
 def test_unknown_method_and_option_errors(data):
     stats, _ = data
     with pytest.raises(ValueError, match="Known methods.*dp3.*flowpolicy"):
-        build_method({"name": "dp4"}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "dp4"}, SM, MinMaxNormalizer(stats))
     with pytest.raises(ValueError, match="unknown option.*'down_dim'.*valid options"):
-        build_method({"name": "dp3", "down_dim": [8]}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "dp3", "down_dim": [8]}, SM, MinMaxNormalizer(stats))
     with pytest.raises(ValueError, match="encoder must be 'dp3' or 'idp3'"):
-        build_method({"name": "dp3", "encoder": "pointnet"}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "dp3", "encoder": "pointnet"}, SM, MinMaxNormalizer(stats))
     with pytest.raises(ValueError, match=r"statistics for \['point_cloud'\]"):
         no_pcd = {k: v for k, v in stats.items() if k != keys.POINT_CLOUD}
-        build_method({"name": "flowpolicy"}, SM, MinMaxNormalizer(no_pcd))
+        build_method({"id": "flowpolicy"}, SM, MinMaxNormalizer(no_pcd))
     with pytest.raises(ValueError, match="divisible"):  # 16 steps cannot be compressed 8x twice
-        build_method({"name": "rdp", "conv_layer_num": 4, **UNET_TINY}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "rdp", "conv_layer_num": 4, **UNET_TINY}, SM, MinMaxNormalizer(stats))
 
 
 def test_idp3_name_selects_the_multistage_encoder(data):
     stats, _ = data
     m = build_method(method_cfg("idp3"), SM, MinMaxNormalizer(stats))
-    assert isinstance(m.obs_encoder.point_encoder, IDP3Encoder) and m.name == "idp3"
+    assert isinstance(m.obs_encoder.point_encoder, IDP3Encoder) and m.id == "idp3"
     assert m.diffusion.num_train_timesteps == 50 and m.diffusion.prediction_type == "sample"
     d = build_method(method_cfg("dp3"), SM, MinMaxNormalizer(stats))
     assert isinstance(d.obs_encoder.point_encoder, DP3Encoder) and d.obs_encoder.out_dim == 64 + 64

@@ -8,6 +8,9 @@ import math
 
 import pytest
 import torch
+from colaflow.policies.base import config_from_dict
+from colaflow.policies.colaflow import ColaFlowConfig, ColaFlowMethod
+from colaflow.policies.latent_flow import COND_KEYS
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.envs import ParallelEnv, SerialEnv
@@ -24,7 +27,6 @@ from colaflow.modules.velocity_net import LatentVelocityNet, TokenConv1d
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.latent_action_loss import LatentActionLoss
 from colaflow.policies.base import ShapeMeta
-from colaflow.policies.colaflow_method import COND_KEYS, ColaFlowConfig, ColaFlowMethod
 from colaflow.policies.executor import ChunkExecutor
 from colaflow.policies.stages import (
     ConsistencyFlowSample,
@@ -54,7 +56,7 @@ def make_normalizer(agent_lo=-1.0, agent_hi=1.0) -> MinMaxNormalizer:
 def make_method(seed: int = 0, **opts) -> ColaFlowMethod:
     torch.manual_seed(seed)
     sm = ShapeMeta(action_dim=A, agent_pos_dim=S, n_obs_steps=TO)
-    return ColaFlowMethod.from_config({"name": "colaflow", **SMALL, **opts}, sm, make_normalizer(-2.0, 2.0))
+    return ColaFlowMethod.from_config({"id": "colaflow", **SMALL, **opts}, sm, make_normalizer(-2.0, 2.0))
 
 
 def synthetic_batch(b: int, seed: int = 0) -> TensorDict:
@@ -281,10 +283,10 @@ def test_config_validation_names_the_bad_value():
         ({"laten_dim": 4}, "unknown option"),
     ]:
         with pytest.raises(ValueError, match=match):
-            ColaFlowMethod.from_config({"name": "colaflow", **opts}, sm, make_normalizer())
+            ColaFlowMethod.from_config({"id": "colaflow", **opts}, sm, make_normalizer())
     with pytest.raises(ValueError, match="sample_steps must be >= 1"):
         ColaFlowConfig(sample_steps=0).validate(sm)
-    assert ColaFlowConfig.from_dict({"name": "colaflow", "beta": 0.5}).beta == 0.5
+    assert config_from_dict(ColaFlowConfig, {"id": "colaflow", "beta": 0.5}).beta == 0.5
 
 
 def test_state_dict_round_trip_restores_the_policy():

@@ -84,7 +84,7 @@ def test_evaluate_recipe_rejects_bad_input():
 
 TINY = {
     "id": "colaflow_nowrist",
-    "name": "colaflow",
+    "variant_of": "colaflow",
     "wrist": False,
     "latent_dim": 4,
     "enc_embed_dim": 8,

@@ -10,7 +10,7 @@ from torchrl.envs import SerialEnv
 import colaflow
 import envs
 from colaflow import keys
-from colaflow.training.checkpoint import CheckpointError
+from colaflow.io.checkpoint import CheckpointError
 
 
 def test_load_policy_works_with_env_rollout(tiny_checkpoint):

@@ -11,13 +11,13 @@ from safetensors.torch import load_file
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
 from colaflow.data.windows import WindowIndex, minmax_stats
+from colaflow.io.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.registry import build_method
-from colaflow.training.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
 from colaflow.training.trainer import TrainConfig, TrainingInterrupted, fit
 
-SMALL = {"id": "colaflow_nowrist", "name": "colaflow", "wrist": False, "latent_dim": 4, "enc_embed_dim": 16,
+SMALL = {"id": "colaflow_nowrist", "variant_of": "colaflow", "wrist": False, "latent_dim": 4, "enc_embed_dim": 16,
          "enc_hidden_dim": 16, "dec_hidden_dim": 32, "local_dim": 32, "center_dim": 16, "pcd_channels": 16,
          "pcd_blocks": 1, "n_groups": 16, "group_size": 8, "vel_hidden_dim": 32, "vel_blocks": 1, "time_dim": 16}
 

@@ -35,9 +35,9 @@ def global_camera(task: str) -> str | None:
 
 
 def _checkpoint_policy(checkpoint: str, env: Any) -> Any:
-    import colaflow
+    from colaflow.api import load_policy
 
-    return colaflow.load_policy(checkpoint, env=env)
+    return load_policy(checkpoint, env=env)
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -192,15 +192,15 @@ def evaluate_checkpoint(
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``); results go to ``out_dir``
     (default: ``eval/`` beside the checkpoint). ``kwargs`` go to `run_evaluation`."""
-    import colaflow
-    from colaflow.training.checkpoint import read_meta
+    from colaflow.api import policy_env_kwargs
+    from colaflow.io.checkpoint import read_meta
 
     ckpt = str(Path(checkpoint))
     meta = read_meta(ckpt)
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.to_container(OmegaConf.load(Path(ckpt) / "config.yaml"), resolve=True)
-    env_kwargs = colaflow.policy_env_kwargs(ckpt)
+    env_kwargs = policy_env_kwargs(ckpt)
     ckpt_task = env_kwargs.pop("task")
     train_env = cfg.get("env") or {}
     if "episode_len" in train_env:

@@ -23,6 +23,14 @@ class MinMaxNormalizer(nn.Module):
         for key, (lo, hi) in (stats or {}).items():
             self.set_stats(key, lo, hi)
 
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Tensor], keys: list[str], prefix: str = "normalizer.") -> MinMaxNormalizer:
+        """A normaliser holding the statistics of ``keys`` found in a saved ``state`` under ``prefix``."""
+        norm = cls()
+        for key in keys:
+            norm.set_stats(key, state[prefix + cls._name(key, "min")], state[prefix + cls._name(key, "max")])
+        return norm
+
     @staticmethod
     def _name(key: str, which: str) -> str:
         return f"{key}__{which}"

@@ -13,9 +13,7 @@ Like Flow Policy, and unlike CoLA-Flow, the network input is not scaled by ``c_i
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -27,16 +25,11 @@ from colaflow.modules.dp3_encoder import DP3Encoder, PointStateEncoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
-from colaflow.policies.base import ShapeMeta
-from colaflow.policies.diffusion3d import (
-    ChunkBaseline,
+from colaflow.policies.base import ShapeMeta, check_positive
+from colaflow.policies.chunk_denoiser import (
     GlobalCondDenoiser,
-    check_positive,
-    check_stage,
+    PointCloudDenoiser,
     chunk_noise,
-    config_from_dict,
-    loss_terms,
-    point_state_condition,
     require_stats,
 )
 
@@ -66,19 +59,18 @@ class FlowPolicyConfig:
             raise ValueError(f"FlowPolicyConfig.time_scale must be > 0, got {self.time_scale}")
 
 
-class FlowPolicyMethod(ChunkBaseline):
+class FlowPolicyMethod(PointCloudDenoiser):
     """Flow Policy: one-step consistency flow over the normalised raw action chunk (one stage)."""
 
-    name = "flowpolicy"
+    id = "flowpolicy"
+    config_class = FlowPolicyConfig
     stages = ("main",)
     obs_keys = (keys.POINT_CLOUD, keys.AGENT_POS)
 
-    def __init__(self, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer,
-                 config: FlowPolicyConfig = FlowPolicyConfig()):
-        super().__init__(shape_meta, normalizer)
-        self.config = config
-        needed = [keys.AGENT_POS, keys.ACTION] + ([keys.POINT_CLOUD] if config.normalize_point_cloud else [])
-        require_stats(normalizer, needed, self.name)
+    def __init__(self, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer, config: FlowPolicyConfig | None = None):
+        super().__init__(shape_meta, normalizer, config or FlowPolicyConfig())
+        config = self.config
+        require_stats(normalizer, self.required_stats(), self.id)
         self.obs_encoder = PointStateEncoder(DP3Encoder(config.encoder_out), shape_meta.agent_pos_dim,
                                              config.state_mlp)
         unet = ConditionalUnet1D(
@@ -89,20 +81,10 @@ class FlowPolicyMethod(ChunkBaseline):
                                     alpha=config.alpha, eps=config.eps, scale_input=config.scale_input)
         self.flow_loss = ConsistencyFlowLoss(self.flow)
 
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, Any], shape_meta: ShapeMeta,
-                    normalizer: MinMaxNormalizer) -> FlowPolicyMethod:
-        return cls(shape_meta, normalizer, config_from_dict(FlowPolicyConfig, cfg))
-
-    def condition(self, obs: TensorDictBase) -> Tensor:
-        return point_state_condition(self.obs_encoder, obs, self.normalizer, self.shape_meta.n_obs_steps,
-                                     self.config.normalize_point_cloud)
-
     def compute_loss(self, stage: str, batch: TensorDictBase) -> dict[str, Tensor]:
-        check_stage(self, stage)
+        self.check_stage(stage)
         self.check_batch(batch)
-        x1 = self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
-        return loss_terms(self.flow_loss(x1, self.condition(batch)))
+        return dict(self.flow_loss(self.normalized_chunk(batch), self.condition(batch)).items())
 
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
         cond = self.condition(obs)

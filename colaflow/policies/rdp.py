@@ -21,9 +21,8 @@ state feature; inference is DDIM, then the latent is (quantised and) decoded wit
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -36,17 +35,12 @@ from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.resnet import ResNet18Encoder
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
-from colaflow.policies.base import ShapeMeta
-from colaflow.policies.diffusion3d import (
-    ChunkBaseline,
+from colaflow.policies.base import ShapeMeta, check_positive
+from colaflow.policies.chunk_denoiser import (
     GlobalCondDenoiser,
-    check_positive,
-    check_stage,
+    PointCloudDenoiser,
     chunk_noise,
-    config_from_dict,
-    loss_terms,
     obs_history,
-    point_state_condition,
     require_stats,
     valid_mask,
 )
@@ -152,18 +146,18 @@ class MLPDecoder(nn.Module):
         return self.net(latent).reshape(-1, self.horizon, self.action_dim)
 
 
-class RDPMethod(ChunkBaseline):
+class RDPMethod(PointCloudDenoiser):
     """RDP: stage ``latent`` (asymmetric tokenizer), stage ``main`` (latent diffusion slow policy)."""
 
-    name = "rdp"
+    id = "rdp"
+    config_class = RDPConfig
     stages = ("latent", "main")
 
-    def __init__(self, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer, config: RDPConfig = RDPConfig()):
-        super().__init__(shape_meta, normalizer)
-        self.config = c = config
+    def __init__(self, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer, config: RDPConfig | None = None):
+        super().__init__(shape_meta, normalizer, config or RDPConfig())
+        c = self.config
         self.obs_keys = (keys.POINT_CLOUD, keys.AGENT_POS) + ((keys.WRIST_IMAGE,) if c.wrist else ())
-        needed = [keys.AGENT_POS, keys.ACTION] + ([keys.POINT_CLOUD] if c.normalize_point_cloud else [])
-        require_stats(normalizer, needed, self.name)
+        require_stats(normalizer, self.required_stats(), self.id)
         a, h = shape_meta.action_dim, shape_meta.horizon
         # --- asymmetric tokenizer (stage "latent") ---
         self.at_encoder = TemporalConvEncoder(a, c.conv_latent_dims, c.n_latent_dims, c.conv_layer_num)
@@ -194,9 +188,8 @@ class RDPMethod(ChunkBaseline):
         self.diffusion = DiffusionLoss(GlobalCondDenoiser(unet), num_train_timesteps=c.num_train_timesteps,
                                        prediction_type=c.prediction_type, num_inference_steps=c.num_inference_steps)
 
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, Any], shape_meta: ShapeMeta, normalizer: MinMaxNormalizer) -> RDPMethod:
-        return cls(shape_meta, normalizer, config_from_dict(RDPConfig, cfg))
+    def statistics_names(self) -> tuple[str, ...]:
+        return ("normalizer", "latent_normalizer", "latent_fitted")
 
     # --- parts -------------------------------------------------------------------------------
     def tokenizer_modules(self) -> list[nn.Module]:
@@ -204,7 +197,7 @@ class RDPMethod(ChunkBaseline):
         return mods + ([self.wrist_encoder] if self.config.wrist else [])
 
     def stage_parameters(self, stage: str) -> Iterator[nn.Parameter]:
-        check_stage(self, stage)
+        self.check_stage(stage)
         mods = self.tokenizer_modules() if stage == "latent" else [self.obs_encoder, self.diffusion]
         for m in mods:
             yield from m.parameters()
@@ -235,26 +228,16 @@ class RDPMethod(ChunkBaseline):
             latent, reg = self.gauss.post_quant(z.transpose(1, 2)).transpose(1, 2).flatten(1), z.new_zeros(())
         return self.decoder(latent, fast), reg
 
-    def train(self, mode: bool = True) -> RDPMethod:
-        """Once the tokenizer is frozen it stays in eval mode (no VQ codebook updates in stage 'main')."""
-        super().train(mode)
-        if bool(self.latent_fitted):
-            for m in self.tokenizer_modules():
-                m.eval()
-        return self
-
     # --- training -----------------------------------------------------------------------------
     def begin_stage(self, stage: str, batches: Iterable[TensorDictBase]) -> None:
-        check_stage(self, stage)
+        self.check_stage(stage)
         if stage != "main":
             return
-        for m in self.tokenizer_modules():
-            m.eval().requires_grad_(False)
+        self.freeze(self.tokenizer_modules())  # eval mode: no VQ codebook updates in stage 'main'
         lo = hi = None
         with torch.no_grad():
             for batch in batches:
-                chunk = self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
-                z, _ = self.encode(chunk, sample=False)  # posterior means: deterministic, draws no RNG
+                z, _ = self.encode(self.normalized_chunk(batch), sample=False)  # posterior means: deterministic, draws no RNG
                 z = z.reshape(-1, self.latent_dim)
                 lo = z.amin(0) if lo is None else torch.minimum(lo, z.amin(0))
                 hi = z.amax(0) if hi is None else torch.maximum(hi, z.amax(0))
@@ -264,9 +247,9 @@ class RDPMethod(ChunkBaseline):
         self.latent_fitted.fill_(True)
 
     def compute_loss(self, stage: str, batch: TensorDictBase) -> dict[str, Tensor]:
-        check_stage(self, stage)
+        self.check_stage(stage)
         self.check_batch(batch)
-        chunk = self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
+        chunk = self.normalized_chunk(batch)
         if stage == "latent":
             z, kl = self.encode(chunk)
             recon, commit = self.decode(z, self.fast_feature(batch))
@@ -283,9 +266,7 @@ class RDPMethod(ChunkBaseline):
         with torch.no_grad():
             z, _ = self.encode(chunk)
         z = self.latent_normalizer.normalize(LATENT, z)
-        cond = point_state_condition(self.obs_encoder, batch, self.normalizer, self.shape_meta.n_obs_steps,
-                                     self.config.normalize_point_cloud)
-        return loss_terms(self.diffusion(z, cond))
+        return dict(self.diffusion(z, self.condition(batch)).items())
 
     def _require_fitted(self) -> None:
         if not bool(self.latent_fitted):
@@ -295,8 +276,7 @@ class RDPMethod(ChunkBaseline):
     # --- inference ----------------------------------------------------------------------------
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
         self._require_fitted()
-        cond = point_state_condition(self.obs_encoder, obs, self.normalizer, self.shape_meta.n_obs_steps,
-                                     self.config.normalize_point_cloud)
+        cond = self.condition(obs)
         noise = chunk_noise(self.shape_meta, cond, generator, (self.latent_steps, self.latent_dim))
         z = self.latent_normalizer.unnormalize(LATENT, self.diffusion.sample(noise, cond, generator))
         chunk, _ = self.decode(z, self.fast_feature(obs))

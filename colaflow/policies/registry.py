@@ -1,10 +1,9 @@
-"""Method registry: ``method.name`` in a config selects a ``PolicyMethod`` class.
+"""Method registry: a method config's ``id`` (or, for a variant, its ``variant_of``) selects a class.
 
-Each entry is ``"module.path:ClassName"`` and is imported lazily, so a method's optional
-dependencies are only needed when it is used. The class must provide
-``from_config(cfg: dict, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer) -> PolicyMethod``.
-Variants (ablations) are configs that reuse a class with other options; see
-``recipes/configs/method/``.
+Each entry is ``"module.path:ClassName"``, the module named like the id, imported lazily so a
+method's optional dependencies are only needed when it is used. A variant (an ablation) is a
+config with its own ``id`` and ``variant_of: <registry id>`` plus the options it changes
+(``recipes/configs/method/colaflow_nowrist.yaml``); the class builds itself with ``from_config``.
 """
 
 from __future__ import annotations
@@ -18,28 +17,34 @@ from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import PolicyMethod, ShapeMeta
 
 METHODS: dict[str, str] = {
-    "colaflow": "colaflow.policies.colaflow_method:ColaFlowMethod",
-    "flowpolicy": "colaflow.policies.flowpolicy:FlowPolicyMethod",
-    "dp3": "colaflow.policies.diffusion3d:DP3Method",
-    "idp3": "colaflow.policies.diffusion3d:DP3Method",
-    "dp": "colaflow.policies.diffusion2d:DiffusionPolicyMethod",
-    "rdp": "colaflow.policies.rdp:RDPMethod",
+    "colaflow": "colaflow.policies.colaflow:ColaFlowMethod",
     "vqflow": "colaflow.policies.vqflow:VQFlowMethod",
+    "flowpolicy": "colaflow.policies.flowpolicy:FlowPolicyMethod",
+    "dp3": "colaflow.policies.dp3:DP3Method",
+    "idp3": "colaflow.policies.idp3:IDP3Method",
+    "dp": "colaflow.policies.dp:DiffusionPolicyMethod",
+    "rdp": "colaflow.policies.rdp:RDPMethod",
 }
 
 
-def method_class(name: str) -> type[PolicyMethod]:
-    if name not in METHODS:
-        close = difflib.get_close_matches(name, METHODS, n=3)
+def method_class(method_id: str) -> type[PolicyMethod]:
+    if method_id not in METHODS:
+        close = difflib.get_close_matches(method_id, METHODS, n=3)
         hint = f" Did you mean {close}?" if close else ""
-        raise ValueError(f"unknown method {name!r}.{hint} Known methods: {sorted(METHODS)}")
-    module, cls = METHODS[name].split(":")
+        raise ValueError(f"unknown method {method_id!r}.{hint} Known methods: {sorted(METHODS)}; a variant "
+                         "config names its method with variant_of")
+    module, cls = METHODS[method_id].split(":")
     return getattr(importlib.import_module(module), cls)
 
 
+def registry_id(cfg: Mapping[str, Any]) -> str:
+    """The registry id a method config builds: ``variant_of`` if set, else ``id``."""
+    if "id" not in cfg:
+        raise ValueError(f"method config needs an 'id' (one of {sorted(METHODS)}, or a variant's own id "
+                         "with variant_of: <one of them>)")
+    return cfg.get("variant_of") or cfg["id"]
+
+
 def build_method(cfg: Mapping[str, Any], shape_meta: ShapeMeta, normalizer: MinMaxNormalizer) -> PolicyMethod:
-    """Build the method named by ``cfg['name']`` (``cfg`` holds its options)."""
-    if "name" not in cfg:
-        raise ValueError(f"method config needs a 'name' (one of {sorted(METHODS)})")
-    opts = {k: v for k, v in cfg.items() if k != "id"}  # ``id`` names the variant (results, folders)
-    return method_class(cfg["name"]).from_config(opts, shape_meta, normalizer)
+    """Build the method a config names (``cfg`` holds its options and ``id``/``variant_of``)."""
+    return method_class(registry_id(cfg)).from_config(cfg, shape_meta, normalizer)

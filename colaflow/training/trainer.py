@@ -20,9 +20,10 @@ import torch
 from tqdm.auto import tqdm
 
 from colaflow.data.windows import WindowIndex
+from colaflow.io.checkpoint import save_checkpoint
 from colaflow.policies.base import PolicyMethod
-from colaflow.training.checkpoint import load_train_state, optimizer_from_safetensors, save_checkpoint
 from colaflow.training.ema import ParamEMA
+from colaflow.training.train_state import load_train_state, optimizer_from_safetensors, write_train_state
 
 
 @dataclass
@@ -77,11 +78,10 @@ def _save(ckpt_dir, method, run_cfg, meta, ema: ParamEMA, opt, gen, progress_inf
     weights = dict(live)
     if ema_weights:
         weights.update(ema.state_dict())
-    save_checkpoint(
-        ckpt_dir, method, run_cfg, {**meta, "progress": progress_info}, weights=weights,
-        train_state={"live": live, "ema": ema.state_dict(), "optimizer": opt,
-                     "rng": _rng_state(gen), "progress": progress_info},
-    )
+    train_state = {"live": live, "ema": ema.state_dict(), "optimizer": opt, "rng": _rng_state(gen),
+                   "progress": progress_info}
+    save_checkpoint(ckpt_dir, method, run_cfg, {**meta, "progress": progress_info}, weights=weights,
+                    extra=lambda tmp: write_train_state(tmp / "train_state", train_state))
 
 
 def fit(
@@ -178,7 +178,7 @@ def fit(
         ema.copy_to_model()
         done_steps[stage] = total
         method.eval()
-        if val_windows is not None and len(val_windows) and hasattr(method, "validation_metrics"):
+        if val_windows is not None and len(val_windows):
             with torch.no_grad():
                 vals = [method.validation_metrics(stage, b)
                         for b in val_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]

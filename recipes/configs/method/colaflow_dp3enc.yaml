@@ -1,4 +1,4 @@
 # Ablation CoLA-DP3Enc (paper Sec. IV-E): DP3's point-cloud encoder instead of the geometry-aware one.
 id: colaflow_dp3enc
-name: colaflow
+variant_of: colaflow
 pcd_encoder: dp3

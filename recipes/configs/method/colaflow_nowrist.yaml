@@ -1,4 +1,4 @@
 # Ablation CoLA-NoWrist (paper Sec. IV-E): no wrist camera; the decoder reads the latent only.
 id: colaflow_nowrist
-name: colaflow
+variant_of: colaflow
 wrist: false

@@ -1,8 +1,7 @@
 # Diffusion Policy (Chi et al. 2023), CNN: global RGB (random 76x76 crop of 84x84 in training,
 # centre crop at inference), GroupNorm ResNet-18 + state, conditional 1D UNet predicting epsilon,
-# DDPM training, 10-step DDIM. Options: colaflow.policies.diffusion2d.DiffusionPolicyConfig.
+# DDPM training, 10-step DDIM. Options: colaflow.policies.dp.DiffusionPolicyConfig.
 id: dp
-name: dp
 image_key: pixels
 crop_size: 76
 down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)

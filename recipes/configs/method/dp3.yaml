@@ -1,6 +1,5 @@
 # DP3 (Ze et al. 2024): DP3 point encoder (64) + state MLP, conditional 1D UNet, DDPM training
-# with sample prediction, 10-step DDIM. Options: colaflow.policies.diffusion3d.DP3Config.
+# with sample prediction, 10-step DDIM. Options: colaflow.policies.dp3.DP3Config.
 id: dp3
-name: dp3
 encoder: dp3
 down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)

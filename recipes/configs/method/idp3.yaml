@@ -1,7 +1,6 @@
 # iDP3 (Ze et al. 2024, humanoid): iDP3's multi-stage point encoder (128) + state MLP, conditional
-# 1D UNet, DDPM (50 steps) with sample prediction, 10-step DDIM. Options: DP3Config.
+# 1D UNet, DDPM (50 steps) with sample prediction, 10-step DDIM. Options: colaflow.policies.idp3.IDP3Config.
 id: idp3
-name: idp3
 encoder: idp3
 encoder_out: 128
 num_train_timesteps: 50

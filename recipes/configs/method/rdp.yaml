@@ -2,7 +2,6 @@
 # tokenizer (temporal conv encoder, continuous KL-VAE latent, GRU fast decoder) + latent diffusion
 # slow policy on DP3's point-cloud feature. Options: colaflow.policies.rdp.RDPConfig.
 id: rdp
-name: rdp
 use_vq: false                # RDP's default latent is the continuous KL-VAE (rdp_vq: the VQ flag)
 wrist: true
 down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)

@@ -1,7 +1,7 @@
 # RDP with its VQ flag: residual VQ (4 quantizers x 16 codes) instead of the KL-VAE latent; the
 # slow policy diffuses the latent before quantisation (RDP's use_latent_action_before_vq).
 id: rdp_vq
-name: rdp
+variant_of: rdp
 use_vq: true
 wrist: true
 down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/benchmarks.md)

@@ -1,4 +1,4 @@
-"""Checkpoint folders (DESIGN.md §8): safetensors weights, resolved config, metadata, train state.
+"""Checkpoint folders: safetensors weights, resolved config and metadata (docs/architecture.md, "Checkpoints").
 
 ::
 
@@ -6,15 +6,17 @@
     CKPT/model.safetensors    EMA weights of the whole method (normaliser and latent stats included)
     CKPT/stats.safetensors    normaliser and latent statistics alone, for inspection and reuse
     CKPT/meta.json            versions, method id, task, shape meta, dataset fingerprint, progress
-    CKPT/train_state/         live weights, EMA, optimizer, RNG and step, for resuming
+    CKPT/train_state/         written by colaflow.training.train_state, for resuming
 
-Nothing here is unpickled on load: tensors come from safetensors, the rest from JSON/YAML.
+Loading a policy needs only this module (no training code). Nothing is unpickled on load: tensors
+come from safetensors, the rest from JSON/YAML.
 """
 
 from __future__ import annotations
 
 import json
 import platform
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -26,7 +28,8 @@ from safetensors.torch import load_file, save_file
 from colaflow.data.files import resolve_dir, write_dir_atomic
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import PolicyMethod, ShapeMeta
-from colaflow.policies.registry import build_method
+from colaflow.policies.registry import build_method, registry_id
+from colaflow.version import __version__
 
 CHECKPOINT_FORMAT = "colaflow-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -36,8 +39,19 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used as asked; the message says why."""
 
 
-def _tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Detached, contiguous CPU copies (what safetensors stores)."""
     return {k: v.detach().cpu().contiguous().clone() for k, v in sd.items()}
+
+
+def save_tensors(sd: dict[str, torch.Tensor], path: Path) -> None:
+    """``save_file`` that also writes an empty dict (safetensors needs one entry: ``empty``)."""
+    save_file(tensors(sd) or {"empty": torch.zeros(0)}, str(path))
+
+
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """``load_file`` without the placeholder of an empty dict."""
+    return {k: v for k, v in load_file(str(path)).items() if k != "empty"}
 
 
 def versions() -> dict[str, str]:
@@ -45,10 +59,8 @@ def versions() -> dict[str, str]:
     import tensordict
     import torchrl
 
-    import colaflow
-
     return {
-        "colaflow": colaflow.__version__,
+        "colaflow": __version__,
         "torch": torch.__version__,
         "torchrl": torchrl.__version__,
         "tensordict": tensordict.__version__,
@@ -57,27 +69,15 @@ def versions() -> dict[str, str]:
     }
 
 
-def optimizer_to_safetensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Split an optimizer state dict into tensors (safetensors) and JSON-able structure."""
-    sd = opt.state_dict()
-    tensors, layout = {}, {}
-    for idx, st in sd["state"].items():
-        layout[str(idx)] = {}
-        for name, val in st.items():
-            if torch.is_tensor(val):
-                tensors[f"{idx}.{name}"] = val
-                layout[str(idx)][name] = "tensor"
-            else:
-                layout[str(idx)][name] = val
-    return _tensors(tensors), {"state": layout, "param_groups": sd["param_groups"]}
-
-
-def optimizer_from_safetensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], info: dict) -> None:
-    state = {}
-    for idx, fields in info["state"].items():
-        state[int(idx)] = {n: (tensors[f"{idx}.{n}"] if v == "tensor" else v) for n, v in fields.items()}
-    groups = [{**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in info["param_groups"]]
-    opt.load_state_dict({"state": state, "param_groups": groups})
+def _method_cfg(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The run config's method section; configs written before ``variant_of`` named the class ``name``."""
+    method = dict(cfg["method"])
+    if "name" in method:
+        name = method.pop("name")
+        method.setdefault("id", name)
+        if method["id"] != name:
+            method.setdefault("variant_of", name)
+    return method
 
 
 def save_checkpoint(
@@ -86,20 +86,22 @@ def save_checkpoint(
     cfg: dict[str, Any],
     meta: dict[str, Any],
     weights: dict[str, torch.Tensor] | None = None,
-    train_state: dict[str, Any] | None = None,
+    extra: Callable[[Path], None] | None = None,
 ) -> Path:
     """Write a checkpoint folder atomically. ``weights`` defaults to ``method.state_dict()``.
 
-    ``train_state`` may hold ``live`` and ``ema`` weight dicts, an ``optimizer``, ``rng`` tensors
-    and a JSON-able ``progress`` dict.
+    ``extra(tmp)`` may write more files into the folder before it is swapped in (the trainer's
+    resume state).
     """
-    weights = _tensors(weights if weights is not None else method.state_dict())
-    stats = {k: v for k, v in weights.items() if k.startswith("normalizer.") or "latent_" in k}
+    weights = tensors(weights if weights is not None else method.state_dict())
+    names = method.statistics_names()
+    stats = {k: v for k, v in weights.items() if k in names or k.startswith(tuple(f"{n}." for n in names))}
+    method_cfg = _method_cfg(cfg)
     full_meta = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
-        "method": cfg["method"].get("id", cfg["method"]["name"]),
-        "method_name": cfg["method"]["name"],
+        "method": method_cfg["id"],
+        "method_name": registry_id(method_cfg),
         "task": cfg.get("task"),
         "shape_meta": asdict(method.shape_meta),
         "normalizer_keys": list(method.normalizer.keys),
@@ -110,17 +112,10 @@ def save_checkpoint(
     def fill(tmp: Path) -> None:
         (tmp / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
         save_file(weights, str(tmp / "model.safetensors"))
-        save_file(stats or {"empty": torch.zeros(0)}, str(tmp / "stats.safetensors"))
+        save_tensors(stats, tmp / "stats.safetensors")
         (tmp / "meta.json").write_text(json.dumps(full_meta, indent=2, sort_keys=True))
-        if train_state is not None:
-            ts = tmp / "train_state"
-            ts.mkdir()
-            save_file(_tensors(train_state["live"]), str(ts / "live.safetensors"))
-            save_file(_tensors(train_state["ema"]) or {"empty": torch.zeros(0)}, str(ts / "ema.safetensors"))
-            opt_t, opt_info = optimizer_to_safetensors(train_state["optimizer"])
-            save_file(opt_t or {"empty": torch.zeros(0)}, str(ts / "optimizer.safetensors"))
-            save_file(_tensors(train_state["rng"]), str(ts / "rng.safetensors"))
-            (ts / "state.json").write_text(json.dumps({"optimizer": opt_info, **train_state["progress"]}, indent=2))
+        if extra is not None:
+            extra(tmp)
 
     write_dir_atomic(path, fill)
     return Path(path)
@@ -140,6 +135,11 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     return meta
 
 
+def read_config(path: str | Path) -> dict[str, Any]:
+    """The resolved run config a checkpoint was trained with."""
+    return OmegaConf.to_container(OmegaConf.load(resolve_dir(path) / "config.yaml"), resolve=True)
+
+
 def check_compatible(meta: dict[str, Any], *, method: str | None = None, task: str | None = None,
                      action_dim: int | None = None) -> None:
     """Refuse a checkpoint made for another method, task or action size."""
@@ -153,16 +153,15 @@ def check_compatible(meta: dict[str, Any], *, method: str | None = None, task: s
         )
 
 
-def build_from_checkpoint(path: str | Path) -> tuple[PolicyMethod, dict[str, Any], dict[str, Any]]:
-    """Rebuild the method from ``config.yaml`` + ``meta.json`` and load ``model.safetensors``."""
+def load_checkpoint(path: str | Path) -> tuple[PolicyMethod, dict[str, Any], dict[str, Any]]:
+    """``(method, cfg, meta)``: the method rebuilt from ``config.yaml`` + ``meta.json`` with
+    ``model.safetensors`` loaded, in eval mode."""
     path = resolve_dir(path)
     meta = read_meta(path)
-    cfg = OmegaConf.to_container(OmegaConf.load(path / "config.yaml"), resolve=True)
+    cfg = read_config(path)
     weights = load_file(str(path / "model.safetensors"))
-    normalizer = MinMaxNormalizer()
-    for key in meta["normalizer_keys"]:
-        normalizer.set_stats(key, weights[f"normalizer.{key}__min"], weights[f"normalizer.{key}__max"])
-    method = build_method(cfg["method"], ShapeMeta(**meta["shape_meta"]), normalizer)
+    normalizer = MinMaxNormalizer.from_state_dict(weights, meta["normalizer_keys"])
+    method = build_method(_method_cfg(cfg), ShapeMeta(**meta["shape_meta"]), normalizer)
     missing, unexpected = method.load_state_dict(weights, strict=False)
     if missing or unexpected:
         raise CheckpointError(
@@ -171,24 +170,3 @@ def build_from_checkpoint(path: str | Path) -> tuple[PolicyMethod, dict[str, Any
         )
     method.eval()
     return method, cfg, meta
-
-
-def load_checkpoint(path: str | Path) -> tuple[PolicyMethod, dict[str, Any], dict[str, Any]]:
-    """Public name: ``(method, cfg, meta)`` from a checkpoint folder."""
-    return build_from_checkpoint(path)
-
-
-def load_train_state(path: str | Path) -> dict[str, Any] | None:
-    path = resolve_dir(path)
-    ts = path / "train_state"
-    if not (ts / "state.json").exists():
-        return None
-    state = json.loads((ts / "state.json").read_text())
-    return {
-        "live": load_file(str(ts / "live.safetensors")),
-        "ema": {k: v for k, v in load_file(str(ts / "ema.safetensors")).items() if k != "empty"},
-        "optimizer": ({k: v for k, v in load_file(str(ts / "optimizer.safetensors")).items() if k != "empty"},
-                      state.pop("optimizer")),
-        "rng": load_file(str(ts / "rng.safetensors")),
-        "progress": state,
-    }

@@ -11,9 +11,7 @@ with 100 steps; inference is 10-step DDIM (DP's code defaults to 100 DDPM steps)
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -24,15 +22,11 @@ from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.resnet import ResNet18Encoder
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
-from colaflow.policies.base import ShapeMeta
-from colaflow.policies.diffusion3d import (
-    ChunkBaseline,
+from colaflow.policies.base import ShapeMeta, check_positive
+from colaflow.policies.chunk_denoiser import (
+    ChunkDenoiser,
     GlobalCondDenoiser,
-    check_positive,
-    check_stage,
     chunk_noise,
-    config_from_dict,
-    loss_terms,
     normalized_history,
     obs_history,
     require_stats,
@@ -87,18 +81,19 @@ class DiffusionPolicyConfig:
             raise ValueError(f"resnet_weights {self.resnet_weights!r} is neither null, 'imagenet' nor a file")
 
 
-class DiffusionPolicyMethod(ChunkBaseline):
+class DiffusionPolicyMethod(ChunkDenoiser):
     """2D Diffusion Policy: RGB + state conditioned diffusion over the raw action chunk (one stage)."""
 
-    name = "dp"
+    id = "dp"
+    config_class = DiffusionPolicyConfig
     stages = ("main",)
 
     def __init__(self, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer,
-                 config: DiffusionPolicyConfig = DiffusionPolicyConfig()):
-        super().__init__(shape_meta, normalizer)
-        self.config = config
+                 config: DiffusionPolicyConfig | None = None):
+        config = config or DiffusionPolicyConfig()
+        super().__init__(shape_meta, normalizer, config)
         self.obs_keys = (config.image_key, keys.AGENT_POS)
-        require_stats(normalizer, [keys.AGENT_POS, keys.ACTION], self.name)
+        require_stats(normalizer, [keys.AGENT_POS, keys.ACTION], self.id)
         image_size = shape_meta.pixels_size if config.image_key == keys.PIXELS else shape_meta.wrist_size
         if config.crop_size > image_size:
             raise ValueError(f"crop_size {config.crop_size} exceeds the {image_size}px {config.image_key!r} images")
@@ -113,11 +108,6 @@ class DiffusionPolicyMethod(ChunkBaseline):
             prediction_type=config.prediction_type, num_inference_steps=config.num_inference_steps,
         )
 
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, Any], shape_meta: ShapeMeta,
-                    normalizer: MinMaxNormalizer) -> DiffusionPolicyMethod:
-        return cls(shape_meta, normalizer, config_from_dict(DiffusionPolicyConfig, cfg))
-
     def condition(self, obs: TensorDictBase, random_crop: bool) -> Tensor:
         to = self.shape_meta.n_obs_steps
         images = obs_history(obs, self.config.image_key, to, 3)
@@ -130,10 +120,10 @@ class DiffusionPolicyMethod(ChunkBaseline):
         return torch.cat([feat, pos], dim=-1).reshape(b, -1)
 
     def compute_loss(self, stage: str, batch: TensorDictBase) -> dict[str, Tensor]:
-        check_stage(self, stage)
+        self.check_stage(stage)
         self.check_batch(batch)
-        x0 = self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
-        return loss_terms(self.diffusion(x0, self.condition(batch, random_crop=True), mask=valid_mask(batch)))
+        cond = self.condition(batch, random_crop=True)
+        return dict(self.diffusion(self.normalized_chunk(batch), cond, mask=valid_mask(batch)).items())
 
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
         cond = self.condition(obs, random_crop=False)

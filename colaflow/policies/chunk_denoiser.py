@@ -1,20 +1,17 @@
-"""DP3 (Ze et al. 2024) and iDP3 (Ze et al. 2024): 3D diffusion policies on raw action chunks.
+"""Shared base of the chunk denoisers (DP, DP3, iDP3, Flow Policy, RDP): a network that turns base
+noise into a normalised action chunk (or, for RDP, a latent of it) given one global condition
+computed from the observation history.
 
-Observation history (``point_cloud``, ``agent_pos``; To frames) -> per-frame point + state feature
-(DP3's compact point MLP or iDP3's multi-stage encoder, plus DP3's state MLP) -> concatenated into
-a global condition -> conditional 1D UNet denoiser over the normalised chunk -> DDPM training
-(sample prediction) and 10-step DDIM sampling. ``encoder: dp3 | idp3`` picks the point encoder.
-
-The helpers here (config parsing, history slicing, point + state conditioning) are shared by the
-other point-cloud baselines (Flow Policy, RDP).
+``ChunkDenoiser`` holds the plumbing (observation checks, the chunk-policy TensorDict module);
+``PointCloudDenoiser`` adds DP3's point + state condition (DP3, iDP3, Flow Policy, RDP);
+``PointDiffusionMethod`` is the DDPM/DDIM denoiser on that condition (DP3, iDP3). The history
+helpers slice the last ``n_obs_steps`` frames of an observation key (docs/architecture.md, "Keys").
 """
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar
 
 import torch
 from tensordict import TensorDictBase
@@ -27,32 +24,8 @@ from colaflow.modules.idp3_encoder import IDP3Encoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
-from colaflow.policies.base import PolicyMethod, ShapeMeta
+from colaflow.policies.base import PolicyMethod, ShapeMeta, check_positive
 from colaflow.policies.stages import ObservationCheck
-
-C = TypeVar("C")
-CONFIG_META_KEYS = ("id", "name", "paper")  # yaml bookkeeping, not options
-
-
-def config_from_dict(cls: type[C], cfg: Mapping[str, Any]) -> C:
-    """Build the config dataclass ``cls`` from a method config (drops ``id``/``name``/``paper``).
-
-    Unknown options raise a ``ValueError`` listing the valid ones; list values become tuples.
-    """
-    opts = {k: v for k, v in cfg.items() if k not in CONFIG_META_KEYS}
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(opts) - names)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown option(s) {unknown}; valid options: {sorted(names)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()})
-
-
-def check_positive(obj: object, *fields: str) -> None:
-    for f in fields:
-        vals = getattr(obj, f)
-        for v in vals if isinstance(vals, tuple) else (vals,):
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{type(obj).__name__}.{f} must be positive integers, got {vals!r}")
 
 
 def obs_history(obs: TensorDictBase, key: str, n_obs_steps: int, frame_dims: int) -> Tensor:
@@ -115,16 +88,6 @@ class GlobalCondDenoiser(nn.Module):
         return self.unet(x, t * self.time_scale if self.time_scale != 1.0 else t, cond)
 
 
-def loss_terms(td: TensorDictBase) -> dict[str, Tensor]:
-    """A loss module's TensorDict of ``loss_*`` terms as the plain dict the contract returns."""
-    return {k: td.get(k) for k in td.keys()}
-
-
-def check_stage(method: PolicyMethod, stage: str) -> None:
-    if stage not in method.stages:
-        raise ValueError(f"{method.name} trains in stages {method.stages}, not {stage!r}")
-
-
 def valid_mask(batch: TensorDictBase) -> Tensor | None:
     """``~action_is_pad`` ([B, horizon], True = real step) or None when the batch has no pad mask."""
     if keys.ACTION_IS_PAD not in batch.keys():
@@ -139,8 +102,8 @@ def chunk_noise(shape_meta: ShapeMeta, like: Tensor, generator: torch.Generator 
     return torch.randn((like.shape[0], *tail), generator=generator, device=like.device, dtype=like.dtype)
 
 
-class ChunkBaseline(PolicyMethod):
-    """Shared plumbing of the baselines: observation checks, the chunk-policy TensorDict module and
+class ChunkDenoiser(PolicyMethod):
+    """Shared plumbing of the chunk denoisers: observation checks, the chunk-policy TensorDict module and
     batch handling. Subclasses implement ``sample_chunk(obs [B], generator) -> [B, horizon, A]``."""
 
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
@@ -163,9 +126,18 @@ class ChunkBaseline(PolicyMethod):
         chunk = self.sample_chunk(flat, generator)
         return chunk.reshape(*batch, *chunk.shape[1:])
 
-    def chunk_policy(self, seed: int | None = None) -> TensorDictSequential:
+    def normalized_chunk(self, batch: TensorDictBase) -> Tensor:
+        return self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
+
+    def chunk_policy(self, seed: int | None = None, steps: int | None = None) -> TensorDictSequential:
         """Raw observations -> ``action_chunk`` as ``ObservationCheck -> ChunkSample`` (shares this method's
-        networks). ``seed`` seeds the base noise sequence (``None``: torch's global RNG)."""
+        networks). ``seed`` seeds the base noise sequence (``None``: torch's global RNG). The sampler's
+        step count is part of the config (``num_inference_steps``), so ``steps`` must stay ``None``."""
+        if steps is not None:
+            raise ValueError(
+                f"method {self.id!r} has no sample_steps option (its sampler's step count is part of "
+                "its config); leave sample_steps unset"
+            )
         check = ObservationCheck.from_shape_meta(self.shape_meta, self.obs_keys)
         return TensorDictSequential(check, ChunkSample(self, seed), selected_out_keys=[keys.ACTION_CHUNK])
 
@@ -173,7 +145,7 @@ class ChunkBaseline(PolicyMethod):
 class ChunkSample(TensorDictModuleBase):
     """TensorDict stage writing ``action_chunk`` from a baseline's ``predict_chunk``."""
 
-    def __init__(self, method: ChunkBaseline, seed: int | None = None):
+    def __init__(self, method: ChunkDenoiser, seed: int | None = None):
         super().__init__()
         self.method = method
         self.in_keys, self.out_keys = list(method.obs_keys), [keys.ACTION_CHUNK]
@@ -185,9 +157,23 @@ class ChunkSample(TensorDictModuleBase):
         return td
 
 
+class PointCloudDenoiser(ChunkDenoiser):
+    """A chunk denoiser conditioned on DP3's point + state feature of the history (``self.obs_encoder``,
+    a ``PointStateEncoder``; ``config.normalize_point_cloud`` says whether the cloud is min-max scaled)."""
+
+    obs_encoder: PointStateEncoder
+
+    def required_stats(self) -> list[str]:
+        return [keys.AGENT_POS, keys.ACTION] + ([keys.POINT_CLOUD] if self.config.normalize_point_cloud else [])
+
+    def condition(self, obs: TensorDictBase) -> Tensor:
+        return point_state_condition(self.obs_encoder, obs, self.normalizer, self.shape_meta.n_obs_steps,
+                                     self.config.normalize_point_cloud)
+
+
 @dataclass(frozen=True)
-class DP3Config:
-    """Options of ``dp3`` / ``idp3``; defaults are DP3's paper/code defaults (iDP3's in ``IDP3_PAPER``)."""
+class PointDiffusionConfig:
+    """Options of the point-cloud diffusion policies (DP3, iDP3); defaults are DP3's paper/code defaults."""
 
     encoder: str = "dp3"
     encoder_out: int = 64
@@ -205,29 +191,21 @@ class DP3Config:
 
     def __post_init__(self) -> None:
         if self.encoder not in ("dp3", "idp3"):
-            raise ValueError(f"DP3Config.encoder must be 'dp3' or 'idp3', got {self.encoder!r}")
+            raise ValueError(f"{type(self).__name__}.encoder must be 'dp3' or 'idp3', got {self.encoder!r}")
         check_positive(self, "encoder_out", "state_mlp", "idp3_h_dim", "idp3_layers", "down_dims",
                        "diffusion_step_embed_dim", "kernel_size", "n_groups", "num_train_timesteps",
                        "num_inference_steps")
 
 
-DP3_PAPER = DP3Config()
-IDP3_PAPER = DP3Config(encoder="idp3", encoder_out=128, down_dims=(256, 512, 1024), num_train_timesteps=50)
+class PointDiffusionMethod(PointCloudDenoiser):
+    """Point-cloud-conditioned diffusion over the raw action chunk (one stage): DP3 and iDP3."""
 
-
-class DP3Method(ChunkBaseline):
-    """DP3 / iDP3: point-cloud-conditioned diffusion over the raw action chunk (one stage)."""
-
-    name = "dp3"
     stages = ("main",)
     obs_keys = (keys.POINT_CLOUD, keys.AGENT_POS)
 
-    def __init__(self, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer, config: DP3Config = DP3_PAPER):
-        super().__init__(shape_meta, normalizer)
-        self.config = config
-        self.name = config.encoder
-        needed = [keys.AGENT_POS, keys.ACTION] + ([keys.POINT_CLOUD] if config.normalize_point_cloud else [])
-        require_stats(normalizer, needed, self.name)
+    def __init__(self, shape_meta: ShapeMeta, normalizer: MinMaxNormalizer, config: PointDiffusionConfig):
+        super().__init__(shape_meta, normalizer, config)
+        require_stats(normalizer, self.required_stats(), self.id)
         point = build_point_encoder(config.encoder, config.encoder_out, config.idp3_h_dim, config.idp3_layers)
         self.obs_encoder = PointStateEncoder(point, shape_meta.agent_pos_dim, config.state_mlp)
         unet = ConditionalUnet1D(
@@ -239,22 +217,10 @@ class DP3Method(ChunkBaseline):
             prediction_type=config.prediction_type, num_inference_steps=config.num_inference_steps,
         )
 
-    @classmethod
-    def from_config(cls, cfg: Mapping[str, Any], shape_meta: ShapeMeta, normalizer: MinMaxNormalizer) -> DP3Method:
-        opts = dict(cfg)
-        if opts.get("name") == "idp3":  # the registry name picks the encoder unless it is given
-            opts.setdefault("encoder", "idp3")
-        return cls(shape_meta, normalizer, config_from_dict(DP3Config, opts))
-
-    def condition(self, obs: TensorDictBase) -> Tensor:
-        return point_state_condition(self.obs_encoder, obs, self.normalizer, self.shape_meta.n_obs_steps,
-                                     self.config.normalize_point_cloud)
-
     def compute_loss(self, stage: str, batch: TensorDictBase) -> dict[str, Tensor]:
-        check_stage(self, stage)
+        self.check_stage(stage)
         self.check_batch(batch)
-        x0 = self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
-        return loss_terms(self.diffusion(x0, self.condition(batch), mask=valid_mask(batch)))
+        return dict(self.diffusion(self.normalized_chunk(batch), self.condition(batch), mask=valid_mask(batch)).items())
 
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
         cond = self.condition(obs)
