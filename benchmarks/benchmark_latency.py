@@ -9,7 +9,7 @@ Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly init
 (latency does not depend on the weight values; latent statistics are fitted on random chunks so
 the latent methods can sample). All methods get the same real observation (a MetaWorld
 door-open reset with point cloud, wrist and global RGB, ``n_obs_steps`` frames) at batch 1.
-Timing follows DESIGN.md §7: ``torch.no_grad``, 10 untimed warm-up calls per method, a fixed torch
+Timing follows docs/evaluation.md: ``torch.no_grad``, 10 untimed warm-up calls per method, a fixed torch
 thread count, ``time.perf_counter`` around one call of ``method.chunk_policy()`` (observation
 TensorDict in, unnormalised ``action_chunk`` out). Calls are interleaved round-robin, the starting
 method rotating every round, so slow drift of a shared machine hits all methods alike.

@@ -1,4 +1,4 @@
-"""One vocabulary of TensorDict keys shared by envs, datasets and modules (DESIGN.md §2)."""
+"""One vocabulary of TensorDict keys shared by envs, datasets, modules and losses (docs/architecture.md, "Keys")."""
 
 AGENT_POS = "agent_pos"  # [S] f32 proprioception
 STATE = "observation"  # [D] f32 raw env state vector (experts read it; policies do not)
@@ -30,3 +30,9 @@ AGENT_POS_NORM = "agent_pos_norm"  # [To, S] agent_pos min-max normalised to [-1
 ACTION_CHUNK_NORM = "action_chunk_norm"  # [16, A] normalised chunk (decoder output / VAE target)
 LATENT_MEAN = "latent_mean"  # [K, Dz] posterior mean of the latent action encoder
 LATENT_STD = "latent_std"  # [K, Dz] posterior std
+
+# Inputs of the loss modules (colaflow/objectives/, docs/architecture.md "Keys")
+ACTION_CHUNK_RECON = "action_chunk_recon"  # [16, A] decoded (normalised) chunk in autoencoder training
+TARGET = "target"  # data a generative objective learns to produce: normalised chunk or scaled latent
+CONDITION = "condition"  # global condition: [F] tensor, or a TensorDict of named features
+LATENT_REG = "latent_regularizer"  # [] autoencoder regulariser (KL or VQ commitment), unweighted

@@ -1,4 +1,4 @@
-"""Benchmark environments (MetaWorld v3, Adroit) as TorchRL envs, and their experts (DESIGN §3)."""
+"""Benchmark environments (MetaWorld v3, Adroit) as TorchRL envs, and their experts (docs/architecture.md "Environments")."""
 
 from __future__ import annotations
 

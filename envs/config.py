@@ -19,7 +19,7 @@ class EnvConfig:
     """Settings of `envs.make_env`. `None` fields take the task's default (see `envs.registry`).
 
     Args:
-        episode_len: step limit of an episode (StepCounter truncation). 200 by default (DESIGN §3).
+        episode_len: step limit of an episode (StepCounter truncation). 200 by default (docs/architecture.md "Environments").
         n_obs_steps: length of the leading history dim on observation keys.
         modalities: which of `point_cloud`, `wrist_image`, `pixels` to render; the rest are not
             rendered at all (speed). `()` gives a state-only env.

@@ -1,4 +1,4 @@
-"""Observation history: a leading time dim [To, ...] on observation keys (DESIGN §2, architecture.md).
+"""Observation history: a leading time dim [To, ...] on observation keys (docs/architecture.md "Keys", architecture.md).
 
 Built from TorchRL's own transforms: `UnsqueezeTransform` adds the time dim, `CatFrames` (padding
 "same") stacks the last `To` frames, repeating the first frame after a reset. The dim is present for

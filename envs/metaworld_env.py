@@ -1,4 +1,4 @@
-"""MetaWorld v3 tasks as TorchRL envs: `Meta-World/MT1` under `GymWrapper` (DESIGN §3, §10).
+"""MetaWorld v3 tasks as TorchRL envs: `Meta-World/MT1` under `GymWrapper` (docs/architecture.md "Environments"; docs/architecture.md "Choices").
 
 Seeding. MT1 draws 50 goal vectors (object/goal positions) when it is built and, on every reset,
 picks one of them with the env's RNG; `SawyerXYZEnv.reset` ignores its `seed` argument, so

@@ -34,6 +34,6 @@ def parse_task(task: str) -> tuple[str, str]:
 
 
 def success_mode(task: str) -> Literal["any", "final"]:
-    """How an episode's success is judged: MetaWorld at any step, Adroit at the final step (DESIGN §3)."""
+    """How an episode's success is judged: MetaWorld at any step, Adroit at the final step (docs/architecture.md "Environments")."""
     suite, _ = parse_task(task)
     return "any" if suite == "metaworld" else "final"

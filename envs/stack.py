@@ -1,4 +1,4 @@
-"""The TorchRL transform stack every benchmark env shares (DESIGN §1, §3, §4).
+"""The TorchRL transform stack every benchmark env shares (docs/architecture.md "Pipeline"; docs/architecture.md "Environments"; docs/pointcloud.md).
 
 A suite module (`metaworld_env`, `adroit_env`) builds the base `GymWrapper` and describes its scene
 in a `Scene`; `build_env` appends, in order: DoubleToFloat, StepCounter, InitTracker, the
@@ -31,7 +31,7 @@ ModelData = tuple[mujoco.MjModel, mujoco.MjData]
 class SuccessReader(BaseInfoDictReader):
     """Writes `success` [1] bool from the gym info dict (MetaWorld's values are Python floats).
 
-    TorchRL's `default_info_dict_reader` infers specs from the values and fails on floats (DESIGN §10);
+    TorchRL's `default_info_dict_reader` infers specs from the values and fails on floats (docs/architecture.md "Choices");
     a reset's info has no `success`, which reads as False.
     """
 

@@ -4,7 +4,7 @@
 
 Each task runs the raw gymnasium env ``AdroitHand<Task>-v1`` (its own 200-step limit) for episodes
 ``reset(seed=s)``, s = seed0 .. seed0+episodes-1, driven by ``envs.experts.adroit.make_adroit_expert``.
-Success is the env's ``info["success"]`` at the final step (DESIGN §3); the fraction of episodes that
+Success is the env's ``info["success"]`` at the final step (docs/architecture.md "Environments"); the fraction of episodes that
 were successful at any step is reported beside it. Only the doc's `## Adroit` section is replaced.
 """
 

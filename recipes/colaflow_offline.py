@@ -20,55 +20,19 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers.csv import CSVLogger
 
-from colaflow import keys
-from colaflow.data.dataset import DemoDataset, dataset_state
-from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats, split_episodes
-from colaflow.modules.normalizer import MinMaxNormalizer
-from colaflow.policies.base import ShapeMeta
-from colaflow.policies.registry import build_method
+from colaflow.data.dataset import dataset_state
+from colaflow.training.setup import build_run
 from colaflow.training.trainer import TrainConfig, fit
-
-RENDERED = (keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS)
+from envs.collect import collect
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
     """Collect the task's demonstrations unless a complete dataset is already there."""
-    from collect_demos import collect  # recipes/ sits on sys.path when run as a script
-
     root = Path(cfg.data.dir)
     if dataset_state(root) != "complete" or cfg.data.overwrite:
         collect(cfg.task, cfg.data.episodes, root, overwrite=cfg.data.overwrite, max_attempts=cfg.data.max_attempts,
                 seed0=cfg.data.seed0, episode_len=cfg.env.episode_len)
     return root
-
-
-def build(cfg: DictConfig, dataset: DemoDataset):
-    """Windows, normaliser and method for this run."""
-    frames = dataset.frames
-    n_eps = dataset.meta["n_episodes"]
-    train_eps, val_eps = split_episodes(n_eps, cfg.data.val_fraction, seed=cfg.seed)
-    method_cls_cfg = OmegaConf.to_container(cfg.method, resolve=True)
-    a = frames.get(keys.ACTION)
-    shape_meta = ShapeMeta(
-        action_dim=a.shape[-1],
-        agent_pos_dim=frames.get(keys.AGENT_POS).shape[-1],
-        n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
-        n_obs_steps=cfg.env.n_obs_steps,
-    )
-    stat_keys = [k for k in (keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD) if k in frames.keys()]  # DP3-family normalise the cloud
-    normalizer = MinMaxNormalizer(minmax_stats(frames, stat_keys))
-    method = build_method(method_cls_cfg, shape_meta, normalizer)
-    obs_keys = list(method.obs_keys)
-    missing = [k for k in obs_keys if k not in frames.keys()]
-    if missing:
-        raise KeyError(f"method {cfg.method.id!r} needs {missing}, which dataset {cfg.data.dir} lacks; "
-                       "collect it with those modalities")
-    frames, extra = apply_frame_transforms(frames.select(*obs_keys, keys.ACTION, keys.EPISODE),
-                                           method.frame_transforms())
-    obs_keys += extra
-    train = WindowIndex(frames, obs_keys, cfg.env.n_obs_steps, shape_meta.horizon, episodes=train_eps)
-    val = WindowIndex(frames, obs_keys, cfg.env.n_obs_steps, shape_meta.horizon, episodes=val_eps) if val_eps else None
-    return method, train, val
 
 
 def run(cfg: DictConfig) -> dict:
@@ -77,11 +41,9 @@ def run(cfg: DictConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    dataset = DemoDataset(ensure_demos(cfg))
-    method, train_windows, val_windows = build(cfg, dataset)
     run_cfg = OmegaConf.to_container(cfg, resolve=True)
-    meta = {"dataset": str(cfg.data.dir), "dataset_fingerprint": dataset.meta["fingerprint"],
-            "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys)}
+    tr = build_run(run_cfg["method"], ensure_demos(cfg), n_obs_steps=cfg.env.n_obs_steps,
+                   val_fraction=cfg.data.val_fraction, seed=cfg.seed)
     tcfg = TrainConfig(**{k: v for k, v in OmegaConf.to_container(cfg.train, resolve=True).items() if k != "resume"},
                        seed=cfg.seed)
     ckpt = out / "checkpoint"
@@ -89,7 +51,7 @@ def run(cfg: DictConfig) -> dict:
         raise FileExistsError(f"{ckpt} exists and train.resume=false; remove it or choose another out=")
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     t_train = time.perf_counter()
-    summary = fit(method, train_windows, tcfg, ckpt, run_cfg, meta, val_windows=val_windows, logger=logger)
+    summary = fit(tr.method, tr.train, tcfg, ckpt, run_cfg, tr.meta, val_windows=tr.val, logger=logger)
     train_s = time.perf_counter() - t_train
     print("training:", json.dumps({k: round(v, 6) for k, v in summary.items()}))
 

@@ -8,53 +8,10 @@ complete dataset is kept unless ``overwrite=true``.
 
 from __future__ import annotations
 
-import dataclasses
-import time
-from pathlib import Path
-
 import hydra
 from omegaconf import DictConfig
 
-import envs
-from colaflow.data.collect import collect_demos
-from colaflow.data.dataset import DemoWriter, dataset_state, load_demo_meta
-
-
-def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
-            seed0: int = 100000, episode_len: int | None = None,
-            modalities=("point_cloud", "wrist_image", "pixels"), progress: bool = True) -> dict:
-    """Collect ``episodes`` successful expert episodes of ``task`` into ``out``; returns the dataset meta."""
-    out = Path(out)
-    if dataset_state(out) == "complete" and not overwrite:
-        meta = load_demo_meta(out)
-        if meta["task"] != task or meta["n_episodes"] < episodes:
-            raise FileExistsError(
-                f"{out} holds a complete dataset of {meta['task']} with {meta['n_episodes']} episodes; "
-                "pass overwrite=true to replace it or choose another out="
-            )
-        print(f"dataset {out} is complete ({meta['n_episodes']} episodes); nothing to do")
-        return meta
-    overrides = {"modalities": tuple(modalities)}
-    if episode_len is not None:
-        overrides["episode_len"] = episode_len
-    env = envs.make_env(task, n_obs_steps=1, **overrides)
-    expert = envs.make_expert(task, env)
-    cfg = envs.EnvConfig().replace(**overrides)
-    writer = DemoWriter(out, task=task, target_episodes=episodes, overwrite=overwrite,
-                        info={"env": dataclasses.asdict(cfg), "seed0": seed0,
-                              "expert": type(expert).__name__, "success_mode": envs.success_mode(task)})
-    t0 = time.perf_counter()
-    try:
-        stats = collect_demos(env, expert, writer, seed0=seed0, max_steps=cfg.episode_len,
-                              success_mode=envs.success_mode(task),
-                              max_attempts=max_attempts or 3 * episodes + 10, progress=progress)
-    finally:
-        env.close()
-    writer.finalize()
-    meta = load_demo_meta(out)
-    print(f"collected {stats['accepted']} successful episodes of {task} in {stats['attempts']} attempts "
-          f"({meta['n_frames']} frames, {time.perf_counter() - t0:.0f} s) -> {out}")
-    return meta
+from envs.collect import collect
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="collect_demos")

@@ -4,7 +4,7 @@
     python recipes/evaluate.py checkpoint=DIR eval.num_envs=2 eval.video_episodes=3
     python recipes/evaluate.py policy=expert task=metaworld/door-open-v3 episodes=20
 
-Writes results.json (DESIGN §7 schema, docs/evaluation.md), actions.npz, plots and videos into
+Writes results.json (schema in docs/evaluation.md), actions.npz, plots and videos into
 ``out_dir`` and prints a one-line summary and a small table.
 """
 

@@ -2,25 +2,35 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
-import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))  # recipes are scripts; tests import their functions
 os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(1)
 
 TASK = "metaworld/door-open-v3"
 
 
+def load_script(relpath: str) -> ModuleType:
+    """A script of the repo (``recipes/evaluate.py``, ``benchmarks/...``) as a module, without adding its
+    folder to ``sys.path`` (its ``__main__`` block does not run)."""
+    path = ROOT / relpath
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     """3 successful expert episodes of door-open with every modality (point cloud, wrist, pixels)."""
-    from collect_demos import collect
+    from envs.collect import collect
 
     out = tmp_path_factory.mktemp("data") / "door"
     collect(TASK, 3, out, seed0=100000, progress=False)
@@ -30,7 +40,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def state_dataset(tmp_path_factory) -> Path:
     """4 successful expert episodes of door-open, state only (fast)."""
-    from collect_demos import collect
+    from envs.collect import collect
 
     out = tmp_path_factory.mktemp("data") / "door_state"
     collect(TASK, 4, out, seed0=100000, modalities=(), progress=False)
@@ -44,25 +54,16 @@ TINY_COLAFLOW = {"id": "colaflow_nowrist", "variant_of": "colaflow", "wrist": Fa
 
 
 def train_tiny(dataset: Path, ckpt: Path, method_cfg: dict = TINY_COLAFLOW, steps: int = 2) -> Path:
-    """Train a tiny method for a few steps per stage on a real dataset; returns its checkpoint folder."""
-    from colaflow import keys
-    from colaflow.data.dataset import DemoDataset
-    from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats
-    from colaflow.modules.normalizer import MinMaxNormalizer
-    from colaflow.policies.base import ShapeMeta
-    from colaflow.policies.registry import build_method
+    """Train a tiny method for a few steps per stage on a real dataset, built as the main recipe builds
+    its runs (``colaflow.training.setup.build_run``); returns its checkpoint folder."""
+    from colaflow.training.setup import build_run
     from colaflow.training.trainer import TrainConfig, fit
 
     torch.manual_seed(0)
-    frames = DemoDataset(dataset).frames
-    normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION]))
-    method = build_method(method_cfg, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), normalizer)
-    frames, extra = apply_frame_transforms(frames, method.frame_transforms())
-    windows = WindowIndex(frames, list(method.obs_keys) + extra, 2, 16)
+    run = build_run(method_cfg, dataset, n_obs_steps=2)
     run_cfg = {"task": TASK, "method": method_cfg, "seed": 0, "env": {"n_obs_steps": 2}}
-    meta = {"modalities": [k for k in method.obs_keys if k in (keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS)]}
-    cfg = TrainConfig(steps={s: steps for s in method.stages}, batch_size=4, seed=0)
-    fit(method, windows, cfg, ckpt, run_cfg, meta, progress=False)
+    cfg = TrainConfig(steps={s: steps for s in run.method.stages}, batch_size=4, seed=0)
+    fit(run.method, run.train, cfg, ckpt, run_cfg, run.meta, progress=False)
     return ckpt
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from colaflow.policies.dp import crop_images
+from conftest import load_script
 from tensordict import TensorDict
 
 from colaflow import keys
@@ -24,7 +24,9 @@ from colaflow.modules.idp3_encoder import IDP3Encoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
+from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta
+from colaflow.policies.dp import crop_images
 from colaflow.policies.registry import build_method
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "method"
@@ -195,7 +197,7 @@ def test_ddim_sampler_recovers_the_data_with_an_oracle_denoiser(prediction_type)
     loss = DiffusionLoss(Oracle(), prediction_type=prediction_type, num_inference_steps=10)
     out = loss.sample(torch.randn(4, 2, 2), cond=torch.zeros(4, 1))
     assert torch.allclose(out, c, atol=1e-4)
-    assert float(loss(c.clone(), torch.zeros(4, 1))["loss_diffusion"]) < 1e-8  # the oracle has zero loss
+    assert float(loss(loss_input(c.clone(), torch.zeros(4, 1)))["loss_diffusion"]) < 1e-8  # the oracle: zero loss
 
 
 def test_point_encoders_are_permutation_invariant_and_sized():
@@ -237,10 +239,7 @@ def test_chunk_policy_accepts_unbatched_observations(data):
 
 
 def test_latency_benchmark_times_every_method_and_keeps_other_doc_sections(tmp_path):
-    import sys
-
-    sys.path.insert(0, str(CONFIGS.parents[2] / "benchmarks"))
-    import benchmark_latency
+    benchmark_latency = load_script("benchmarks/benchmark_latency.py")
 
     doc = tmp_path / "bench.md"
     doc.write_text("# Benchmarks\n\nkept section\n")

@@ -8,9 +8,6 @@ import math
 
 import pytest
 import torch
-from colaflow.policies.base import config_from_dict
-from colaflow.policies.colaflow import ColaFlowConfig, ColaFlowMethod
-from colaflow.policies.latent_flow import COND_KEYS
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.envs import ParallelEnv, SerialEnv
@@ -26,8 +23,11 @@ from colaflow.modules.resnet import ResNet18Encoder
 from colaflow.modules.velocity_net import LatentVelocityNet, TokenConv1d
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.latent_action_loss import LatentActionLoss
-from colaflow.policies.base import ShapeMeta
+from colaflow.objectives.loss_module import loss_input
+from colaflow.policies.base import ShapeMeta, config_from_dict
+from colaflow.policies.colaflow import ColaFlowConfig, ColaFlowMethod
 from colaflow.policies.executor import ChunkExecutor
+from colaflow.policies.latent_flow import COND_KEYS
 from colaflow.policies.stages import (
     ConsistencyFlowSample,
     FiLMDecode,
@@ -145,6 +145,15 @@ def test_film_broadcasts_over_tokens():
 # --- losses ----------------------------------------------------------------------------------
 
 
+def vae_td(pred, target, mean, std, is_pad=None) -> TensorDict:
+    """The latent action loss's input TensorDict under its default keys."""
+    td = TensorDict({keys.ACTION_CHUNK_RECON: pred, keys.ACTION_CHUNK_NORM: target, keys.LATENT_MEAN: mean,
+                     keys.LATENT_STD: std}, batch_size=[pred.shape[0]])
+    if is_pad is not None:
+        td.set(keys.ACTION_IS_PAD, is_pad)
+    return td
+
+
 def test_latent_action_loss_terms_on_known_inputs():
     loss = LatentActionLoss(beta=0.1, smooth_weight=2.0)
     pred = torch.zeros(1, 4, 2)
@@ -154,14 +163,14 @@ def test_latent_action_loss_terms_on_known_inputs():
     is_pad = torch.tensor([[False, False, False, True]])
     mean = torch.tensor([[[1.0, 0.0]]])
     std = torch.tensor([[[1.0, math.e]]])
-    terms = loss(pred, target, mean, std, is_pad)
-    assert set(terms.keys()) == {"loss_recon", "loss_kl", "loss_smooth"}
+    terms = loss(vae_td(pred, target, mean, std, is_pad))
+    assert set(terms.keys()) == {"loss_recon", "loss_kl", "loss_smooth"} == set(loss.out_keys)
     assert terms["loss_recon"].item() == pytest.approx(2.0 / 6.0)  # 2 unit errors over 3 valid steps x 2 dims
     kl = (0.5 * 1.0 + (0.5 * (math.e**2 - 1) - 1.0)) / 2  # KL(N(1,1)) = 0.5; KL(N(0,e^2)) = (e^2-1)/2 - 1
     assert terms["loss_kl"].item() == pytest.approx(0.1 * kl, rel=1e-5)
     assert terms["loss_smooth"].item() == 0.0
     ramp = torch.tensor([0.0, 1.0, 4.0, 9.0]).reshape(1, 4, 1)  # second difference 2 everywhere
-    smooth = loss(ramp, ramp, mean[..., :1], std[..., :1])["loss_smooth"]
+    smooth = loss(vae_td(ramp, ramp, mean[..., :1], std[..., :1]))["loss_smooth"]
     assert smooth.item() == pytest.approx(2.0 * 4.0)
 
 
@@ -176,7 +185,7 @@ def test_tiny_vae_overfits_a_few_chunks():
     first = None
     for _ in range(300):
         mean, std = enc(target)
-        terms = loss(dec(reparameterize(mean, std)), target, mean, std)
+        terms = loss(vae_td(dec(reparameterize(mean, std)), target, mean, std))
         first = first if first is not None else terms["loss_recon"].item()
         opt.zero_grad()
         sum(terms.values()).backward()
@@ -196,7 +205,7 @@ def test_consistency_flow_one_step_samples_move_to_the_conditional_target():
     for _ in range(300):
         c = torch.randint(0, 2, (64, 1)).float() * 2 - 1
         x1 = 2.0 * c[:, :, None].expand(64, 4, 2) + 0.3 * torch.randn(64, 4, 2)
-        terms = loss_fn(x1, {"c": c})
+        terms = loss_fn(loss_input(x1, {"c": c}))
         opt.zero_grad()
         sum(terms.values()).backward()
         opt.step()

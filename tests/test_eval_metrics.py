@@ -1,4 +1,4 @@
-"""Smoothness score (DESIGN §7) on signals with known answers; latency helpers."""
+"""Smoothness score (docs/evaluation.md) on signals with known answers; latency helpers."""
 
 import numpy as np
 import pytest

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_script
 from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +57,7 @@ def test_evaluate_recipe_writes_results_plots_video_and_report(tmp_path):
     assert {"results.json", "actions.npz", "actions_seed0.png", "smoothness_hist.png"} <= names
     assert "video_seed0.mp4" in names and "video_seed1.mp4" not in names
 
-    from report import main as report_main
+    report_main = load_script("recipes/report.py").main
 
     other = dict(
         doc, method="dp3", aggregated=dict(doc["aggregated"], pc_success=25.0, latency_ms_median=50.0)
@@ -70,7 +71,7 @@ def test_evaluate_recipe_writes_results_plots_video_and_report(tmp_path):
 
 
 def test_evaluate_recipe_rejects_bad_input():
-    from evaluate import run
+    run = load_script("recipes/evaluate.py").run
 
     with pytest.raises(ValueError, match="at least one episode"):
         run(_cfg(policy="expert", task="metaworld/reach-v3", episodes=0))

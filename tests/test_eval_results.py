@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from colaflow.eval.plots import plot_actions, plot_report, plot_smoothness_hist
+from colaflow.eval.records import EpisodeRecord, EvalResult
 from colaflow.eval.results import (
     SCHEMA_VERSION,
+    build_results,
     group_stats,
     load_actions,
     load_results,
@@ -16,7 +18,6 @@ from colaflow.eval.results import (
     summary_table,
     write_results,
 )
-from colaflow.eval.runner import EpisodeRecord, EvalResult
 
 
 def _record(seed, success, steps, score):
@@ -60,7 +61,7 @@ def test_aggregated_figures_and_results_roundtrip(tmp_path):
     )
     assert agg["steps_mean"] == pytest.approx(83 / 3)
 
-    doc = res.to_json(
+    doc = build_results(res,
         method="colaflow", task="metaworld/reach-v3", seed=0, checkpoint="ckpt", config={"a": 1}
     )
     path = write_results(tmp_path, doc, res)
@@ -79,7 +80,7 @@ def test_aggregated_figures_and_results_roundtrip(tmp_path):
 
 def test_bad_results_files_raise_clear_errors(tmp_path):
     res = _result()
-    doc = res.to_json(method="m", task="metaworld/reach-v3", seed=0, checkpoint=None)
+    doc = build_results(res, method="m", task="metaworld/reach-v3", seed=0, checkpoint=None)
     path = write_results(tmp_path, doc)
     old = dict(doc, schema_version=0)
     path.write_text(json.dumps(old))

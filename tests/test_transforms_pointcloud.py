@@ -36,7 +36,7 @@ gym.register_envs(gymnasium_robotics)
 torch.set_num_threads(1)
 
 H = W = 128
-DP3_CORNER2_POS = (0.6, 0.295, 0.8)  # DP3 moves MetaWorld's corner2 closer to the table (DESIGN.md §10)
+DP3_CORNER2_POS = (0.6, 0.295, 0.8)  # DP3 moves MetaWorld's corner2 closer to the table (docs/architecture.md "Choices")
 VISIBLE_GROUPS = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # mjvOption's default visible geom groups
 # The renderer tessellates curved primitives; mj_ray intersects them analytically.
 CURVED = {

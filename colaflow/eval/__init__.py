@@ -1,9 +1,10 @@
-"""Evaluation: seeded rollouts, success, latency, smoothness, results files, plots and videos (DESIGN.md §7)."""
+"""Evaluation: seeded rollouts, success, latency, smoothness, results files, plots and videos (docs/evaluation.md)."""
 
 from colaflow.eval.latency import measure_env_transforms, measure_latency
 from colaflow.eval.metrics import freq_score, jerk_score, normalize_actions, smoothness
+from colaflow.eval.records import EpisodeRecord, EvalResult
 from colaflow.eval.results import SCHEMA_VERSION, build_results, load_results, paper_table, write_results
-from colaflow.eval.runner import EpisodeRecord, EpisodeRunner, EvalResult, evaluate
+from colaflow.eval.runner import EpisodeRunner, evaluate
 
 __all__ = [
     "SCHEMA_VERSION",

@@ -1,4 +1,4 @@
-"""Inference latency as DESIGN.md §7 defines it, and the point-cloud preprocessing time.
+"""Inference latency as docs/evaluation.md defines it, and the point-cloud preprocessing time.
 
 Latency = wall time (``time.perf_counter``) of one chunk-policy call, observation TensorDict in,
 unnormalised ``action_chunk`` out, at batch 1, under ``torch.no_grad``, after warm-up calls that

@@ -1,4 +1,4 @@
-"""Trajectory smoothness of an executed episode (paper §IV-A, DESIGN.md §7).
+"""Trajectory smoothness of an executed episode (paper §IV-A, docs/evaluation.md).
 
 Actions are first mapped to the task's normalised [-1, 1] space with the env's action bounds, so
 scores are comparable across tasks and bounded:

@@ -1,4 +1,4 @@
-"""``results.json`` (DESIGN.md §7 schema plus ``schema_version`` and extra fields), action arrays,
+"""``results.json`` (docs/evaluation.md schema plus ``schema_version`` and extra fields), action arrays,
 and the one-line summary / small table printed after an evaluation.
 
 Schema version 1::
@@ -21,12 +21,11 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from colaflow.eval.runner import EvalResult
+from colaflow.eval.records import EvalResult
 
 SCHEMA_VERSION = 1
 REQUIRED_KEYS = ("method", "task", "seed", "checkpoint", "n_episodes", "aggregated", "per_episode", "config")

@@ -1,4 +1,4 @@
-"""Seeded evaluation rollouts of any TorchRL policy on any env of `envs/` (DESIGN.md §7).
+"""Seeded evaluation rollouts of any TorchRL policy on any env of `envs/` (docs/evaluation.md).
 
 One episode per seed: the env is seeded with ``env.set_seed(seed); env.reset()`` and torch, numpy
 and ``random`` are seeded with the same number, so an episode (stochastic policies included) is a
@@ -22,7 +22,6 @@ import random
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import cloudpickle
@@ -46,26 +45,12 @@ from colaflow.eval.latency import (
     summarize_ms,
 )
 from colaflow.eval.metrics import MIN_STEPS, smoothness
+from colaflow.eval.records import EpisodeRecord, EvalResult
 from colaflow.eval.video import FrameSource
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 SuccessMode = Literal["any", "final"]
 MAX_RECORDED_OBS = 32  # chunk-policy inputs kept from the first episode for the latency measurement
-
-
-@dataclass
-class EpisodeRecord:
-    """What one seeded episode produced. ``actions`` are the executed actions in env units."""
-
-    seed: int
-    success: bool
-    steps: int
-    actions: np.ndarray  # [steps, A]
-    chunk_latency_ms: list[float]  # every chunk-policy call of the episode, as timed in the rollout
-    smoothness: dict[str, float] | None  # see colaflow.eval.metrics.smoothness; None below 4 steps
-    success_steps: list[int] = field(default_factory=list)  # steps (1-based) whose success flag was set
-    frames: np.ndarray | None = None  # [steps + 1, H, W, 3] uint8 when recorded
-    observations: list[TensorDictBase] | None = None  # recorded chunk-policy inputs (first episode)
 
 
 def env_control_dt(env: EnvBase) -> float:
@@ -359,57 +344,6 @@ def _rollouts(
                 for fut in as_completed(futures):
                     done(futures[fut], fut.result())
     return [r for r in records if r is not None], runner
-
-
-@dataclass
-class EvalResult:
-    """Per-episode records, latency figures and the settings of one evaluation."""
-
-    episodes: list[EpisodeRecord]
-    latency: dict[str, Any] | None  # measure_latency on recorded observations (the reported figure)
-    pcd_latency: dict[str, Any] | None  # point-cloud preprocessing per step; None without a point cloud
-    rollout_latency: dict[str, Any] | None  # in-rollout chunk-call times after warm-up (serial runs only)
-    eval_s: float
-    settings: dict[str, Any]
-
-    @property
-    def success_rate(self) -> float:
-        return float(np.mean([e.success for e in self.episodes]))
-
-    def aggregated(self) -> dict[str, Any]:
-        """The DESIGN §7 ``aggregated`` block plus extra figures (see docs/evaluation.md)."""
-        scores = [e.smoothness for e in self.episodes if e.smoothness is not None]
-
-        def mean_of(name: str) -> float | None:
-            return float(np.mean([s[name] for s in scores])) if scores else None
-
-        smooth = [s["smoothness"] for s in scores]
-        lat, pcd, roll = self.latency or {}, self.pcd_latency or {}, self.rollout_latency or {}
-        return {
-            "pc_success": 100.0 * self.success_rate,
-            "success_rate": self.success_rate,
-            "latency_ms_median": lat.get("median_ms"),
-            "latency_ms_p95": lat.get("p95_ms"),
-            "smoothness_mean": float(np.mean(smooth)) if smooth else None,
-            "smoothness_max": float(np.max(smooth)) if smooth else None,
-            "eval_s": self.eval_s,
-            "smoothness_std": float(np.std(smooth)) if smooth else None,
-            "s_jerk_mean": mean_of("s_jerk"),
-            "s_freq_mean": mean_of("s_freq"),
-            "jerk_phys_mean": mean_of("jerk_phys"),
-            "steps_mean": float(np.mean([e.steps for e in self.episodes])),
-            "latency_ms_mean": lat.get("mean_ms"),
-            "pcd_latency_ms_median": pcd.get("median_ms"),
-            "pcd_latency_ms_p95": pcd.get("p95_ms"),
-            "rollout_latency_ms_median": roll.get("median_ms"),
-            "rollout_latency_ms_p95": roll.get("p95_ms"),
-        }
-
-    def to_json(self, **meta: Any) -> dict[str, Any]:
-        """The results.json document (``meta``: method, task, seed, checkpoint, config)."""
-        from colaflow.eval.results import build_results
-
-        return build_results(self, **meta)
 
 
 def evaluate(

@@ -1,4 +1,4 @@
-"""Trajectory-level latent action VAE (paper §III-A, Fig. 2; DESIGN.md §5).
+"""Trajectory-level latent action VAE (paper §III-A, Fig. 2; docs/methods.md).
 
 Encoder: a normalised action chunk ``A`` [..., L, A_dim] is split into K segments of c = L / K steps;
 each segment is embedded by a small temporal Conv1d, a GRU runs over the K segment embeddings

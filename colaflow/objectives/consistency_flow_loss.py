@@ -1,29 +1,42 @@
-"""Stage-2 objective: Consistency-FM loss (DESIGN.md §5) as a loss module returning named terms.
+"""Consistency-FM objective (docs/methods.md) as a TorchRL loss module.
 
-A thin wrapper over ``ConsistencyFlow.loss`` so every flow method (CoLA-Flow on latents, Flow Policy
-on raw chunks, VQ-Flow on VQ latents) trains with the same code and reports the same terms.
+A thin wrapper over ``ConsistencyFlow.loss`` so every flow method (CoLA-Flow and VQ-Flow on
+latents, Flow Policy on raw chunks) trains with the same code and reports the same terms.
 """
 
 from __future__ import annotations
 
-import torch
-from tensordict import TensorDict
-from torch import Tensor, nn
+from dataclasses import dataclass
 
+from tensordict import TensorDict, TensorDictBase
+
+from colaflow import keys
 from colaflow.modules.consistency_flow import ConsistencyFlow
+from colaflow.objectives.loss_module import KeyedLoss
 
 
-class ConsistencyFlowLoss(nn.Module):
-    """``forward(x1 [B, ...], cond, generator=None) -> TensorDict(loss_flow, loss_velocity)``.
+class ConsistencyFlowLoss(KeyedLoss):
+    """TensorDict with ``target`` [B, ...] and ``condition`` -> ``loss_flow``, ``loss_velocity``.
 
-    ``x1`` is the data the flow must generate (e.g. unit-scaled latent trajectories), ``cond`` whatever
-    the velocity network takes. ``loss_velocity`` is already multiplied by the flow's ``alpha``.
+    ``target`` is the data the flow must generate (e.g. unit-scaled latent trajectories);
+    ``condition`` is whatever the velocity network takes: a tensor, or a TensorDict of named
+    features (read as a dict). ``loss_velocity`` is already multiplied by the flow's ``alpha``.
     """
+
+    @dataclass
+    class _AcceptedKeys:
+        target: str = keys.TARGET
+        condition: str = keys.CONDITION
+
+    default_keys = _AcceptedKeys
+    loss_keys = ("loss_flow", "loss_velocity")
 
     def __init__(self, flow: ConsistencyFlow):
         super().__init__()
         self.flow = flow
 
-    def forward(self, x1: Tensor, cond, generator: torch.Generator | None = None) -> TensorDict:
-        terms = self.flow.loss(x1, cond, generator=generator)
-        return TensorDict(terms, batch_size=[])
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        cond = td.get(self.tensor_keys.condition)
+        if isinstance(cond, TensorDictBase):
+            cond = dict(cond.items())
+        return TensorDict(self.flow.loss(td.get(self.tensor_keys.target), cond), batch_size=[])

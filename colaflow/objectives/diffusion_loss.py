@@ -10,18 +10,26 @@ in DP3's evaluation), clipping the predicted clean sample to [-1, 1].
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
+
+from colaflow import keys
+from colaflow.objectives.loss_module import KeyedLoss
+from colaflow.objectives.reductions import masked_mean
 
 Denoiser = Callable[[Tensor, Tensor, Tensor], Tensor]
 PREDICTION_TYPES = ("epsilon", "sample")
 
 
-class DiffusionLoss(nn.Module):
+class DiffusionLoss(KeyedLoss):
     """Wraps a denoiser ``model(x_t, t, cond) -> Tensor like x_t`` into a loss and a sampler.
+
+    Keys: ``target`` (clean data ``x0 [B, T, C]``), ``condition`` (the denoiser's condition),
+    ``is_pad`` ([B, T] bool, optional: padded steps leave the mean) -> ``loss_diffusion``.
 
     Args:
         model: the denoiser (e.g. ``ConditionalUnet1D`` called with ``global_cond=cond``).
@@ -50,23 +58,27 @@ class DiffusionLoss(nn.Module):
         self.num_train_timesteps = num_train_timesteps
         self.num_inference_steps = num_inference_steps
 
-    def forward(self, x0: Tensor, cond: Tensor, mask: Tensor | None = None,
-                generator: torch.Generator | None = None) -> TensorDict:
-        """``TensorDict(loss_diffusion)`` on clean data ``x0 [B, T, C]``; ``mask [B, T]`` (True = valid
-        step) drops padded steps from the mean."""
+    @dataclass
+    class _AcceptedKeys:
+        target: str = keys.TARGET
+        condition: str = keys.CONDITION
+        is_pad: str = keys.ACTION_IS_PAD
+
+    default_keys = _AcceptedKeys
+    loss_keys = ("loss_diffusion",)
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        """``TensorDict(loss_diffusion)``: the denoiser's error on noised ``target`` at a uniform step."""
+        k = self.tensor_keys
+        x0, cond = td.get(k.target), td.get(k.condition)
         b = x0.shape[0]
-        noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
-        steps = torch.randint(0, self.num_train_timesteps, (b,), generator=generator, device=x0.device)
+        noise = torch.randn(x0.shape, device=x0.device, dtype=x0.dtype)
+        steps = torch.randint(0, self.num_train_timesteps, (b,), device=x0.device)
         noisy = self.train_scheduler.add_noise(x0, noise, steps)
         pred = self.model(noisy, steps, cond)
         target = noise if self.prediction_type == "epsilon" else x0
-        err = (pred - target).square()
-        if mask is None:
-            loss = err.mean()
-        else:
-            weight = mask.to(err.dtype).unsqueeze(-1).expand_as(err)
-            loss = (err * weight).sum() / weight.sum().clamp(min=1.0)
-        return TensorDict({"loss_diffusion": loss}, batch_size=[])
+        return TensorDict({"loss_diffusion": masked_mean((pred - target).square(), td.get(k.is_pad, None))},
+                          batch_size=[])
 
     @torch.no_grad()
     def sample(self, noise: Tensor, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:

@@ -24,6 +24,7 @@ from colaflow.modules.idp3_encoder import IDP3Encoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
+from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta, check_positive
 from colaflow.policies.stages import ObservationCheck
 
@@ -86,13 +87,6 @@ class GlobalCondDenoiser(nn.Module):
 
     def forward(self, x: Tensor, t: Tensor, cond: Tensor) -> Tensor:
         return self.unet(x, t * self.time_scale if self.time_scale != 1.0 else t, cond)
-
-
-def valid_mask(batch: TensorDictBase) -> Tensor | None:
-    """``~action_is_pad`` ([B, horizon], True = real step) or None when the batch has no pad mask."""
-    if keys.ACTION_IS_PAD not in batch.keys():
-        return None
-    return ~batch.get(keys.ACTION_IS_PAD).bool().reshape(batch.shape[0], -1)
 
 
 def chunk_noise(shape_meta: ShapeMeta, like: Tensor, generator: torch.Generator | None,
@@ -220,7 +214,8 @@ class PointDiffusionMethod(PointCloudDenoiser):
     def compute_loss(self, stage: str, batch: TensorDictBase) -> dict[str, Tensor]:
         self.check_stage(stage)
         self.check_batch(batch)
-        return dict(self.diffusion(self.normalized_chunk(batch), self.condition(batch), mask=valid_mask(batch)).items())
+        x0 = self.normalized_chunk(batch)
+        return dict(self.diffusion(loss_input(x0, self.condition(batch), batch.get(keys.ACTION_IS_PAD, None))).items())
 
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
         cond = self.condition(obs)

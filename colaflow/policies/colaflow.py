@@ -116,9 +116,8 @@ class ColaFlowMethod(LatentFlowMethod):
         mean, std = td.get(keys.LATENT_MEAN), td.get(keys.LATENT_STD)
         z = reparameterize(mean, std)
         wrist = td.get(keys.WRIST_FEATURE) if self.wrist_encoder is not None else None
-        pred = self.decoder(z, wrist)
-        terms = self.latent_loss(pred, td.get(keys.ACTION_CHUNK_NORM), mean, std, td.get(keys.ACTION_IS_PAD, None))
-        return dict(terms.items())
+        td.set(keys.ACTION_CHUNK_RECON, self.decoder(z, wrist))
+        return dict(self.latent_loss(td).items())
 
     @torch.no_grad()
     def validation_metrics(self, stage: str, batch: TensorDictBase) -> dict[str, float]:

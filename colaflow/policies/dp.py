@@ -22,6 +22,7 @@ from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.resnet import ResNet18Encoder
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
+from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta, check_positive
 from colaflow.policies.chunk_denoiser import (
     ChunkDenoiser,
@@ -30,7 +31,6 @@ from colaflow.policies.chunk_denoiser import (
     normalized_history,
     obs_history,
     require_stats,
-    valid_mask,
 )
 
 
@@ -123,7 +123,8 @@ class DiffusionPolicyMethod(ChunkDenoiser):
         self.check_stage(stage)
         self.check_batch(batch)
         cond = self.condition(batch, random_crop=True)
-        return dict(self.diffusion(self.normalized_chunk(batch), cond, mask=valid_mask(batch)).items())
+        x0 = self.normalized_chunk(batch)
+        return dict(self.diffusion(loss_input(x0, cond, batch.get(keys.ACTION_IS_PAD, None))).items())
 
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
         cond = self.condition(obs, random_crop=False)

@@ -1,4 +1,4 @@
-"""Receding-horizon chunk execution (DESIGN.md §1, §10) on top of TorchRL's ``MultiStepActorWrapper``.
+"""Receding-horizon chunk execution (docs/architecture.md "Pipeline"; docs/architecture.md "Choices") on top of TorchRL's ``MultiStepActorWrapper``.
 
 The chunk policy predicts ``action_chunk`` [.., 16, A]; the executor writes ``action`` one step at a
 time, re-querying the policy every ``replan_interval`` (8) steps and at every reset (the

@@ -25,6 +25,7 @@ from colaflow.modules.dp3_encoder import DP3Encoder, PointStateEncoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
+from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta, check_positive
 from colaflow.policies.chunk_denoiser import (
     GlobalCondDenoiser,
@@ -84,7 +85,7 @@ class FlowPolicyMethod(PointCloudDenoiser):
     def compute_loss(self, stage: str, batch: TensorDictBase) -> dict[str, Tensor]:
         self.check_stage(stage)
         self.check_batch(batch)
-        return dict(self.flow_loss(self.normalized_chunk(batch), self.condition(batch)).items())
+        return dict(self.flow_loss(loss_input(self.normalized_chunk(batch), self.condition(batch))).items())
 
     def sample_chunk(self, obs: TensorDictBase, generator: torch.Generator | None) -> Tensor:
         cond = self.condition(obs)

@@ -26,6 +26,7 @@ from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.pointcloud_encoder import PointCloudEncoder
 from colaflow.modules.velocity_net import LatentVelocityNet
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
+from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta
 from colaflow.policies.stages import (
     ConsistencyFlowSample,
@@ -252,7 +253,7 @@ class LatentFlowMethod(PolicyMethod):
         td = self._prepare(batch, "flow")
         with torch.no_grad():
             target = self.standardizer.scale(self.latent_targets(td.get(keys.ACTION_CHUNK_NORM)))
-        return dict(self.flow_loss(target, gather_conditions(td, COND_KEYS)).items())
+        return dict(self.flow_loss(loss_input(target, gather_conditions(td, COND_KEYS))).items())
 
     def stage_parameters(self, stage: str) -> Iterator[nn.Parameter]:
         self.check_stage(stage)

@@ -25,7 +25,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 from vector_quantize_pytorch import ResidualVQ
 
@@ -34,7 +34,9 @@ from colaflow.modules.dp3_encoder import DP3Encoder, PointStateEncoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.resnet import ResNet18Encoder
 from colaflow.modules.unet1d import ConditionalUnet1D
+from colaflow.objectives.autoencoder_loss import AutoencoderLoss
 from colaflow.objectives.diffusion_loss import DiffusionLoss
+from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta, check_positive
 from colaflow.policies.chunk_denoiser import (
     GlobalCondDenoiser,
@@ -42,7 +44,6 @@ from colaflow.policies.chunk_denoiser import (
     chunk_noise,
     obs_history,
     require_stats,
-    valid_mask,
 )
 
 LATENT = "rdp_latent"  # key of the latent statistics in the latent normaliser
@@ -177,6 +178,8 @@ class RDPMethod(PointCloudDenoiser):
             self.decoder = FastDecoder(latent_size, c.fast_dim, a, c.rnn_latent_dims, c.rnn_layer_num, h)
         else:
             self.decoder = MLPDecoder(latent_size, a, c.mlp_hidden, h)
+        self.tokenizer_loss = AutoencoderLoss(norm="l1", reg="vq" if c.use_vq else "kl",
+                                              weight=c.vq_loss_multiplier if c.use_vq else c.kl_multiplier)
         # --- latent statistics, fitted by begin_stage("main") ---
         self.latent_normalizer = MinMaxNormalizer()
         self.latent_normalizer.set_stats(LATENT, -torch.ones(self.latent_dim), torch.ones(self.latent_dim))
@@ -253,20 +256,14 @@ class RDPMethod(PointCloudDenoiser):
         if stage == "latent":
             z, kl = self.encode(chunk)
             recon, commit = self.decode(z, self.fast_feature(batch))
-            mask = valid_mask(batch)
-            err = (recon - chunk).abs()
-            w = torch.ones_like(err) if mask is None else mask.to(err.dtype).unsqueeze(-1).expand_as(err)
-            terms = {"loss_recon": (err * w).sum() / w.sum().clamp(min=1.0)}
-            if self.config.use_vq:
-                terms["loss_vq"] = self.config.vq_loss_multiplier * commit
-            else:
-                terms["loss_kl"] = self.config.kl_multiplier * kl
-            return terms
+            loss_td = TensorDict({keys.ACTION_CHUNK_RECON: recon, keys.ACTION_CHUNK_NORM: chunk,
+                                  keys.LATENT_REG: commit if self.config.use_vq else kl}, batch_size=[])
+            return dict(self.tokenizer_loss(loss_td.update(batch.select(keys.ACTION_IS_PAD, strict=False))).items())
         self._require_fitted()
         with torch.no_grad():
             z, _ = self.encode(chunk)
         z = self.latent_normalizer.normalize(LATENT, z)
-        return dict(self.diffusion(z, self.condition(batch)).items())
+        return dict(self.diffusion(loss_input(z, self.condition(batch))).items())
 
     def _require_fitted(self) -> None:
         if not bool(self.latent_fitted):

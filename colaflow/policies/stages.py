@@ -1,6 +1,6 @@
 """The chunk policy's stages as TensorDict modules with explicit ``in_keys``/``out_keys``.
 
-CoLA-Flow's chunk policy (DESIGN.md §1) is the ``TensorDictSequential``
+CoLA-Flow's chunk policy (docs/architecture.md "Pipeline") is the ``TensorDictSequential``
 
     ObservationCheck -> Normalize -> FPSGroup -> PointCloudEncode -> [WristEncode]
         -> ConsistencyFlowSample -> FiLMDecode -> Unnormalize

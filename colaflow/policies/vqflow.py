@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from vector_quantize_pytorch import VectorQuantize
@@ -29,7 +29,7 @@ from vector_quantize_pytorch import VectorQuantize
 from colaflow import keys
 from colaflow.modules.latent_vae import LatentActionDecoder
 from colaflow.modules.normalizer import MinMaxNormalizer
-from colaflow.objectives.latent_action_loss import masked_mse
+from colaflow.objectives.autoencoder_loss import AutoencoderLoss
 from colaflow.policies.base import ShapeMeta, check_positive
 from colaflow.policies.latent_flow import LatentFlowConfig, LatentFlowMethod
 
@@ -108,6 +108,7 @@ class VQFlowMethod(LatentFlowMethod):
                                  dead_code_threshold_ratio=c.dead_code_ratio)
         self.decoder = LatentActionDecoder(sm.action_dim, c.latent_dim, seg, c.dec_hidden_dim, c.dec_layers,
                                            cond_dim=c.wrist_feature_dim if c.wrist else None)
+        self.autoencoder_loss = AutoencoderLoss(norm="l2", reg="vq")  # commitment_weight is applied by the VQ layer
 
     def autoencoder_modules(self) -> list[nn.Module]:
         return [self.encoder, self.vq, self.decoder]
@@ -140,8 +141,9 @@ class VQFlowMethod(LatentFlowMethod):
         chunk = td.get(keys.ACTION_CHUNK_NORM)
         q, commit = self.quantized_latent(chunk)
         wrist = td.get(keys.WRIST_FEATURE) if self.wrist_encoder is not None else None
-        recon = self.decoder(q, wrist)
-        return {"loss_recon": masked_mse(recon, chunk, td.get(keys.ACTION_IS_PAD, None)), "loss_vq": commit}
+        loss_td = TensorDict({keys.ACTION_CHUNK_RECON: self.decoder(q, wrist), keys.ACTION_CHUNK_NORM: chunk,
+                              keys.LATENT_REG: commit}, batch_size=[])
+        return dict(self.autoencoder_loss(loss_td.update(td.select(keys.ACTION_IS_PAD, strict=False))).items())
 
 
 __all__ = ["VQFlowConfig", "VQFlowMethod"]

@@ -1,4 +1,4 @@
-"""TorchRL transforms: MuJoCo camera rendering, depth -> point cloud, FPS grouping (DESIGN.md §4)."""
+"""TorchRL transforms: MuJoCo camera rendering, depth -> point cloud, FPS grouping (docs/pointcloud.md)."""
 
 from colaflow.transforms.camera import CameraParams, camera_names, mujoco_camera_params
 from colaflow.transforms.depth_to_pointcloud import (

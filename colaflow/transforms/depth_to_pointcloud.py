@@ -1,4 +1,4 @@
-"""Depth image -> world-frame point cloud -> workspace crop -> farthest point sampling (DESIGN.md §4).
+"""Depth image -> world-frame point cloud -> workspace crop -> farthest point sampling (docs/pointcloud.md).
 
 The pure functions work on numpy arrays (torch tensors are accepted and read without copies);
 `DepthToPointCloud` chains them as a TorchRL transform.

@@ -1,4 +1,4 @@
-"""Point-cloud grouping for patch encoders: FPS centers + k nearest neighbours as offsets (DESIGN.md §4).
+"""Point-cloud grouping for patch encoders: FPS centers + k nearest neighbours as offsets (docs/pointcloud.md).
 
 Pure torch and vectorised over any leading batch dims, so the same transform runs inside an env,
 on replay-buffer samples, and as a module of a `TensorDictSequential` policy.

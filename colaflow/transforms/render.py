@@ -2,7 +2,7 @@
 
 Rendering runs on Mesa's CPU rasteriser through EGL here, so the scene effects a depth map or a
 small RGB image does not need (shadows, reflections, skybox, fog, haze) are turned off: with them
-on, an 84x84 RGB frame costs ~70 ms instead of ~10 ms (DESIGN.md §10). Multisampling is off too.
+on, an 84x84 RGB frame costs ~70 ms instead of ~10 ms (docs/architecture.md "Choices"). Multisampling is off too.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Experts that write `action` for an env made by `envs.make_env` (DESIGN §3).
+"""Experts that write `action` for an env made by `envs.make_env` (docs/architecture.md "Environments").
 
 MetaWorld: the package's scripted `Sawyer<Task>V3Policy` on `observation`. Adroit: the heuristic
 controllers of `envs.experts.adroit`, which read privileged simulator state from the gym env.

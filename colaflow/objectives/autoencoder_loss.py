@@ -1,0 +1,55 @@
+"""Reconstruction + regulariser objective of the baselines' action autoencoders as a TorchRL loss module.
+
+VQ-Flow's VQ-VAE: masked MSE reconstruction + the VQ commitment loss (``norm="l2"``, ``reg="vq"``).
+RDP's asymmetric tokenizer: masked L1 reconstruction (RDP's ``encoder_loss``) + ``kl_multiplier`` x KL
+(KL-VAE latent) or ``vq_loss_multiplier`` x commitment (``use_vq``). CoLA-Flow's VAE has its own
+objective (``LatentActionLoss``: beta KL and the smoothness term).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tensordict import TensorDict, TensorDictBase
+
+from colaflow import keys
+from colaflow.objectives.loss_module import KeyedLoss
+from colaflow.objectives.reductions import masked_mean
+
+
+class AutoencoderLoss(KeyedLoss):
+    """TensorDict with ``recon``, ``target`` [B, L, A], ``is_pad`` [B, L] (optional) and the scalar
+    ``regularizer`` -> ``loss_recon`` (masked mean of the L1 or squared error) and ``loss_<reg>``
+    (``weight`` x regularizer).
+
+    Args:
+        norm: ``"l1"`` or ``"l2"`` reconstruction error.
+        reg: name of the regulariser term (``"kl"`` or ``"vq"``).
+        weight: its weight.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        recon: str = keys.ACTION_CHUNK_RECON
+        target: str = keys.ACTION_CHUNK_NORM
+        is_pad: str = keys.ACTION_IS_PAD
+        regularizer: str = keys.LATENT_REG
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, norm: str = "l2", reg: str = "vq", weight: float = 1.0):
+        super().__init__()
+        if norm not in ("l1", "l2"):
+            raise ValueError(f"AutoencoderLoss norm must be 'l1' or 'l2', got {norm!r}")
+        if weight < 0:
+            raise ValueError(f"AutoencoderLoss weight must be >= 0, got {weight}")
+        self.norm, self.reg, self.weight = norm, reg, weight
+        self.loss_keys = ("loss_recon", f"loss_{reg}")
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        diff = td.get(k.recon) - td.get(k.target)
+        err = diff.abs() if self.norm == "l1" else diff.square()
+        reg = td.get(k.regularizer)
+        return TensorDict({"loss_recon": masked_mean(err, td.get(k.is_pad, None)),
+                           self.loss_keys[1]: self.weight * reg}, batch_size=[])

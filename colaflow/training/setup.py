@@ -1,0 +1,65 @@
+"""What a training run is built from: the method, its normaliser and the train/validation windows.
+
+``build_run`` is the one place that turns a method config and a demonstration dataset into what
+``fit`` trains; the main recipe (``recipes/colaflow_offline.py``) and the tests call it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from colaflow import keys
+from colaflow.data.dataset import DemoDataset
+from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats, split_episodes
+from colaflow.modules.normalizer import MinMaxNormalizer
+from colaflow.policies.base import PolicyMethod, ShapeMeta
+from colaflow.policies.registry import build_method
+
+RENDERED = (keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS)  # observation keys rendered by the env
+
+
+@dataclass
+class TrainingRun:
+    """A method with its windows and the checkpoint metadata of its dataset (``fit``'s inputs)."""
+
+    method: PolicyMethod
+    train: WindowIndex
+    val: WindowIndex | None
+    meta: dict[str, Any]
+
+
+def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: int, val_fraction: float = 0.0,
+              seed: int = 0) -> TrainingRun:
+    """The method of ``method_cfg`` and its train/validation windows on the dataset at ``root``.
+
+    The normaliser holds min/max of ``agent_pos``, ``action`` and (when present) ``point_cloud``
+    over all frames; the method's ``frame_transforms`` run once over the frames; episodes are
+    split by ``val_fraction`` with ``seed``.
+    """
+    dataset = DemoDataset(root)
+    frames = dataset.frames
+    train_eps, val_eps = split_episodes(dataset.meta["n_episodes"], val_fraction, seed=seed)
+    shape_meta = ShapeMeta(
+        action_dim=frames.get(keys.ACTION).shape[-1],
+        agent_pos_dim=frames.get(keys.AGENT_POS).shape[-1],
+        n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
+        n_obs_steps=n_obs_steps,
+    )
+    stat_keys = [k for k in (keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD) if k in frames.keys()]
+    method = build_method(method_cfg, shape_meta, MinMaxNormalizer(minmax_stats(frames, stat_keys)))
+    obs_keys = list(method.obs_keys)
+    missing = [k for k in obs_keys if k not in frames.keys()]
+    if missing:
+        raise KeyError(f"method {method_cfg.get('id')!r} needs {missing}, which dataset {root} lacks; "
+                       "collect it with those modalities")
+    frames, extra = apply_frame_transforms(frames.select(*obs_keys, keys.ACTION, keys.EPISODE),
+                                           method.frame_transforms())
+    obs_keys += extra
+    train = WindowIndex(frames, obs_keys, n_obs_steps, shape_meta.horizon, episodes=train_eps)
+    val = WindowIndex(frames, obs_keys, n_obs_steps, shape_meta.horizon, episodes=val_eps) if val_eps else None
+    meta = {"dataset": str(root), "dataset_fingerprint": dataset.meta["fingerprint"],
+            "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys)}
+    return TrainingRun(method, train, val, meta)
