@@ -24,6 +24,7 @@ import torch
 
 import envs
 from colaflow import keys
+from colaflow.data.collect import success_from_flags
 from envs.config import EnvConfig
 
 TITLES = {"metaworld": "MetaWorld", "adroit": "Adroit"}
@@ -42,7 +43,7 @@ def measure_task(task: str, episodes: int, episode_len: int, seed0: int) -> dict
             with torch.no_grad():
                 td = env.rollout(episode_len, policy=expert)
             flags = td["next", keys.SUCCESS].reshape(-1)
-            ok = bool(flags.any()) if mode == "any" else bool(flags[-1])
+            ok = success_from_flags(flags, mode)
             successes.append(ok)
             steps.append(int(td.shape[0]))
     finally:

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from torch import Tensor
 from tqdm.auto import tqdm
 
 from colaflow import keys
@@ -15,14 +16,19 @@ FRAME_KEYS = (keys.STATE, keys.AGENT_POS, keys.POINT_CLOUD, keys.WRIST_IMAGE, ke
 NEXT_KEYS = (keys.REWARD, keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.SUCCESS)
 
 
-def episode_success(rollout: TensorDictBase, mode: str) -> bool:
-    """Episode success from the per-step ``success`` flags: at any step, or at the final step."""
-    flags = rollout.get(("next", keys.SUCCESS)).reshape(rollout.shape[0], -1).any(-1)
+def success_from_flags(flags: Sequence[bool] | Tensor, mode: str) -> bool:
+    """The success rule of an episode (docs/evaluation.md): its per-step success flags judged at any
+    step (``"any"``, MetaWorld) or at the final step (``"final"``, Adroit)."""
     if mode == "any":
-        return bool(flags.any())
+        return bool(any(bool(f) for f in flags))
     if mode == "final":
         return bool(flags[-1])
     raise ValueError(f"success mode must be 'any' or 'final', got {mode!r}")
+
+
+def episode_success(rollout: TensorDictBase, mode: str) -> bool:
+    """Episode success of a rollout from its per-step ``success`` flags (``success_from_flags``)."""
+    return success_from_flags(rollout.get(("next", keys.SUCCESS)).reshape(rollout.shape[0], -1).any(-1), mode)
 
 
 def to_frames(rollout: TensorDictBase, history_keys: Sequence[str]) -> TensorDictBase:

@@ -34,6 +34,7 @@ from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 from tqdm.auto import tqdm
 
 from colaflow import keys
+from colaflow.data.collect import success_from_flags
 from colaflow.eval.latency import (
     DEFAULT_WARMUP,
     PCD_TRANSFORMS,
@@ -182,7 +183,7 @@ class EpisodeRunner:
                     break
                 td = step_mdp(td, keep_other=True)
         acts = np.stack(actions).astype(np.float32)
-        success = any(flags) if self.success_mode == "any" else flags[-1]
+        success = success_from_flags(flags, self.success_mode)
         score = None
         if len(acts) >= MIN_STEPS:
             score = smoothness(acts, self.action_low, self.action_high, fs=1.0 / self.control_dt)
