@@ -110,7 +110,8 @@ def test_foreign_and_truncated_folders_are_refused(tmp_path, state_dataset):
 def _run_collect(out: Path, episodes: int) -> subprocess.Popen:
     cmd = [sys.executable, str(ROOT / "recipes" / "collect_demos.py"), "task=metaworld/door-open-v3",
            f"episodes={episodes}", f"out={out}", "modalities=[]", "progress=false"]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})  # this checkout's package, not an installed one
 
 
 def test_killed_collection_resumes_without_loss_or_duplicates(tmp_path, state_dataset):

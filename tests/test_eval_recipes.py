@@ -41,7 +41,7 @@ def test_evaluate_recipe_writes_results_plots_video_and_report(tmp_path):
         capture_output=True,
         text=True,
         timeout=300,
-        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+        env={**os.environ, "PYTHONWARNINGS": "ignore", "PYTHONPATH": str(ROOT)},  # this checkout's package
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (
