@@ -24,7 +24,7 @@ import torch
 import envs
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
-from colaflow.training.checkpoint import load_checkpoint
+from colaflow.io.checkpoint import load_checkpoint
 
 
 @torch.no_grad()

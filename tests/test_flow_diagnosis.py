@@ -4,7 +4,6 @@ wall-clock budget, learning-curve probe): known answers and real training on sma
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import pytest
 import torch
@@ -112,22 +111,6 @@ def test_ema_warmup_decay_follows_the_reference_schedule():
     assert math.isclose(float(ema.shadow["p"]), 2 ** -0.75, rel_tol=1e-6)
 
 
-def _setup(dataset: Path, cfg: dict):
-    from colaflow import keys
-    from colaflow.data.dataset import DemoDataset
-    from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats
-    from colaflow.modules.normalizer import MinMaxNormalizer
-    from colaflow.policies.base import ShapeMeta
-    from colaflow.policies.registry import build_method
-
-    torch.manual_seed(0)
-    frames = DemoDataset(dataset).frames
-    normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD]))
-    method = build_method(cfg, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), normalizer)
-    frames, extra = apply_frame_transforms(frames, method.frame_transforms())
-    return method, WindowIndex(frames, list(method.obs_keys) + extra, 2, 16)
-
-
 def test_budget_and_probe_on_real_data(tiny_dataset, tmp_path):
     """A wall-clock budget ends the last stage early; the probe scores EMA weights in closed loop."""
     import functools
@@ -136,11 +119,14 @@ def test_budget_and_probe_on_real_data(tiny_dataset, tmp_path):
 
     import envs
     from colaflow.eval.curves import CurveProbe
+    from colaflow.training.setup import build_run
     from colaflow.training.trainer import TrainConfig, fit
 
     cfg = {**TINY_COLAFLOW, "objective": "flow_matching", "normalize_point_cloud": True, "film_zero_init": False,
            "cond_input": True}
-    method, windows = _setup(tiny_dataset, cfg)
+    torch.manual_seed(0)
+    tr = build_run(cfg, tiny_dataset, n_obs_steps=2)
+    method, windows = tr.method, tr.train
     env_fn = functools.partial(envs.make_env, TASK, n_obs_steps=2, modalities=("point_cloud",), episode_len=20)
     probe = CurveProbe(env_fn, [5], "any", windows, every_steps=2)
     run_cfg = {"task": TASK, "method": cfg, "seed": 0, "env": {"n_obs_steps": 2}}
