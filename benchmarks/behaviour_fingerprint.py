@@ -19,14 +19,13 @@ import tempfile
 from pathlib import Path
 
 import torch
-import yaml
 
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
 from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
-from colaflow.policies.registry import build_method
+from colaflow.policies.registry import build_method, compose_method_config
 from colaflow.training.trainer import TrainConfig, fit
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "method"
@@ -60,7 +59,7 @@ class StepLog:
 
 
 def fingerprint(cfg_id: str, frames, steps: int) -> dict:
-    cfg = {**yaml.safe_load((CONFIGS / f"{cfg_id}.yaml").read_text()), **TINY[cfg_id]}
+    cfg = {**compose_method_config(cfg_id, CONFIGS.parent), **TINY[cfg_id]}
     torch.manual_seed(0)
     sm = ShapeMeta(action_dim=frames.get(keys.ACTION).shape[-1], agent_pos_dim=frames.get(keys.AGENT_POS).shape[-1],
                    n_obs_steps=2)

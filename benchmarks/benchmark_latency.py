@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +38,9 @@ BEGIN, END = "<!-- latency:begin -->", "<!-- latency:end -->"
 
 
 def method_config(cfg_id: str, widths: str) -> dict:
-    cfg = yaml.safe_load((CONFIGS / f"{cfg_id}.yaml").read_text())
+    from colaflow.policies.registry import compose_method_config
+
+    cfg = compose_method_config(cfg_id, CONFIGS.parent)
     if widths == "cpu" and "down_dims" in cfg:  # the yaml holds the papers' widths
         cfg["down_dims"] = [d // 4 for d in cfg["down_dims"]]
     return cfg

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 import torch
-import yaml
 from conftest import load_script
 from tensordict import TensorDict
 
@@ -27,7 +26,7 @@ from colaflow.objectives.diffusion_loss import DiffusionLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.dp import crop_images
-from colaflow.policies.registry import build_method
+from colaflow.policies.registry import build_method, compose_method_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "method"
 SM = ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2)
@@ -48,7 +47,7 @@ IMAGE_STAGES = {("dp", "main"), ("rdp", "latent"), ("rdp_vq", "latent")}  # ResN
 
 
 def method_cfg(cfg_id: str) -> dict:
-    cfg = yaml.safe_load((CONFIGS / f"{cfg_id}.yaml").read_text())
+    cfg = compose_method_config(cfg_id, CONFIGS.parent)
     assert cfg["id"] == cfg_id
     return {**cfg, **TINY[cfg_id]}
 

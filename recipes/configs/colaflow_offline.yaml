@@ -34,10 +34,10 @@ train:
     flow: 1500
     main: 1500
   grad_clip: 10.0
-  ema_power: null          # null: constant ema_decay (paper); 0.75: warm-up EMA (reference recipes)
+  ema_power: 0.75          # warm-up EMA of the diffusion/flow reference recipes; null: constant ema_decay (paper)
   ema_max: 0.9999
-  lr_schedule: constant    # constant (paper) | cosine (with warm-up)
-  warmup_steps: 0
+  lr_schedule: cosine      # cosine with warm-up (reference recipes) | constant (paper)
+  warmup_steps: 100
   stage_lr: {}             # per-stage learning rate, e.g. {latent: 1.0e-3}; unset stages use lr
   budget_s: null           # training-time budget over all stages (equal-time comparisons; probes excluded)
   budget_clock: wall       # wall | cpu (process CPU seconds: fair on a machine other jobs share, threads=1)

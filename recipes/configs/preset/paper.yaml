@@ -1,11 +1,15 @@
 # @package _global_
 # The paper's protocol (Sec. IV-B): 12 observation steps + 16-step chunk, AdamW 1e-4, batch 96,
-# 150 epochs per stage, EMA 0.95, 30 demos, 50 evaluation rollouts.
+# 150 epochs per stage, EMA 0.95, constant LR, 30 demos, 50 evaluation rollouts. The paper's model
+# itself: method=colaflow_paper or colaflow_nowrist_paper (docs/flow_diagnosis.md).
 env:
   n_obs_steps: 12
 train:
   steps: {}
   default_epochs: 150
+  ema_power: null          # the paper's constant EMA 0.95 (ema_decay) and constant learning rate
+  lr_schedule: constant
+  warmup_steps: 0
 data:
   episodes: 30
 eval:

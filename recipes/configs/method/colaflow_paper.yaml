@@ -1,0 +1,8 @@
+# CoLA-Flow as the paper describes it (one-step Consistency-FM on per-dimension standardised latents,
+# raw world-frame cloud, identity-initialised FiLM), with the wrist camera. Combine with +preset=paper
+# for the paper's training protocol. docs/flow_diagnosis.md measures it against the default.
+defaults:
+  - /latent_flow@_here_: paper
+  - _self_
+id: colaflow_paper
+variant_of: colaflow
