@@ -144,3 +144,19 @@ def test_budget_and_probe_on_real_data(tiny_dataset, tmp_path):
     assert all(0.0 <= p["success_rate"] <= 1.0 and p["episodes"] == 1 and p["val_chunk_mse"] > 0
                for p in probe.points)
     assert all(b["train_s"] > a["train_s"] for a, b in zip(probe.points, probe.points[1:], strict=False))
+
+
+def test_default_and_paper_configs_compose_to_their_flows():
+    """The main job's default carries the measured flow options; the paper variant keeps the paper's."""
+    from conftest import ROOT
+
+    from colaflow.policies.registry import compose_method_config
+
+    configs = ROOT / "recipes" / "configs"
+    default = compose_method_config("colaflow_nowrist", configs)
+    paper = compose_method_config("colaflow_nowrist_paper", configs)
+    assert (default["objective"], default["normalize_point_cloud"], default["film_zero_init"]) == (
+        "flow_matching", True, False)
+    assert (paper["objective"], paper["normalize_point_cloud"], paper["film_zero_init"]) == ("consistency", False, True)
+    assert default["wrist"] is False and paper["wrist"] is False
+    assert compose_method_config("vqflow", configs)["objective"] == "flow_matching"  # VQ-Flow: same flow
