@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 
+from colaflow.io.checkpoint import check_compatible, load_checkpoint, read_meta
 from colaflow.policies.action_clip import ActionClip, with_action_clip
 from colaflow.policies.executor import ChunkExecutor
-from colaflow.training.checkpoint import check_compatible, load_checkpoint, read_meta
 
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None):
@@ -25,15 +24,7 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
     method, cfg, meta = load_checkpoint(checkpoint_dir)
-    kwargs = {"seed": seed}
-    if sample_steps is not None:
-        if "steps" not in inspect.signature(method.chunk_policy).parameters:
-            raise ValueError(
-                f"method {meta['method']!r} has no sample_steps option (its sampler's step count is part of "
-                "its config); leave sample_steps unset"
-            )
-        kwargs["steps"] = sample_steps
-    chunk = method.chunk_policy(**kwargs)
+    chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     sm = method.shape_meta
     if env is not None:
         clip = ActionClip.from_spec(env.action_spec, count_steps=sm.n_action_steps)

@@ -22,26 +22,19 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers.csv import CSVLogger
 
-from colaflow import keys
-from colaflow.data.dataset import DemoDataset, check_dataset_for_run, dataset_state, load_demo_meta
-from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats, split_episodes
+from colaflow.data.dataset import check_dataset_for_run, dataset_state, load_demo_meta
 from colaflow.errors import RunFolderError, report_user_errors
-from colaflow.modules.normalizer import MinMaxNormalizer
-from colaflow.policies.base import ShapeMeta
-from colaflow.policies.registry import build_method
 from colaflow.training.resume import check_resume
 from colaflow.training.run_config import validate_run_config
 from colaflow.training.run_folder import RunFolderLock
+from colaflow.training.setup import build_run
 from colaflow.training.trainer import TrainConfig, fit
-
-RENDERED = (keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS)
+from envs.collect import collect
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
     """Collect the task's demonstrations unless a complete dataset is already there; a dataset that
     is there must be of this run's task and episode count (checked before anything is loaded)."""
-    from collect_demos import collect  # recipes/ sits on sys.path when run as a script
-
     root = Path(cfg.data.dir)
     if dataset_state(root) != "complete" or cfg.data.overwrite:
         collect(cfg.task, cfg.data.episodes, root, overwrite=cfg.data.overwrite, max_attempts=cfg.data.max_attempts,
@@ -62,34 +55,25 @@ def action_bounds(task: str) -> dict[str, list[float]]:
         env.close()
 
 
-def build(cfg: DictConfig, dataset: DemoDataset):
-    """Windows, normaliser and method for this run."""
-    frames = dataset.frames
-    n_eps = dataset.meta["n_episodes"]
-    train_eps, val_eps = split_episodes(n_eps, cfg.data.val_fraction, seed=cfg.seed)
-    method_cls_cfg = OmegaConf.to_container(cfg.method, resolve=True)
-    a = frames.get(keys.ACTION)
-    shape_meta = ShapeMeta(
-        action_dim=a.shape[-1],
-        agent_pos_dim=frames.get(keys.AGENT_POS).shape[-1],
-        n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
-        n_obs_steps=cfg.env.n_obs_steps,
-    )
-    stat_keys = [k for k in (keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD) if k in frames.keys()]  # DP3-family normalise the cloud
-    normalizer = MinMaxNormalizer(minmax_stats(frames, stat_keys))
-    method = build_method(method_cls_cfg, shape_meta, normalizer)
-    obs_keys = list(method.obs_keys)
-    check_dataset_for_run(cfg.data.dir, dataset.meta, task=cfg.task, episodes=cfg.data.episodes, obs_keys=obs_keys)
-    frames, extra = apply_frame_transforms(frames.select(*obs_keys, keys.ACTION, keys.EPISODE),
-                                           method.frame_transforms())
-    obs_keys += extra
-    train = WindowIndex(frames, obs_keys, cfg.env.n_obs_steps, shape_meta.horizon, episodes=train_eps)
-    val = WindowIndex(frames, obs_keys, cfg.env.n_obs_steps, shape_meta.horizon, episodes=val_eps) if val_eps else None
-    return method, train, val
+def make_probe(cfg: DictConfig, modalities, val_windows):
+    """The learning-curve probe of ``train.curve`` (None when off): fixed seeds, EMA weights, last stage."""
+    c = cfg.train.get("curve")
+    if c is None or not c.episodes or not (c.every_steps or c.every_s):
+        return None
+    import functools
+
+    import envs
+    from colaflow.eval.curves import CurveProbe
+
+    env_fn = functools.partial(envs.make_env, cfg.task, n_obs_steps=cfg.env.n_obs_steps,
+                               modalities=tuple(modalities))
+    return CurveProbe(env_fn, [int(c.seed0) + i for i in range(int(c.episodes))], envs.success_mode(cfg.task),
+                      val_windows, int(c.every_steps), float(c.every_s))
 
 
 def train_config(train: dict, seed: int) -> TrainConfig:
-    return TrainConfig(**{k: v for k, v in train.items() if k != "resume"}, seed=seed)
+    """The trainer's settings from the ``train`` config (``resume`` and ``curve`` are the recipe's)."""
+    return TrainConfig(**{k: v for k, v in train.items() if k not in ("resume", "curve")}, seed=seed)
 
 
 def check_checkpoint(cfg: DictConfig, ckpt: Path, run_cfg: dict, fingerprint: str, stages: tuple[str, ...],
@@ -117,19 +101,24 @@ def _run(cfg: DictConfig) -> dict:
     torch.manual_seed(cfg.seed)  # initial weights; the trainer seeds its own streams
     out = Path(cfg.out)
     t_start = time.perf_counter()
-    dataset = DemoDataset(ensure_demos(cfg))
-    method, train_windows, val_windows = build(cfg, dataset)
     run_cfg = OmegaConf.to_container(cfg, resolve=True)
-    meta = {"dataset": str(cfg.data.dir), "dataset_fingerprint": dataset.meta["fingerprint"],
-            "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys),
-            "action_spec": action_bounds(cfg.task)}
+    tr = build_run(run_cfg["method"], ensure_demos(cfg), n_obs_steps=cfg.env.n_obs_steps,
+                   val_fraction=cfg.data.val_fraction, seed=cfg.seed)
+    tr.meta["action_spec"] = action_bounds(cfg.task)
     tcfg = train_config(OmegaConf.to_container(cfg.train, resolve=True), cfg.seed)
     ckpt = out / "checkpoint"
-    check_checkpoint(cfg, ckpt, run_cfg, dataset.meta["fingerprint"], tuple(method.stages), len(train_windows))
+    check_checkpoint(cfg, ckpt, run_cfg, tr.meta["dataset_fingerprint"], tuple(tr.method.stages), len(tr.train))
+    probe = make_probe(cfg, tr.meta["modalities"], tr.val)
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     t_train = time.perf_counter()
-    summary = fit(method, train_windows, tcfg, ckpt, run_cfg, meta, val_windows=val_windows, logger=logger)
+    try:
+        summary = fit(tr.method, tr.train, tcfg, ckpt, run_cfg, tr.meta, val_windows=tr.val, logger=logger,
+                      probe=probe)
+    finally:
+        if probe is not None:
+            probe.close()
     train_s = time.perf_counter() - t_train
+    curve = probe.points if probe is not None else []
     print("training:", json.dumps({k: round(v, 6) for k, v in summary.items()}))
 
     from colaflow.eval.recipe import evaluate_checkpoint
@@ -137,7 +126,7 @@ def _run(cfg: DictConfig) -> dict:
     results = evaluate_checkpoint(ckpt, episodes=cfg.eval.episodes, seed0=cfg.eval.seed0, num_envs=cfg.eval.num_envs,
                                   out_dir=out, video_episodes=cfg.eval.video_episodes,
                                   latency_calls=cfg.eval.latency_calls, progress=cfg.eval.progress,
-                                  extra={"train_summary": summary, "train_s": train_s})
+                                  extra={"train_summary": summary, "train_s": train_s, "learning_curve": curve})
     total = time.perf_counter() - t_start
     agg = results["aggregated"]
     print(f"[{cfg.method.id} | {cfg.task} | seed {cfg.seed}] success {agg['success_rate']:.2f} "

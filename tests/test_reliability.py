@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import load_script
 from tensordict import TensorDict
 
 from colaflow import keys
@@ -112,7 +113,7 @@ def test_damaged_dataset_is_refused_naming_the_file_and_left_unchanged(state_dat
 
 # --- 3. the main job refuses a dataset of another run -------------------------------------------
 def test_main_job_refuses_a_dataset_of_another_task_count_or_modality(tiny_dataset, state_dataset, tmp_path):
-    from colaflow_offline import run
+    run = load_script("recipes/colaflow_offline.py").run
 
     out = tmp_path / "run"
     with pytest.raises(DatasetError, match="demonstrations of 'metaworld/door-open-v3', but task='metaworld/reach-v3'"):
@@ -128,7 +129,7 @@ def test_main_job_refuses_a_dataset_of_another_task_count_or_modality(tiny_datas
 
 # --- 4. resume compares the run config and the dataset ------------------------------------------
 def test_rerun_with_other_settings_is_refused_naming_the_keys(tiny_dataset, tmp_path):
-    from colaflow_offline import run
+    run = load_script("recipes/colaflow_offline.py").run
 
     out = tmp_path / "run"
     first = run(main_cfg(out, tiny_dataset))
@@ -216,7 +217,7 @@ def test_second_run_on_the_same_out_fails_at_once_naming_the_holder(tiny_dataset
 
 
 def test_out_with_foreign_files_is_refused_and_left_alone(tiny_dataset, tmp_path):
-    from colaflow_offline import run
+    run = load_script("recipes/colaflow_offline.py").run
 
     out = tmp_path / "mine"
     out.mkdir()
@@ -240,14 +241,14 @@ def test_a_task_name_that_is_a_path_leaves_nothing_behind(tmp_path):
 
 
 def test_bad_settings_stop_the_main_job_before_any_work(tiny_dataset, tmp_path):
-    from colaflow_offline import run
+    run = load_script("recipes/colaflow_offline.py").run
 
     out = tmp_path / "run"
     for bad, msg in [("eval.episodes=0", "eval.episodes=0 must be an integer >= 1"),
                      ("eval.video_episodes=3", "exceeds eval.episodes=1"),
                      ("data.val_fraction=1.5", "data.val_fraction=1.5"),
                      ("train.lr=-1", "train.lr=-1"),
-                     ("method.name=nosuch", "unknown method 'nosuch'"),
+                     ("+method.variant_of=nosuch", "unknown method 'nosuch'"),
                      ("threads=0", "threads=0")]:
         with pytest.raises(ConfigError, match=msg):
             run(main_cfg(out, tiny_dataset, bad))
@@ -271,7 +272,7 @@ def test_user_errors_print_one_line_and_bugs_keep_tracebacks(tmp_path):
 # --- 7. actions inside the action spec ----------------------------------------------------------
 def _wide_checkpoint(tiny_checkpoint: Path, out: Path) -> Path:
     """The tiny checkpoint with its action range stretched x4, so its raw actions leave [-1, 1]."""
-    from colaflow.training.checkpoint import load_checkpoint, read_config, save_checkpoint
+    from colaflow.io.checkpoint import load_checkpoint, read_config, save_checkpoint
 
     method, cfg, meta = load_checkpoint(tiny_checkpoint)
     lo, hi = method.normalizer.stats(keys.ACTION)
@@ -288,7 +289,7 @@ def test_loaded_policy_keeps_actions_inside_the_spec_and_eval_reports_clipping(t
     import colaflow
     import envs
     from colaflow.eval.recipe import evaluate_checkpoint
-    from colaflow.training.checkpoint import load_checkpoint
+    from colaflow.io.checkpoint import load_checkpoint
 
     ckpt = _wide_checkpoint(tiny_checkpoint, tmp_path / "wide" / "checkpoint")
     kwargs = colaflow.policy_env_kwargs(ckpt)
@@ -314,7 +315,7 @@ def test_loaded_policy_keeps_actions_inside_the_spec_and_eval_reports_clipping(t
 def test_damaged_or_mismatched_checkpoint_files_are_checkpoint_errors(tiny_checkpoint, tmp_path):
     import colaflow
     import envs
-    from colaflow.training.checkpoint import CheckpointError, load_checkpoint
+    from colaflow.io.checkpoint import CheckpointError, load_checkpoint
 
     def copy(name):
         dst = tmp_path / name / "checkpoint"
@@ -342,13 +343,8 @@ def test_damaged_or_mismatched_checkpoint_files_are_checkpoint_errors(tiny_check
 
 
 def test_reading_a_checkpoint_changes_nothing_and_the_writer_recovers(tiny_checkpoint, tmp_path):
-    from colaflow.training.checkpoint import (
-        load_checkpoint,
-        load_train_state,
-        read_config,
-        read_meta,
-        save_checkpoint,
-    )
+    from colaflow.io.checkpoint import load_checkpoint, read_config, read_meta, save_checkpoint
+    from colaflow.training.train_state import load_train_state
 
     ckpt = tmp_path / "run" / "checkpoint"
     old = tmp_path / "run" / "checkpoint.old"
@@ -364,7 +360,7 @@ def test_reading_a_checkpoint_changes_nothing_and_the_writer_recovers(tiny_check
 
 def test_checkpoint_config_interpolations_are_resolved(tiny_checkpoint, tmp_path, monkeypatch):
     from colaflow.eval.recipe import evaluate_checkpoint
-    from colaflow.training.checkpoint import CheckpointError
+    from colaflow.io.checkpoint import CheckpointError
 
     ckpt = tmp_path / "run" / "checkpoint"
     shutil.copytree(tiny_checkpoint, ckpt)

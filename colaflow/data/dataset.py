@@ -362,18 +362,25 @@ def check_dataset_for_run(root: str | Path, meta: Mapping[str, Any], *, task: st
                           obs_keys: Sequence[str] = ()) -> None:
     """Refuse a dataset that is not the one a run asks for: another task, another episode count,
     or without an observation key the method reads. The message names the mismatch and the fix."""
-    fix = "point data.dir= at a dataset of this run, or collect one (recipes/collect_demos.py)"
     if meta.get("task") != task:
-        raise DatasetError(f"data.dir={root} holds demonstrations of {meta.get('task')!r}, but task={task!r}; {fix}")
+        raise DatasetError(f"data.dir={root} holds demonstrations of {meta.get('task')!r}, but task={task!r}; {_FIX}")
     if meta.get("n_episodes") != episodes:
         raise DatasetError(
             f"data.dir={root} holds {meta.get('n_episodes')} episodes, but data.episodes={episodes}; set "
-            f"data.episodes={meta.get('n_episodes')} to use them all, or {fix}"
+            f"data.episodes={meta.get('n_episodes')} to use them all, or {_FIX}"
         )
+    check_dataset_keys(root, meta, obs_keys)
+
+
+def check_dataset_keys(root: str | Path, meta: Mapping[str, Any], obs_keys: Sequence[str]) -> None:
+    """Refuse a dataset without an observation key a method reads (a modality it was not collected with)."""
     stored = {str(k) for k in meta.get("keys", [])}
     missing = [k for k in obs_keys if k not in stored]
     if missing:
         raise DatasetError(
             f"data.dir={root} has no {missing} (it holds {sorted(k for k in stored if not k.startswith('('))}), "
-            f"which the method reads; collect with those modalities, or {fix}"
+            f"which the method reads; collect with those modalities, or {_FIX}"
         )
+
+
+_FIX = "point data.dir= at a dataset of this run, or collect one (recipes/collect_demos.py)"

@@ -17,13 +17,15 @@ from pathlib import Path
 from typing import Any
 
 from colaflow.errors import ColaflowError
-from colaflow.training.checkpoint import read_config, read_meta
+from colaflow.io.checkpoint import read_config, read_meta
 
 NOT_COMPARED = ("out", "threads", "eval", "hydra", "train.resume", "train.checkpoint_every", "train.log_every",
-                "data.dir", "data.overwrite", "data.max_attempts", "data.seed0", "data.episodes")
-"""Settings that do not change what training computes (the dataset itself is compared by fingerprint)."""
-BUDGET = ("train.steps", "train.epochs", "train.default_epochs")
-"""Settings that set the step budget of each stage, compared as per-stage step counts."""
+                "train.curve", "data.dir", "data.overwrite", "data.max_attempts", "data.seed0", "data.episodes")
+"""Settings that do not change what training computes (the dataset itself is compared by fingerprint;
+``train.curve`` only probes the EMA weights)."""
+BUDGET = ("train.steps", "train.epochs", "train.default_epochs", "train.budget_s", "train.budget_clock")
+"""Settings that set the budget of each stage; step budgets are compared as per-stage step counts, a
+time budget (``budget_s``) may change freely (the run stops where the time runs out)."""
 
 
 class ResumeError(ColaflowError):

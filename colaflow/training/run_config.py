@@ -50,7 +50,7 @@ def check_task(task: Any) -> str:
 
 def validate_run_config(cfg: Mapping[str, Any]) -> None:
     """Check the main job's settings (module docstring); the first bad one raises ``ConfigError``."""
-    from colaflow.policies.registry import method_class
+    from colaflow.policies.registry import method_class, registry_id
     from colaflow.training.trainer import TrainConfig
 
     check_task(_get(cfg, "task"))
@@ -58,9 +58,9 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     if not isinstance(method_id, str) or not SAFE_NAME.match(method_id):
         raise ConfigError(f"method.id={method_id!r} must be a plain name (letters, digits, _ . -); it names the run folder")
     try:
-        method_class(str(_get(cfg, "method.name")))
+        method_class(str(registry_id(_get(cfg, "method"))))
     except ValueError as err:
-        raise ConfigError(f"method.name: {err}") from None
+        raise ConfigError(f"method: {err}") from None
     out = _get(cfg, "out")
     if not isinstance(out, str) or not out.strip():
         raise ConfigError(f"out={out!r} must name a folder")
@@ -81,8 +81,7 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     video = _int(cfg, "eval.video_episodes", 0)
     if video > n_eval:
         raise ConfigError(f"eval.video_episodes={video} exceeds eval.episodes={n_eval}; record at most every episode")
-    train = dict(_get(cfg, "train"))
-    train.pop("resume", None)
+    train = {k: v for k, v in dict(_get(cfg, "train")).items() if k not in ("resume", "curve")}
     for group in ("steps", "epochs"):
         for stage, n in (train.get(group) or {}).items():
             if n is not None and (isinstance(n, bool) or not isinstance(n, (int, float)) or n < 0):
