@@ -18,11 +18,11 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.record.loggers.csv import CSVLogger
 
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset, dataset_state
 from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats, split_episodes
+from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.registry import build_method
@@ -87,9 +87,13 @@ def run(cfg: DictConfig) -> dict:
     ckpt = out / "checkpoint"
     if not cfg.train.resume and ckpt.exists():
         raise FileExistsError(f"{ckpt} exists and train.resume=false; remove it or choose another out=")
-    logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
+    logger = make_logger(cfg.logger, out / "logs", "train", config=run_cfg)  # logger=csv|tensorboard|wandb
     t_train = time.perf_counter()
-    summary = fit(method, train_windows, tcfg, ckpt, run_cfg, meta, val_windows=val_windows, logger=logger)
+    try:
+        summary = fit(method, train_windows, tcfg, ckpt, run_cfg, meta, val_windows=val_windows, logger=logger)
+    except BaseException:
+        close_logger(logger)
+        raise
     train_s = time.perf_counter() - t_train
     print("training:", json.dumps({k: round(v, 6) for k, v in summary.items()}))
 
@@ -101,6 +105,8 @@ def run(cfg: DictConfig) -> dict:
                                   extra={"train_summary": summary, "train_s": train_s})
     total = time.perf_counter() - t_start
     agg = results["aggregated"]
+    log_scalars(logger, agg, step=0, prefix="eval/")
+    close_logger(logger)
     print(f"[{cfg.method.id} | {cfg.task} | seed {cfg.seed}] success {agg['success_rate']:.2f} "
           f"({cfg.eval.episodes} episodes), latency median {agg['latency_ms_median']:.2f} ms "
           f"(p95 {agg['latency_ms_p95']:.2f}), smoothness {agg['smoothness_mean']:.4f}; "

@@ -18,6 +18,7 @@ from omegaconf import DictConfig
 import envs
 from colaflow.data.collect import collect_demos
 from colaflow.data.dataset import DemoWriter, dataset_state, load_demo_meta
+from colaflow.loggers import close_logger, log_scalars, make_logger
 
 
 def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
@@ -59,8 +60,13 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
 
 @hydra.main(version_base=None, config_path="configs", config_name="collect_demos")
 def main(cfg: DictConfig) -> None:
-    collect(cfg.task, cfg.episodes, cfg.out, overwrite=cfg.overwrite, max_attempts=cfg.max_attempts,
-            seed0=cfg.seed0, episode_len=cfg.episode_len, modalities=list(cfg.modalities), progress=cfg.progress)
+    meta = collect(cfg.task, cfg.episodes, cfg.out, overwrite=cfg.overwrite, max_attempts=cfg.max_attempts,
+                   seed0=cfg.seed0, episode_len=cfg.episode_len, modalities=list(cfg.modalities),
+                   progress=cfg.progress)
+    if cfg.logger != "none":  # the dataset folder holds the dataset only: logs go beside it
+        logger = make_logger(cfg.logger, Path(f"{cfg.out}_logs"), "collect")
+        log_scalars(logger, {k: meta[k] for k in ("n_episodes", "n_frames", "attempts")}, prefix="collect/")
+        close_logger(logger)
 
 
 if __name__ == "__main__":

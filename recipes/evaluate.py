@@ -17,6 +17,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from colaflow.eval.recipe import evaluate_checkpoint, evaluate_expert
+from colaflow.loggers import close_logger, log_scalars, make_logger
 
 
 def run(cfg: DictConfig) -> dict:
@@ -45,9 +46,9 @@ def run(cfg: DictConfig) -> dict:
         if not cfg.task:
             raise ValueError("policy=expert needs task=..., e.g. task=metaworld/door-open-v3")
         out = cfg.out_dir or Path("outputs/eval/expert") / cfg.task
-        return evaluate_expert(
+        return log_results(cfg, out, evaluate_expert(
             cfg.task, out_dir=out, config=OmegaConf.to_container(cfg, resolve=True), **common
-        )
+        ))
     if cfg.policy != "checkpoint":
         raise ValueError(
             f"policy={cfg.policy!r}: choose policy=checkpoint (with checkpoint=DIR) or policy=expert"
@@ -56,7 +57,16 @@ def run(cfg: DictConfig) -> dict:
         raise ValueError(
             "checkpoint=DIR is required (a folder written by training), or use policy=expert task=..."
         )
-    return evaluate_checkpoint(cfg.checkpoint, out_dir=cfg.out_dir, task=cfg.task, **common)
+    out = cfg.out_dir or Path(cfg.checkpoint).resolve().parent / "eval"
+    return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, out_dir=out, task=cfg.task, **common))
+
+
+def log_results(cfg: DictConfig, out: str | Path, results: dict) -> dict:
+    """Aggregated metrics to the chosen logger (``logger=csv|tensorboard|wandb``, under ``out/logs``)."""
+    logger = make_logger(cfg.logger, Path(out) / "logs", "eval", config=OmegaConf.to_container(cfg, resolve=True))
+    log_scalars(logger, results["aggregated"], step=0, prefix="eval/")
+    close_logger(logger)
+    return results
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="evaluate")

@@ -9,6 +9,7 @@ task: metaworld/door-open-v3
 seed: 0
 threads: 1                 # torch intra-op threads (fixed, recorded in results; eval workers run 1 each)
 out: outputs/${method.id}/${task}/seed${seed}
+logger: csv                # csv | tensorboard | wandb (offline) | none; files under ${out}/logs
 
 env:
   n_obs_steps: 2           # paper: 12 (see +preset=paper); 2 (DP3's default) keeps the CPU budget

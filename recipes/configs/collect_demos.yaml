@@ -8,6 +8,7 @@ seed0: 100000         # demo seeds seed0, seed0+1, ...; evaluation seeds start a
 episode_len: null     # default: the env's own (EnvConfig.episode_len)
 modalities: [point_cloud, wrist_image, pixels]
 progress: true
+logger: none          # csv | tensorboard | wandb (offline): counts under <out>_logs
 
 defaults:
   - override hydra/job_logging: none
