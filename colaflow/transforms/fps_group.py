@@ -41,7 +41,8 @@ the same indices, so training (batched) and inference (batch 1) see the same gro
 
 def farthest_point_indices(points: torch.Tensor, n: int) -> torch.Tensor:
     """Exact FPS indices [B, n] from point 0, by ``fpsample`` for small CPU batches, else in torch."""
-    if points.device.type == "cpu" and points.shape[0] <= FPSAMPLE_MAX_BATCH and n <= points.shape[1]:
+    tracing = torch.compiler.is_compiling() or torch.compiler.is_exporting()  # fpsample is outside a graph
+    if not tracing and points.device.type == "cpu" and points.shape[0] <= FPSAMPLE_MAX_BATCH and n <= points.shape[1]:
         import fpsample
 
         pts = points.detach().float().numpy()

@@ -1,0 +1,79 @@
+"""Run an exported chunk policy (``colaflow.export``) with torch alone: no training code, no TorchRL.
+
+    from colaflow.deployable import load_exported
+    policy = load_exported("exported/")            # policy.pt2 + policy.json
+    chunk = policy({"agent_pos": pos, "point_cloud": pcd})   # [B, To, ...] each -> [B, 16, A]
+
+This module imports only ``json`` and ``torch``; copy it beside the two files to run a policy on
+a robot computer that has torch and nothing else. See docs/deployment.md.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+
+EXPORT_FORMAT = "colaflow-exported-policy"
+EXPORT_VERSION = 1
+_DTYPES = {"uint8": torch.uint8, "float32": torch.float32}
+
+
+class ExportedPolicy:
+    """A loaded exported chunk policy: checks each input against the saved specs, then runs the program."""
+
+    def __init__(self, folder: str | Path):
+        folder = Path(folder)
+        spec_path, program_path = folder / "policy.json", folder / "policy.pt2"
+        if not spec_path.exists() or not program_path.exists():
+            raise FileNotFoundError(
+                f"{folder} is not an exported policy (needs policy.json and policy.pt2); "
+                "write one with `python recipes/export_policy.py checkpoint=DIR out=FOLDER`"
+            )
+        self.spec = json.loads(spec_path.read_text())
+        if self.spec.get("format") != EXPORT_FORMAT or self.spec.get("version") != EXPORT_VERSION:
+            raise ValueError(f"{spec_path} is format {self.spec.get('format')!r} v{self.spec.get('version')}, "
+                             f"expected {EXPORT_FORMAT!r} v{EXPORT_VERSION}")
+        self.program = torch.export.load(str(program_path)).module()
+        self.inputs = self.spec["inputs"]
+        self.horizon, self.action_dim = int(self.spec["horizon"]), int(self.spec["action_dim"])
+        self.n_action_steps = int(self.spec["n_action_steps"])
+        self.n_obs_steps = int(self.spec["n_obs_steps"])
+
+    @property
+    def input_keys(self) -> list[str]:
+        return [i["key"] for i in self.inputs]
+
+    def check(self, obs: Mapping[str, torch.Tensor]) -> list[torch.Tensor]:
+        """The inputs in program order, after checking keys, shapes, dtypes and finiteness (one clear error)."""
+        out = []
+        for inp in self.inputs:
+            key, shape, dtype = inp["key"], inp["shape"], _DTYPES[inp["dtype"]]
+            if key not in obs:
+                raise KeyError(f"exported policy needs observation {key!r} [B, {', '.join(map(str, shape))}]")
+            x = torch.as_tensor(obs[key])
+            if x.dim() != len(shape) + 1 or list(x.shape[1:]) != [int(s) for s in shape]:
+                raise ValueError(f"observation {key!r}: expected [B, {', '.join(map(str, shape))}], got {list(x.shape)}")
+            if x.shape[0] != 1:
+                raise ValueError(f"observation {key!r}: the program was exported for batch 1, got {x.shape[0]}")
+            if dtype == torch.uint8:
+                if x.dtype != torch.uint8:
+                    raise ValueError(f"observation {key!r}: expected uint8, got {x.dtype}")
+            else:
+                x = x.to(torch.float32)
+                if not torch.isfinite(x).all():
+                    raise ValueError(f"observation {key!r} contains NaN/inf values")
+            out.append(x)
+        return out
+
+    @torch.no_grad()
+    def __call__(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Unnormalised action chunk [1, horizon, A] for a batch-1 observation dict."""
+        return self.program(*self.check(obs))
+
+
+def load_exported(folder: str | Path) -> ExportedPolicy:
+    """Load ``policy.pt2`` + ``policy.json`` written by ``colaflow.export.write_exported``."""
+    return ExportedPolicy(folder)
