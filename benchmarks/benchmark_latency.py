@@ -4,6 +4,7 @@
     python benchmarks/benchmark_latency.py --widths paper        # the papers' UNet widths (the yaml configs)
     python benchmarks/benchmark_latency.py --write docs/benchmarks.md
     python benchmarks/benchmark_latency.py --methods colaflow flowpolicy --profile   # where the time goes
+    python benchmarks/benchmark_latency.py --methods colaflow_nowrist --exported     # eager vs torch.export
 
 Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly initialised weights
 (latency does not depend on the weight values; latent statistics are fitted on random chunks so
@@ -15,6 +16,8 @@ TensorDict in, unnormalised ``action_chunk`` out). Calls are interleaved round-r
 method rotating every round, so slow drift of a shared machine hits all methods alike.
 The yaml configs hold the papers' UNet widths (``--widths paper``); ``--widths cpu`` divides each
 ``down_dims`` by 4, the widths of the CPU comparison runs (the sampler settings stay: 10 DDIM steps for the diffusion methods, one flow step for the flow methods).
+``--exported`` adds ``<id>:exported``, the method's chunk policy exported by ``colaflow.export``
+and loaded back with ``colaflow.deployable`` (its input check included), timed in the same rounds.
 """
 
 from __future__ import annotations
@@ -88,6 +91,20 @@ def build(cfg_id: str, widths: str, obs: TensorDict, n_obs_steps: int):
         method.begin_stage(stage, [fake])
     method.eval()
     return method, method.chunk_policy()
+
+
+def exported_policy(method, tmp: Path):
+    """The method's chunk policy exported and loaded back (``colaflow.deployable``), as a TensorDict callable."""
+    from colaflow.deployable import load_exported
+    from colaflow.export import write_exported
+
+    program = load_exported(write_exported(method, tmp))
+
+    def call(td: TensorDict) -> TensorDict:
+        td.set("action_chunk", program({k: td.get(k) for k in program.input_keys}))
+        return td
+
+    return call
 
 
 def measure(policies: dict, obs: dict, rounds: int, warmup: int) -> dict[str, list[float]]:
@@ -202,6 +219,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--task", default="metaworld/door-open-v3")
     p.add_argument("--write", type=Path, default=None, help="markdown file to write the table into")
     p.add_argument("--profile", action="store_true", help="per-module time of each method instead of the table")
+    p.add_argument("--exported", action="store_true", help="also time each method's torch.export program")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -212,6 +230,14 @@ def main(argv: list[str] | None = None) -> dict:
         methods[cfg_id], policies[cfg_id] = build(cfg_id, args.widths, obs_full, args.n_obs_steps)
         obs[cfg_id] = obs_full.select(*methods[cfg_id].obs_keys)
     params = {n: sum(p.numel() for p in m.parameters()) for n, m in methods.items()}
+    if args.exported:
+        import tempfile
+
+        tmp = Path(tempfile.mkdtemp(prefix="colaflow_export_"))
+        for cfg_id in args.methods:
+            name = f"{cfg_id}:exported"
+            policies[name] = exported_policy(methods[cfg_id], tmp / cfg_id)
+            obs[name], params[name] = obs[cfg_id], params[cfg_id]
     cmd = "python benchmarks/benchmark_latency.py " + " ".join(argv if argv is not None else sys.argv[1:])
     if args.profile:
         blocks = [f"Per-module time (forward hooks, mean of {args.rounds} calls after 3 warm-ups, "
