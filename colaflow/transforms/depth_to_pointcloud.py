@@ -124,8 +124,15 @@ class DepthToPointCloud(Transform):
         return p if isinstance(p, CameraParams) else p()
 
     def cloud(self, depth: ArrayLike, params: CameraParams | None = None) -> np.ndarray:
-        """One depth image [H, W] -> float32 [N, 3] (unproject, crop, FPS)."""
+        """One depth image [H, W] -> float32 [N, 3] (unproject, crop, FPS).
+
+        Pixels without depth (0, as RealSense marks them, or NaN/inf) are dropped before the crop.
+        """
+        depth = _np(depth)
         points = unproject_depth(depth, params or self._params())
+        valid = np.isfinite(depth) & (depth > 0)
+        if not valid.all():
+            points = points[valid.reshape(-1)]
         if self.crop_min is not None:
             points = crop_points(points, self.crop_min, self.crop_max)
         if len(points) == 0:
