@@ -21,6 +21,7 @@ from tensordict import TensorDict
 from colaflow import keys
 from colaflow.robot.interface import RobotObservation
 from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud
+from colaflow.transforms.image import resize_uint8
 
 
 class ObservationError(RuntimeError):
@@ -32,12 +33,7 @@ def to_chw(image: np.ndarray, size: int) -> torch.Tensor:
     x = torch.as_tensor(np.ascontiguousarray(image))
     if x.dtype != torch.uint8 or x.dim() != 3 or x.shape[-1] != 3:
         raise ObservationError(f"an RGB image must be [H, W, 3] uint8, got {tuple(x.shape)} {x.dtype}")
-    x = x.permute(2, 0, 1)
-    if tuple(x.shape[1:]) == (size, size):
-        return x.contiguous()
-    y = torch.nn.functional.interpolate(x[None].float(), size=(size, size), mode="bilinear", antialias=True,
-                                        align_corners=False)[0]
-    return y.round().clamp(0, 255).to(torch.uint8)
+    return resize_uint8(x.permute(2, 0, 1), size)
 
 
 class ObservationBuilder:
@@ -94,9 +90,8 @@ class ObservationBuilder:
             out[keys.PIXELS] = to_chw(rgbd.rgb, self.image_size)
         return out
 
-    def __call__(self, obs: RobotObservation) -> TensorDict:
-        """The policy's TensorDict (batch size []): history-stacked keys and ``is_init`` [1] bool."""
-        frame = self.frame(obs)
+    def push(self, frame: dict[str, torch.Tensor]) -> TensorDict:
+        """Add this step's frame; the policy's TensorDict (batch size []): history keys and ``is_init`` [1]."""
         first = not self._history
         if first:
             self._history.extend([frame] * self.n_obs_steps)
@@ -105,3 +100,7 @@ class ObservationBuilder:
         td = TensorDict({k: torch.stack([f[k] for f in self._history]) for k in frame}, batch_size=[])
         td.set("is_init", torch.tensor([first]))
         return td
+
+    def __call__(self, obs: RobotObservation) -> TensorDict:
+        """``push(frame(obs))``."""
+        return self.push(self.frame(obs))
