@@ -91,7 +91,7 @@ def run(cfg: DictConfig) -> dict:
                                      n_points=sm["n_points"], image_size=sm["wrist_size"], camera=cfg.camera)
         loop = LoopConfig(control_hz=cfg.control_hz, max_steps=int(cfg.max_steps), realtime=bool(cfg.realtime),
                           stale_after_s=cfg.stale_after_s, action_low=cfg.action_low, action_high=cfg.action_high)
-        recorder = EpisodeRecorder(out / "episodes", task=task, episodes=int(cfg.episodes),
+        recorder = EpisodeRecorder(out / "episodes", task=task, episodes=int(cfg.episodes), overwrite=bool(cfg.overwrite),
                                    info={"checkpoint": str(cfg.checkpoint), "robot": str(cfg.robot),
                                          "exported": cfg.exported, "control_hz": cfg.control_hz or robot.control_hz,
                                          "crop_min": list(crop[0] or []), "crop_max": list(crop[1] or [])}) \

@@ -41,7 +41,8 @@ def test_deploy_recipe_runs_a_checkpoint_on_the_sim_robot_and_records_a_trainabl
     assert "deadline misses" in proc.stdout and "[deploy | sim | metaworld/door-open-v3]" in proc.stdout
     doc = json.loads((tmp_path / "deploy.json").read_text())
     assert [e["steps"] for e in doc["episodes"]] == [12, 12] and doc["steps"] == 24
-    assert all(e["stop_reason"] == "max_steps" for e in doc["episodes"])  # a 2-step policy does not open the door
+    # the sim robot's episode ends at max_steps; a policy trained 2 steps does not open the door
+    assert all(e["stop_reason"] == "done" and not e["success"] for e in doc["episodes"])
     assert doc["latency_ms_median"] > 0 and 0 <= doc["deadline_misses"] <= 24
     data = DemoDataset(tmp_path / "episodes")
     assert data.meta["n_episodes"] == 2 and data.meta["source"] == "deploy"

@@ -4,6 +4,7 @@ imported dataset feeds the training recipe's windows."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -12,6 +13,8 @@ from omegaconf import OmegaConf
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
 from colaflow.data.lerobot import LeRobotFormatError, export_lerobot, import_lerobot
+
+ROOT = Path(__file__).resolve().parents[1]
 
 pq = pytest.importorskip("pyarrow.parquet")
 
@@ -47,8 +50,8 @@ def test_imported_dataset_feeds_the_training_recipe(tiny_dataset, tmp_path):
 
     lr = export_lerobot(tiny_dataset, tmp_path / "lerobot", fps=80, lossless=False)
     back = DemoDataset(import_lerobot(lr, tmp_path / "back"))
-    cfg = OmegaConf.load("recipes/configs/colaflow_offline.yaml")
-    cfg.method = OmegaConf.load("recipes/configs/method/colaflow.yaml")  # reads the wrist image too
+    cfg = OmegaConf.load(ROOT / "recipes/configs/colaflow_offline.yaml")
+    cfg.method = OmegaConf.load(ROOT / "recipes/configs/method/colaflow.yaml")  # reads the wrist image too
     cfg.data.dir = str(tmp_path / "back")
     method, train, _ = build(cfg, back)
     batch = train.get(torch.arange(4))

@@ -175,8 +175,10 @@ class EpisodeRecorder:
     ``recipes/colaflow_offline.py data.dir=ROOT`` trains on it.
     """
 
-    def __init__(self, root: str | Path, *, task: str, episodes: int, info: dict[str, Any] | None = None):
-        self.writer = DemoWriter(root, task=task, target_episodes=episodes, info={"source": "deploy", **(info or {})})
+    def __init__(self, root: str | Path, *, task: str, episodes: int, info: dict[str, Any] | None = None,
+                 overwrite: bool = False):
+        self.writer = DemoWriter(root, task=task, target_episodes=episodes, overwrite=overwrite,
+                                 info={"source": "deploy", **(info or {})})
         self.root = Path(root)
 
     def add(self, frames: list[TensorDict], *, attempt: int, seed: int | None) -> None:

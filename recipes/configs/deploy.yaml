@@ -18,6 +18,7 @@ crop_min: null            # world-frame workspace box of the point cloud, metres
 crop_max: null
 camera: global            # RobotObservation.rgbd entry giving the point cloud
 record: true              # write every episode as a dataset under <out>/episodes (trainable)
+overwrite: false          # replace an existing <out>/episodes dataset
 out: null                 # default: <checkpoint>/../deploy
 logger: csv               # csv | tensorboard | wandb (offline) | none; per-step latency under <out>/logs
 threads: 1
