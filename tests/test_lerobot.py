@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDict
 
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
@@ -70,3 +71,45 @@ def test_import_refuses_what_it_cannot_read(tmp_path):
     with pytest.raises(LeRobotFormatError, match="no meta/info.json"):
         import_lerobot(tmp_path, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_lerobot_depth_becomes_the_point_cloud_through_a_camera_file(tmp_path):
+    """A LeRobot dataset with depth (no cloud) imports with a calibrated camera file: the clouds are
+    the ones the env makes from the same depth."""
+    import envs
+    from colaflow.data.dataset import DemoWriter
+    from colaflow.transforms.camera_files import write_camera
+    from envs.sim_robot import SimRobot
+
+    robot = SimRobot("metaworld/door-open-v3", episode_len=10)
+    env = envs.make_env("metaworld/door-open-v3", modalities=("point_cloud",), seed=9)
+    try:
+        obs, ref = robot.reset(seed=9), env.reset()
+        clouds, steps = [ref.get(keys.POINT_CLOUD)[-1]], []
+        for t in range(3):
+            a = torch.tensor([0.5, -0.3, 0.2, 0.1 * t])
+            steps.append({keys.AGENT_POS: torch.from_numpy(obs.proprio), keys.ACTION: a,
+                          keys.DEPTH: torch.from_numpy(obs.rgbd["global"].depth)})
+            robot.act(a.numpy())
+            obs = robot.observe()
+            ref.set(keys.ACTION, a)
+            ref = env.step(ref)["next"]
+            clouds.append(ref.get(keys.POINT_CLOUD)[-1])
+        camera = write_camera(tmp_path / "cam.json", obs.rgbd["global"].camera)
+        crop = robot.crop
+    finally:
+        robot.close()
+        env.close()
+    episode = torch.stack([TensorDict(s, batch_size=[]) for s in steps])
+    episode.set("next", TensorDict({keys.DONE: torch.zeros(3, 1, dtype=torch.bool)}, batch_size=[3]))
+    writer = DemoWriter(tmp_path / "depth_ds", task="metaworld/door-open-v3", target_episodes=1)
+    writer.add_episode(episode, attempt=0, seed=9)
+    writer.finalize()
+    lr = export_lerobot(tmp_path / "depth_ds", tmp_path / "lr")
+    assert json.loads((lr / "meta/info.json").read_text())["features"]["observation.depth"]["shape"] == [128, 128]
+    with pytest.raises(LeRobotFormatError, match="camera_file"):
+        import_lerobot(lr, tmp_path / "no_camera")
+    back = DemoDataset(import_lerobot(lr, tmp_path / "back", camera_file=camera, crop_min=crop[0], crop_max=crop[1]))
+    got = back.frames.get(keys.POINT_CLOUD)
+    assert got.shape == (3, 512, 3) and "depth" not in back.frames.keys()
+    assert torch.allclose(got, torch.stack(clouds[:3]), atol=1e-5)

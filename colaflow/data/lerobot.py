@@ -13,7 +13,7 @@ layout is written and read here with ``pyarrow`` (parquet) and ``imageio-ffmpeg`
 
 Keys: ``agent_pos`` <-> ``observation.state``, ``action`` <-> ``action``, ``point_cloud`` <->
 ``observation.point_cloud`` [N, 3], ``wrist_image`` <-> ``observation.images.wrist``, ``pixels``
-<-> ``observation.images.global``. Videos are H.264 (``libx264rgb``, CRF 0: lossless RGB, so a
+<-> ``observation.images.global``, ``depth`` -> ``observation.depth`` [H, W] (metres). Videos are H.264 (``libx264rgb``, CRF 0: lossless RGB, so a
 round trip keeps every pixel); ``lossless=False`` writes LeRobot's usual lossy yuv420p. On import a
 depth feature (``observation.depth``, metres, [H, W]) with a calibrated camera file becomes the
 point cloud through ``DepthToPointCloud`` (the same crop/FPS path as simulation). See docs/deployment.md.
@@ -39,9 +39,10 @@ CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VECTOR_KEYS = {keys.AGENT_POS: "observation.state", keys.ACTION: "action", keys.POINT_CLOUD: "observation.point_cloud"}
-IMAGE_KEYS = {keys.WRIST_IMAGE: "observation.images.wrist", keys.PIXELS: "observation.images.global"}
 DEPTH_KEY = "observation.depth"
+VECTOR_KEYS = {keys.AGENT_POS: "observation.state", keys.ACTION: "action", keys.POINT_CLOUD: "observation.point_cloud",
+               keys.DEPTH: DEPTH_KEY}
+IMAGE_KEYS = {keys.WRIST_IMAGE: "observation.images.wrist", keys.PIXELS: "observation.images.global"}
 
 
 class LeRobotFormatError(ValueError):
@@ -133,7 +134,8 @@ def export_lerobot(dataset_dir: str | Path, out: str | Path, *, fps: float | Non
                  keys.ACTION: [f"action_{i}" for i in range(x.shape[-1])]}.get(ours)
         features[theirs] = {"dtype": "float32", "shape": list(x.shape[1:]), "names": names}
         columns[theirs] = pa.array(x.tolist(), type=_list_type(pa, x.ndim - 1))
-        stats[theirs] = _stats(x.reshape(n, -1)) if x.ndim == 2 else _stats(x.reshape(n * x.shape[1], -1))
+        per = {keys.POINT_CLOUD: (-1, 3), keys.DEPTH: (-1, 1)}.get(ours, (n, -1))  # per xyz / one depth channel
+        stats[theirs] = _stats(x.reshape(*per))
     timestamps = (frame_index / fps).astype(np.float32)
     for name, values, dtype in (("timestamp", timestamps, "float32"), ("frame_index", frame_index, "int64"),
                                 ("episode_index", ep, "int64"), ("index", np.arange(n), "int64"),
@@ -219,7 +221,7 @@ def import_lerobot(root: str | Path, out: str | Path, *, task: str | None = None
     _, pq = _pa()
     root, info = Path(root), read_info(root)
     feats = info["features"]
-    mapping = {v: k for k, v in {**VECTOR_KEYS, **IMAGE_KEYS}.items()}
+    mapping = {v: k for k, v in {**VECTOR_KEYS, **IMAGE_KEYS}.items() if k != keys.DEPTH}  # depth -> cloud only
     mapping.update(key_map or {})
     if "observation.state" not in feats or "action" not in feats:
         raise LeRobotFormatError(f"{root} has no observation.state/action features (it has {sorted(feats)}); "
