@@ -71,7 +71,7 @@ def example_inputs(specs: dict[str, ObsSpec], batch: int = 1, seed: int = 0) -> 
 
 
 def export_chunk_policy(chunk_policy: TensorDictModuleBase, example: Sequence[torch.Tensor] | None = None):
-    """``(ExportedProgram, specs)`` of a chunk policy built with ``seed=None`` (global-RNG noise)."""
+    """``(ExportedProgram, specs)`` of a chunk policy whose samplers use the global RNG (``global_rng_policy``)."""
     specs = input_specs(chunk_policy)
     program = ChunkProgram(chunk_policy, list(specs)).eval()
     example = tuple(example) if example is not None else example_inputs(specs)
@@ -80,10 +80,19 @@ def export_chunk_policy(chunk_policy: TensorDictModuleBase, example: Sequence[to
     return exported, specs
 
 
+def global_rng_policy(method) -> TensorDictModuleBase:
+    """``method.chunk_policy()`` with every sampler on torch's global RNG (a seeded generator cannot be exported)."""
+    policy = method.chunk_policy(seed=None)
+    for m in policy.modules():
+        if hasattr(m, "manual_seed") and m is not policy:
+            m.manual_seed(None)
+    return policy
+
+
 def check_equal(method, exported, specs: dict[str, ObsSpec], seed: int = 0, tol: float = 1e-5) -> float:
     """Max abs difference of eager and exported chunks on fixed inputs and noise; raises above ``tol``."""
     inputs = example_inputs(specs, seed=seed + 1)
-    eager = method.chunk_policy(seed=None)
+    eager = global_rng_policy(method)
     td = TensorDict(dict(zip(specs, inputs, strict=True)), batch_size=[1])
     with torch.no_grad():
         torch.manual_seed(seed)
@@ -98,10 +107,10 @@ def check_equal(method, exported, specs: dict[str, ObsSpec], seed: int = 0, tol:
 
 def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None = None,
                    example: Sequence[torch.Tensor] | None = None) -> Path:
-    """Export ``method.chunk_policy(seed=None)`` to ``out_dir`` (``policy.pt2`` + ``policy.json``)."""
+    """Export the method's chunk policy (``global_rng_policy``) to ``out_dir`` (``policy.pt2`` + ``policy.json``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    exported, specs = export_chunk_policy(method.chunk_policy(seed=None), example)
+    exported, specs = export_chunk_policy(global_rng_policy(method), example)
     sm = method.shape_meta
     spec = {
         "format": EXPORT_FORMAT,
