@@ -83,3 +83,32 @@ def test_exported_policy_refuses_bad_observations(exported):
         policy({**good, keys.AGENT_POS: bad})
     with pytest.raises(FileNotFoundError, match="not an exported policy"):
         load_exported(exported.parent)
+
+
+def test_deploy_loop_with_the_exported_program_acts_like_the_eager_policy(tiny_checkpoint, exported):
+    from deploy import make_policy
+    from omegaconf import OmegaConf
+
+    from colaflow.robot.control import LoopConfig, run_episode
+    from colaflow.robot.observation import ObservationBuilder
+    from colaflow.training.checkpoint import read_meta
+    from envs.sim_robot import SimRobot
+
+    meta = read_meta(tiny_checkpoint)
+    policies = {"eager": colaflow.load_policy(tiny_checkpoint),
+                "exported": make_policy(OmegaConf.create({"checkpoint": str(tiny_checkpoint), "exported": str(exported)}),
+                                        meta)}
+    actions = {}
+    robot = SimRobot("metaworld/door-open-v3", episode_len=12)
+    try:
+        for name, policy in policies.items():
+            frames: list = []
+            builder = ObservationBuilder([keys.AGENT_POS, keys.POINT_CLOUD], 2, crop_min=robot.crop[0],
+                                         crop_max=robot.crop[1])
+            torch.manual_seed(5)
+            run_episode(robot, policy, builder, LoopConfig(max_steps=12, realtime=False), seed=3, frames=frames)
+            actions[name] = torch.stack([f.get(keys.ACTION) for f in frames])
+    finally:
+        robot.close()
+    assert actions["eager"].shape == (12, 4)
+    assert torch.equal(actions["eager"], actions["exported"])
