@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from colaflow.robot.realsense import RealSenseCamera, frame_from_arrays, intrinsics_to_params
-from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud
+from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud, crop_points, unproject_depth
 
 
 @pytest.fixture(scope="module")
@@ -44,11 +44,11 @@ def test_recorded_z16_frame_converts_to_metres_rgb_and_the_simulated_cloud(recor
     assert (frame.depth[~seen] == 0).all()
     np.testing.assert_array_equal(frame.rgb, truth.rgb)  # BGR flipped back
     np.testing.assert_allclose(camera.intrinsics, truth.camera.intrinsics, rtol=1e-6)
-    to_cloud = DepthToPointCloud(camera, crop_min=lo, crop_max=hi, n_points=512)
-    cloud, ref = to_cloud.cloud(frame.depth), to_cloud.cloud(truth.depth)
-    # same crop/FPS path: every real-camera point lies within a few mm of the simulated surface
-    d = np.linalg.norm(cloud[:, None] - ref[None], axis=-1).min(1)
-    assert cloud.shape == (512, 3) and np.median(d) < 0.01
+    cloud = DepthToPointCloud(camera, crop_min=lo, crop_max=hi, n_points=512).cloud(frame.depth)
+    # same crop/FPS path: every real-camera point lies on the simulated surface (1 mm depth steps)
+    surface = crop_points(unproject_depth(truth.depth, truth.camera), lo, hi)
+    d = np.sqrt(((cloud[:, None] - surface[None]) ** 2).sum(-1).min(1))
+    assert cloud.shape == (512, 3) and d.max() < 0.01 and np.median(d) < 0.002
 
 
 def test_bad_frames_are_refused_with_the_fix(recording):
