@@ -133,7 +133,7 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
 
 def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path) -> Path:
     """Export a trained checkpoint's chunk policy (method, task and modalities go into ``policy.json``)."""
-    from colaflow.training.checkpoint import load_checkpoint
+    from colaflow.io.checkpoint import load_checkpoint
 
     method, _, meta = load_checkpoint(checkpoint_dir)
     return write_exported(method, out_dir, meta={"method": meta["method"], "task": meta.get("task"),

@@ -25,11 +25,11 @@ from tensordict.nn import TensorDictModule
 
 import colaflow
 from colaflow import keys
+from colaflow.io.checkpoint import check_compatible, read_meta
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.policies.executor import ChunkExecutor
 from colaflow.robot.control import EpisodeRecorder, LoopConfig, run_episode
 from colaflow.robot.observation import ObservationBuilder
-from colaflow.training.checkpoint import check_compatible, read_meta
 
 
 class ExportedChunk(torch.nn.Module):

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import load_script
 from omegaconf import OmegaConf
 
 import colaflow
@@ -53,13 +54,12 @@ def test_deploy_recipe_runs_a_checkpoint_on_the_sim_robot_and_records_a_trainabl
     assert np.all(np.diff(f.get("timestamp")[:12].numpy()) > 0)
     assert list((tmp_path / "logs" / "deploy").glob("events.out.tfevents.*"))
     # the recorded episodes train like collected demonstrations
-    from colaflow_offline import build
+    from colaflow.policies.registry import compose_method_config
+    from colaflow.training.setup import build_run
 
-    train_cfg = OmegaConf.load(ROOT / "recipes/configs/colaflow_offline.yaml")
-    train_cfg.method = OmegaConf.load(ROOT / "recipes/configs/method/colaflow_nowrist.yaml")
-    train_cfg.data.dir, train_cfg.data.val_fraction = str(tmp_path / "episodes"), 0.0
-    _, windows, _ = build(train_cfg, data)
-    assert len(windows) == 24
+    method_cfg = compose_method_config("colaflow_nowrist", ROOT / "recipes/configs")
+    run = build_run(method_cfg, tmp_path / "episodes", n_obs_steps=2)
+    assert len(run.train) == 24
 
 
 def test_eager_loop_actions_equal_a_plain_env_rollout(tiny_checkpoint):
@@ -150,7 +150,7 @@ def test_actions_are_clipped_into_the_configured_box_and_the_rate_is_held(tiny_c
 
 
 def test_deploy_refuses_bad_input(tiny_checkpoint):
-    from deploy import run
+    run = load_script("recipes/deploy.py").run
 
     with pytest.raises(ValueError, match="checkpoint=DIR is required"):
         run(_cfg())

@@ -14,7 +14,7 @@ import colaflow
 import envs
 from colaflow import keys
 from colaflow.export import export_checkpoint
-from colaflow.training.checkpoint import load_checkpoint
+from colaflow.io.checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -86,15 +86,16 @@ def test_exported_policy_refuses_bad_observations(exported):
 
 
 def test_deploy_loop_with_the_exported_program_acts_like_the_eager_policy(tiny_checkpoint, exported):
-    from deploy import make_policy
+    from conftest import load_script
     from omegaconf import OmegaConf
 
+    from colaflow.io.checkpoint import read_meta
     from colaflow.robot.control import LoopConfig, run_episode
     from colaflow.robot.observation import ObservationBuilder
-    from colaflow.training.checkpoint import read_meta
     from envs.sim_robot import SimRobot
 
     meta = read_meta(tiny_checkpoint)
+    make_policy = load_script("recipes/deploy.py").make_policy
     policies = {"eager": colaflow.load_policy(tiny_checkpoint),
                 "exported": make_policy(OmegaConf.create({"checkpoint": str(tiny_checkpoint), "exported": str(exported)}),
                                         meta)}

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from colaflow import keys
@@ -47,17 +46,17 @@ def test_round_trip_keeps_states_actions_clouds_and_images(tiny_dataset, tmp_pat
 
 
 def test_imported_dataset_feeds_the_training_recipe(tiny_dataset, tmp_path):
-    from colaflow_offline import build
+    from colaflow.policies.registry import compose_method_config
+    from colaflow.training.setup import build_run
 
     lr = export_lerobot(tiny_dataset, tmp_path / "lerobot", fps=80, lossless=False)
-    back = DemoDataset(import_lerobot(lr, tmp_path / "back"))
-    cfg = OmegaConf.load(ROOT / "recipes/configs/colaflow_offline.yaml")
-    cfg.method = OmegaConf.load(ROOT / "recipes/configs/method/colaflow.yaml")  # reads the wrist image too
-    cfg.data.dir = str(tmp_path / "back")
-    method, train, _ = build(cfg, back)
-    batch = train.get(torch.arange(4))
+    back = import_lerobot(lr, tmp_path / "back")
+    method_cfg = compose_method_config("colaflow", ROOT / "recipes/configs")
+    run = build_run(method_cfg, back, n_obs_steps=2, val_fraction=0.0)
+    batch = run.train.get(torch.arange(4))
     assert batch.get(keys.WRIST_IMAGE).shape[-3:] == (3, 84, 84)
     assert batch.get(keys.ACTION_CHUNK).shape[-2:] == (16, 4)
+    back = DemoDataset(back)
     # the lossy codec changes pixels a little, never the layout
     diff = (DemoDataset(tiny_dataset).frames.get(keys.WRIST_IMAGE).float() - back.frames.get(keys.WRIST_IMAGE).float())
     assert diff.abs().mean() < 6.0

@@ -65,7 +65,9 @@ def test_every_recipe_config_has_a_logger_choice(recipe):
 
 
 def test_evaluate_recipe_logs_to_tensorboard(tmp_path):
-    from evaluate import run
+    from conftest import load_script
+
+    run = load_script("recipes/evaluate.py").run
 
     cfg = OmegaConf.load(ROOT / "recipes/configs/evaluate.yaml")
     del cfg["hydra"]
