@@ -20,10 +20,10 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.record.loggers.csv import CSVLogger
 
 from colaflow.data.dataset import check_dataset_for_run, dataset_state, load_demo_meta
 from colaflow.errors import RunFolderError, report_user_errors
+from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.training.resume import check_resume
 from colaflow.training.run_config import validate_run_config
 from colaflow.training.run_folder import RunFolderLock
@@ -109,11 +109,14 @@ def _run(cfg: DictConfig) -> dict:
     ckpt = out / "checkpoint"
     check_checkpoint(cfg, ckpt, run_cfg, tr.meta["dataset_fingerprint"], tuple(tr.method.stages), len(tr.train))
     probe = make_probe(cfg, tr.meta["modalities"], tr.val)
-    logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
+    logger = make_logger(cfg.logger, out / "logs", "train", config=run_cfg)  # logger=csv|tensorboard|wandb
     t_train = time.perf_counter()
     try:
         summary = fit(tr.method, tr.train, tcfg, ckpt, run_cfg, tr.meta, val_windows=tr.val, logger=logger,
                       probe=probe)
+    except BaseException:
+        close_logger(logger)
+        raise
     finally:
         if probe is not None:
             probe.close()
@@ -129,6 +132,8 @@ def _run(cfg: DictConfig) -> dict:
                                   extra={"train_summary": summary, "train_s": train_s, "learning_curve": curve})
     total = time.perf_counter() - t_start
     agg = results["aggregated"]
+    log_scalars(logger, agg, step=0, prefix="eval/")
+    close_logger(logger)
     print(f"[{cfg.method.id} | {cfg.task} | seed {cfg.seed}] success {agg['success_rate']:.2f} "
           f"({cfg.eval.episodes} episodes), latency median {agg['latency_ms_median']:.2f} ms "
           f"(p95 {agg['latency_ms_p95']:.2f}), smoothness {agg['smoothness_mean']:.4f}; "

@@ -8,18 +8,26 @@ complete dataset is kept unless ``overwrite=true``.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import hydra
 from omegaconf import DictConfig
 
 from colaflow.errors import report_user_errors
+from colaflow.loggers import close_logger, log_scalars, make_logger
 from envs.collect import collect
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="collect_demos")
 @report_user_errors
 def main(cfg: DictConfig) -> None:
-    collect(cfg.task, cfg.episodes, cfg.out, overwrite=cfg.overwrite, max_attempts=cfg.max_attempts,
-            seed0=cfg.seed0, episode_len=cfg.episode_len, modalities=list(cfg.modalities), progress=cfg.progress)
+    meta = collect(cfg.task, cfg.episodes, cfg.out, overwrite=cfg.overwrite, max_attempts=cfg.max_attempts,
+                   seed0=cfg.seed0, episode_len=cfg.episode_len, modalities=list(cfg.modalities),
+                   progress=cfg.progress)
+    if cfg.logger != "none":  # the dataset folder holds the dataset only: logs go beside it
+        logger = make_logger(cfg.logger, Path(f"{cfg.out}_logs"), "collect")
+        log_scalars(logger, {k: meta[k] for k in ("n_episodes", "n_frames", "attempts")}, prefix="collect/")
+        close_logger(logger)
 
 
 if __name__ == "__main__":
