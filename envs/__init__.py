@@ -1,11 +1,12 @@
-"""Benchmark environments (MetaWorld v3, Adroit) as TorchRL envs, and their experts (DESIGN §3)."""
+"""Benchmark environments (MetaWorld v3, Adroit, the long-horizon task) as TorchRL envs, and their
+experts (DESIGN §3, docs/ablations.md)."""
 
 from __future__ import annotations
 
 from torchrl.envs import TransformedEnv
 
 from envs.config import EnvConfig
-from envs.registry import list_tasks, parse_task, success_mode
+from envs.registry import default_episode_len, list_tasks, parse_task, success_mode
 
 
 def make_env(
@@ -24,7 +25,7 @@ def make_env(
     `To = n_obs_steps` (default `config.n_obs_steps`, 1); the history dim is always present.
 
     Args:
-        task: e.g. 'metaworld/reach-v3' or 'adroit/door'. Unknown names raise a ValueError listing
+        task: e.g. 'metaworld/reach-v3', 'adroit/door' or 'longhorizon/pick-place-3'. Unknown names raise a ValueError listing
             close matches.
         seed: if given, `env.set_seed(seed)` is called: the next `env.reset()` is reproducible.
         n_obs_steps: history length To (overrides `config.n_obs_steps`).
@@ -34,10 +35,16 @@ def make_env(
     config = (config or EnvConfig()).replace(**overrides)
     if n_obs_steps is not None:
         config = config.replace(n_obs_steps=n_obs_steps)
+    if config.episode_len is None:
+        config = config.replace(episode_len=default_episode_len(task))
     if suite == "metaworld":
         from envs.metaworld_env import make_metaworld_env
 
         env = make_metaworld_env(name, seed=seed, config=config)
+    elif suite == "longhorizon":
+        from envs.multi_pick_place import make_multi_pick_place_env
+
+        env = make_multi_pick_place_env(name, seed=seed, config=config)
     else:
         from envs.adroit_env import make_adroit_env
 
@@ -54,4 +61,4 @@ def make_expert(task: str, env: TransformedEnv):
     return _make_expert(task, env)
 
 
-__all__ = ["EnvConfig", "list_tasks", "make_env", "make_expert", "parse_task", "success_mode"]
+__all__ = ["EnvConfig", "default_episode_len", "list_tasks", "make_env", "make_expert", "parse_task", "success_mode"]

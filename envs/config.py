@@ -19,7 +19,8 @@ class EnvConfig:
     """Settings of `envs.make_env`. `None` fields take the task's default (see `envs.registry`).
 
     Args:
-        episode_len: step limit of an episode (StepCounter truncation). 200 by default (DESIGN §3).
+        episode_len: step limit of an episode (StepCounter truncation). None: the task's default
+            (`envs.registry.default_episode_len`: 200 (DESIGN §3), 750 for `longhorizon/pick-place-3`).
         n_obs_steps: length of the leading history dim on observation keys.
         modalities: which of `point_cloud`, `wrist_image`, `pixels` to render; the rest are not
             rendered at all (speed). `()` gives a state-only env.
@@ -34,7 +35,7 @@ class EnvConfig:
             Adroit False, since its success is judged at the final step).
     """
 
-    episode_len: int = 200
+    episode_len: int | None = None
     n_obs_steps: int = 1
     modalities: tuple[str, ...] = RENDERED_KEYS
     pc_camera: str | None = None
@@ -53,7 +54,7 @@ class EnvConfig:
         if unknown:
             raise ValueError(f"Unknown modalities {unknown}; choose from {list(RENDERED_KEYS)} (or () for state only).")
         for name in ("episode_len", "n_obs_steps", "n_points"):
-            if int(getattr(self, name)) < 1:
+            if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise ValueError(f"EnvConfig.{name} must be >= 1, got {getattr(self, name)}.")
         for name in ("depth_size", "image_size"):
             size = tuple(getattr(self, name))

@@ -1,4 +1,5 @@
-"""Benchmark task names: `metaworld/<task>-v3` (50) and `adroit/<task>` (4), with close-match errors."""
+"""Benchmark task names: `metaworld/<task>-v3` (50), `adroit/<task>` (4) and the long-horizon
+`longhorizon/pick-place-3` (docs/ablations.md), with close-match errors."""
 
 from __future__ import annotations
 
@@ -9,12 +10,18 @@ import metaworld
 
 METAWORLD_TASKS: tuple[str, ...] = tuple(sorted(metaworld.ALL_V3_ENVIRONMENTS))
 ADROIT_TASKS: tuple[str, ...] = ("door", "hammer", "pen", "relocate")
-SUITES: tuple[str, ...] = ("metaworld", "adroit")
+LONGHORIZON_TASKS: tuple[str, ...] = ("pick-place-3",)
+SUITES: tuple[str, ...] = ("metaworld", "adroit", "longhorizon")
+DEFAULT_EPISODE_LEN = 200  # DESIGN §3, for MetaWorld and Adroit
 
 
 def list_tasks() -> list[str]:
     """All task names `make_env` accepts, MetaWorld first."""
-    return [f"metaworld/{t}" for t in METAWORLD_TASKS] + [f"adroit/{t}" for t in ADROIT_TASKS]
+    return (
+        [f"metaworld/{t}" for t in METAWORLD_TASKS]
+        + [f"adroit/{t}" for t in ADROIT_TASKS]
+        + [f"longhorizon/{t}" for t in LONGHORIZON_TASKS]
+    )
 
 
 def parse_task(task: str) -> tuple[str, str]:
@@ -34,6 +41,17 @@ def parse_task(task: str) -> tuple[str, str]:
 
 
 def success_mode(task: str) -> Literal["any", "final"]:
-    """How an episode's success is judged: MetaWorld at any step, Adroit at the final step (DESIGN §3)."""
+    """How an episode's success is judged: MetaWorld and long-horizon at any step (the episode ends
+    there), Adroit at the final step (DESIGN §3)."""
     suite, _ = parse_task(task)
-    return "any" if suite == "metaworld" else "final"
+    return "final" if suite == "adroit" else "any"
+
+
+def default_episode_len(task: str) -> int:
+    """The task's step limit when `EnvConfig.episode_len` is None: 200, or the long-horizon task's own."""
+    suite, _ = parse_task(task)
+    if suite == "longhorizon":
+        from envs.multi_pick_place import EPISODE_LEN
+
+        return EPISODE_LEN
+    return DEFAULT_EPISODE_LEN

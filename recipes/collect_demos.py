@@ -40,6 +40,8 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
     env = envs.make_env(task, n_obs_steps=1, **overrides)
     expert = envs.make_expert(task, env)
     cfg = envs.EnvConfig().replace(**overrides)
+    if cfg.episode_len is None:
+        cfg = cfg.replace(episode_len=envs.default_episode_len(task))
     writer = DemoWriter(out, task=task, target_episodes=episodes, overwrite=overwrite,
                         info={"env": dataclasses.asdict(cfg), "seed0": seed0,
                               "expert": type(expert).__name__, "success_mode": envs.success_mode(task)})

@@ -1,11 +1,12 @@
 """Measure the experts' success rates and write them into docs/experts.md.
 
     python recipes/expert_success.py --suite metaworld --episodes 50
+    python recipes/expert_success.py --suite longhorizon --episodes 50   # `## Long horizon`
     (Adroit: python recipes/adroit_expert_success.py, which writes the `## Adroit` section)
 
 Each task runs `--episodes` episodes seeded `seed0, seed0+1, ...` in a state-only env (nothing is
-rendered; the experts read the raw state) with the env's default episode length (200 steps) unless
-`--episode-len` says otherwise; success is judged by `envs.success_mode(task)` (MetaWorld: at any
+rendered; the experts read the raw state) with the task's default episode length
+(`envs.default_episode_len`: 200 steps, 750 for the long-horizon task) unless `--episode-len` says otherwise; success is judged by `envs.success_mode(task)` (MetaWorld: at any
 step, and the episode ends there; Adroit: at the final step). The suite's section of the doc
 (`## MetaWorld` or `## Adroit`) is replaced; other sections are kept.
 """
@@ -26,7 +27,7 @@ import envs
 from colaflow import keys
 from envs.config import EnvConfig
 
-TITLES = {"metaworld": "MetaWorld", "adroit": "Adroit"}
+TITLES = {"metaworld": "MetaWorld", "adroit": "Adroit", "longhorizon": "Long horizon"}
 
 
 def measure_task(task: str, episodes: int, episode_len: int, seed0: int) -> dict:
@@ -64,12 +65,12 @@ def section(suite: str, rows: list[dict], command: str, episode_len: int, seed0:
     """Markdown section `## <Suite>` with the table and how it was measured."""
     n = rows[0]["episodes"] if rows else 0
     mean = sum(r["success_rate"] for r in rows) / max(len(rows), 1)
-    judged = "at any step (the episode ends at success)" if suite == "metaworld" else "at the final step"
+    judged = "at the final step" if suite == "adroit" else "at any step (the episode ends at success)"
     lines = [
         f"## {TITLES[suite]}",
         "",
         f"Expert success over {n} seeded episodes per task (seeds {seed0}..{seed0 + n - 1}), episode length "
-        f"{episode_len} steps (`EnvConfig.episode_len`, the env default), success judged {judged}, state-only env.",
+        f"{episode_len} steps (`envs.default_episode_len`, the task default), success judged {judged}, state-only env.",
         f"Measured with `{command}`.",
         "",
         f"Mean success over {len(rows)} tasks: **{100 * mean:.1f}%**.",
@@ -120,11 +121,11 @@ def update_doc(path: Path, suite: str, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--suite", choices=["metaworld"], default="metaworld",
+    parser.add_argument("--suite", choices=["metaworld", "longhorizon"], default="metaworld",
                         help="Adroit rows come from recipes/adroit_expert_success.py")
     parser.add_argument("--tasks", nargs="*", help="subset of the suite's tasks (default: all)")
     parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--episode-len", type=int, default=EnvConfig().episode_len)
+    parser.add_argument("--episode-len", type=int, default=None, help="default: the task's own")
     parser.add_argument("--seed0", type=int, default=0)
     parser.add_argument("--doc", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "experts.md")
     parser.add_argument("--json", type=Path, help="also write the per-task numbers here")
@@ -135,13 +136,14 @@ def main(argv: list[str] | None = None) -> None:
     for t in tasks:
         if envs.parse_task(t)[0] != args.suite:
             raise ValueError(f"{t} is not a {args.suite} task")
+    episode_len = args.episode_len or envs.default_episode_len(tasks[0])
     command = "python recipes/expert_success.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     rows = []
     for task in tasks:
-        row = measure_task(task, args.episodes, args.episode_len, args.seed0)
+        row = measure_task(task, args.episodes, episode_len, args.seed0)
         rows.append(row)
         print(f"{task:40s} {row['successes']:3d}/{row['episodes']}  ({row['seconds']:.0f} s)", flush=True)
-    update_doc(args.doc, args.suite, section(args.suite, rows, command.strip(), args.episode_len, args.seed0))
+    update_doc(args.doc, args.suite, section(args.suite, rows, command.strip(), episode_len, args.seed0))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))

@@ -203,7 +203,7 @@ def evaluate_checkpoint(
     env_kwargs = colaflow.policy_env_kwargs(ckpt)
     ckpt_task = env_kwargs.pop("task")
     train_env = cfg.get("env") or {}
-    if "episode_len" in train_env:
+    if train_env.get("episode_len") is not None:  # None: the task's default
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
     return run_evaluation(

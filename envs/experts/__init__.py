@@ -1,6 +1,7 @@
 """Experts that write `action` for an env made by `envs.make_env` (DESIGN §3).
 
-MetaWorld: the package's scripted `Sawyer<Task>V3Policy` on `observation`. Adroit: the heuristic
+MetaWorld: the package's scripted `Sawyer<Task>V3Policy` on `observation`. Long horizon: the
+scripted controller of `envs.experts.multi_pick_place` on the task's privileged `observation`. Adroit: the heuristic
 controllers of `envs.experts.adroit`, which read privileged simulator state from the gym env.
 """
 
@@ -29,6 +30,10 @@ def make_expert(task: str, env: TransformedEnv) -> TensorDictModuleBase:
     suite, name = parse_task(task)
     if suite == "metaworld":
         return make_metaworld_expert(name)
+    if suite == "longhorizon":
+        from envs.experts.multi_pick_place import make_multi_pick_place_expert
+
+        return make_multi_pick_place_expert()
     from envs.experts.adroit import make_adroit_expert
 
     gym_env = gym_env_of(env)

@@ -12,7 +12,7 @@ out: outputs/${method.id}/${task}/seed${seed}
 
 env:
   n_obs_steps: 2           # paper: 12 (see +preset=paper); 2 (DP3's default) keeps the CPU budget
-  episode_len: 200
+  episode_len: null        # the task's default: 200 (MetaWorld, Adroit), 750 (longhorizon/pick-place-3)
 
 data:
   dir: data/${task}
