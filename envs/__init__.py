@@ -21,7 +21,8 @@ def make_env(
 
     Keys: `observation` [D] (raw state, for experts), `agent_pos` [To, S], and, as
     `config.modalities` asks, `point_cloud` [To, N, 3] (world frame), `wrist_image` and `pixels`
-    [To, 3, H, W] uint8; `success` [1] bool, `step_count`, `is_init`, done/terminated/truncated, reward.
+    [To, 3, H, W] uint8; `success` [1] bool, `step_count`, `is_init`, done/terminated/truncated, reward;
+    `objects_placed` [1] on the long-horizon task, `protective_stop` [1] with `config.protective_stop`.
     `To = n_obs_steps` (default `config.n_obs_steps`, 1); the history dim is always present.
 
     Args:
@@ -49,6 +50,14 @@ def make_env(
         from envs.adroit_env import make_adroit_env
 
         env = make_adroit_env(name, seed=seed, config=config)
+    if config.perturbation is not None:
+        from envs.perturbation import add_perturbation
+
+        add_perturbation(env, config.perturbation)
+    if config.protective_stop not in (None, False):
+        from envs.protective_stop import add_protective_stop
+
+        add_protective_stop(env, config.protective_stop)
     if seed is not None:
         env.set_seed(seed)
     return env

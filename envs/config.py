@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,6 +34,10 @@ class EnvConfig:
         n_points: points kept after farthest point sampling.
         terminate_on_success: end the episode at the first success step (MetaWorld default True;
             Adroit False, since its success is judged at the final step).
+        perturbation: None (off), or the fields of `envs.perturbation.PerturbationSpec` as a mapping
+            (`{}` for the defaults): displace the target object once per episode.
+        protective_stop: None/False (off), True (the Franka limits) or the fields of
+            `envs.protective_stop.ProtectiveStopSpec`: end the episode on too violent a command.
     """
 
     episode_len: int | None = None
@@ -47,6 +52,8 @@ class EnvConfig:
     crop_max: Vec3 | None = None
     n_points: int = 512
     terminate_on_success: bool | None = None
+    perturbation: Mapping[str, Any] | None = None
+    protective_stop: Mapping[str, Any] | bool | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "modalities", tuple(self.modalities))

@@ -52,7 +52,7 @@ OBJECTS_PLACED = keys.OBJECTS_PLACED  # the progress metric: objects resting on 
 
 N_OBJECTS = 3
 ACTION_SCALE = 0.006  # metres of hand motion per unit action per step
-EPISODE_LEN = 750  # default step limit (1.5 x the expert's mean episode)
+EPISODE_LEN = 750  # default step limit (~1.4 x the expert's mean episode, docs/experts.md)
 TABLE_LOW = np.array([-0.25, 0.45])  # x, y range of object and pad centres (metres)
 TABLE_HIGH = np.array([0.25, 0.8])
 MIN_SEPARATION = 0.1  # between any two object / pad centres

@@ -8,7 +8,7 @@ Schema version 1::
                   smoothness_max, eval_s, ...extras},
      latency: {...}, pcd_latency: {...} | null, rollout_latency: {...} | null, settings: {...},
      per_episode: [{seed, success, steps, smoothness, s_jerk, s_freq, jerk_phys, success_steps,
-                    chunk_latency_ms}],
+                    objects_placed, protective_stop, perturbation, chunk_latency_ms}],
      config}
 
 Executed actions go beside it in ``actions.npz`` (one array per episode, key ``seed_<seed>``).
@@ -79,6 +79,9 @@ def build_results(
                 "s_freq": s.get("s_freq"),
                 "jerk_phys": s.get("jerk_phys"),
                 "success_steps": e.success_steps,
+                "objects_placed": e.objects_placed,
+                "protective_stop": e.info.get("protective_stop"),
+                "perturbation": e.info.get("perturbation"),
                 "chunk_latency_ms": [round(t, 4) for t in e.chunk_latency_ms],
             }
         )
@@ -194,6 +197,8 @@ def summary_table(doc: Mapping[str, Any]) -> str:
         ),
         ("mean sq. jerk (env units/s^3)^2", _fmt(a.get("jerk_phys_mean"), ".3g")),
         ("steps mean", _fmt(a.get("steps_mean"))),
+        ("objects placed mean", _fmt(a.get("objects_placed_mean"), ".2f")),
+        ("protective stops / other failures", f"{a.get('protective_stops', 'n/a')} / {a.get('failures_other', 'n/a')}"),
         ("threads", str(doc.get("settings", {}).get("threads", "n/a"))),
         ("eval time", f"{_fmt(a['eval_s'])} s"),
     ]

@@ -64,6 +64,8 @@ class EpisodeRecord:
     chunk_latency_ms: list[float]  # every chunk-policy call of the episode, as timed in the rollout
     smoothness: dict[str, float] | None  # see colaflow.eval.metrics.smoothness; None below 4 steps
     success_steps: list[int] = field(default_factory=list)  # steps (1-based) whose success flag was set
+    objects_placed: int | None = None  # final `objects_placed` of a multi-object task, else None
+    info: dict[str, Any] = field(default_factory=dict)  # episode_info() of the env's transforms
     frames: np.ndarray | None = None  # [steps + 1, H, W, 3] uint8 when recorded
     observations: list[TensorDictBase] | None = None  # recorded chunk-policy inputs (first episode)
 
@@ -81,6 +83,17 @@ def env_control_dt(env: EnvBase) -> float:
             "(MetaWorld 0.0125 s, Adroit 0.01 s)"
         )
     return float(dt)
+
+
+def episode_info(env: EnvBase) -> dict[str, Any]:
+    """What the env's transforms recorded about the episode just played (``episode_info()`` of each,
+    e.g. ``perturbation`` and ``protective_stop`` from envs/perturbation.py, envs/protective_stop.py)."""
+    info: dict[str, Any] = {}
+    for t in env_transforms(env):
+        report = getattr(t, "episode_info", None)
+        if callable(report):
+            info.update(report())
+    return info
 
 
 def step_limit(env: EnvBase) -> int | None:
@@ -198,6 +211,7 @@ class EpisodeRunner:
                 td = step_mdp(td, keep_other=True)
         acts = np.stack(actions).astype(np.float32)
         success = any(flags) if self.success_mode == "any" else flags[-1]
+        placed = nxt.get(keys.OBJECTS_PLACED, None)
         score = None
         if len(acts) >= MIN_STEPS:
             score = smoothness(acts, self.action_low, self.action_high, fs=1.0 / self.control_dt)
@@ -209,6 +223,8 @@ class EpisodeRunner:
             chunk_latency_ms=times,
             smoothness=score,
             success_steps=[i + 1 for i, f in enumerate(flags) if f],
+            objects_placed=None if placed is None else int(placed.reshape(-1)[0]),
+            info=episode_info(self.env),
             frames=np.stack(frames) if frames is not None else None,
             observations=observations,
         )
@@ -384,6 +400,8 @@ class EvalResult:
             return float(np.mean([s[name] for s in scores])) if scores else None
 
         smooth = [s["smoothness"] for s in scores]
+        placed = [e.objects_placed for e in self.episodes if e.objects_placed is not None]
+        stopped = [e.info.get("protective_stop") is not None for e in self.episodes]
         lat, pcd, roll = self.latency or {}, self.pcd_latency or {}, self.rollout_latency or {}
         return {
             "pc_success": 100.0 * self.success_rate,
@@ -398,6 +416,10 @@ class EvalResult:
             "s_freq_mean": mean_of("s_freq"),
             "jerk_phys_mean": mean_of("jerk_phys"),
             "steps_mean": float(np.mean([e.steps for e in self.episodes])),
+            "objects_placed_mean": float(np.mean(placed)) if placed else None,
+            "protective_stops": int(sum(stopped)),
+            "failures_other": int(sum(not e.success and not s for e, s in zip(self.episodes, stopped, strict=True))),
+            "perturbed_episodes": int(sum(e.info.get("perturbation") is not None for e in self.episodes)),
             "latency_ms_mean": lat.get("mean_ms"),
             "pcd_latency_ms_median": pcd.get("median_ms"),
             "pcd_latency_ms_p95": pcd.get("p95_ms"),

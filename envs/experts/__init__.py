@@ -33,7 +33,7 @@ def make_expert(task: str, env: TransformedEnv) -> TensorDictModuleBase:
     if suite == "longhorizon":
         from envs.experts.multi_pick_place import make_multi_pick_place_expert
 
-        return make_multi_pick_place_expert()
+        return make_multi_pick_place_expert(gym_env_of(env).unwrapped.dt)
     from envs.experts.adroit import make_adroit_expert
 
     gym_env = gym_env_of(env)

@@ -17,6 +17,8 @@ env:                       # envs.EnvConfig overrides; null keeps the checkpoint
   episode_len: null
   modalities: null         # e.g. [point_cloud] to time point-cloud preprocessing for the expert
   n_obs_steps: null
+  perturbation: null       # e.g. {within: 0.1} or {at_step: 40, within: null}: move the target once (docs/ablations.md)
+  protective_stop: null    # true (Franka limits) or {max_acceleration: 13.0, ...}: stop on violent commands
 
 eval:
   num_envs: 1              # >1: episodes in that many worker processes (same per-episode results)
