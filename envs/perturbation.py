@@ -56,12 +56,17 @@ class SawyerTarget:
     def body(self) -> int:
         """Id of the target's body (checked to hang on a free joint)."""
         m = self.inner.model
-        body = int(m.geom_bodyid[self.inner._get_id_main_object()])
+        name = type(self.inner).__name__
+        try:
+            geom = self.inner._get_id_main_object()
+        except KeyError:  # MetaWorld's default main object is the geom `objGeom`
+            raise ValueError(f"{name} has no target object, so it cannot be displaced; use a pick or push task") from None
+        body = int(m.geom_bodyid[geom])
         adr = m.body_jntadr[body]
         if m.body_jntnum[body] != 1 or m.jnt_type[adr] != mujoco.mjtJoint.mjJNT_FREE:
             raise ValueError(
-                f"{type(self.inner).__name__}'s target body {m.body(body).name!r} is not a free object "
-                "(it has no free joint), so it cannot be displaced; use a pick or push task"
+                f"{name}'s target body {m.body(body).name!r} has no free joint, so it cannot be displaced; "
+                "use a pick or push task"
             )
         return body
 

@@ -1,4 +1,4 @@
-"""Benchmark env factory: specs of all 54 tasks, keys/shapes, seeding, errors, experts (real MuJoCo scenes)."""
+"""Benchmark env factory: specs of all 55 tasks, keys/shapes, seeding, errors, experts (real MuJoCo scenes)."""
 
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ def _in_box(points: torch.Tensor, lo, hi) -> bool:
 
 def test_list_tasks_and_success_mode():
     tasks = envs.list_tasks()
-    assert len(tasks) == 54 and len(set(tasks)) == 54
+    assert len(tasks) == 55 and len(set(tasks)) == 55
+    assert tasks[-1] == "longhorizon/pick-place-3"
     assert sum(t.startswith("metaworld/") and t.endswith("-v3") for t in tasks) == 50
     assert [t for t in tasks if t.startswith("adroit/")] == [
         "adroit/door",
@@ -33,6 +34,7 @@ def test_list_tasks_and_success_mode():
     assert "metaworld/peg-insert-side-v3" in tasks
     assert envs.success_mode("metaworld/reach-v3") == "any"
     assert envs.success_mode("adroit/pen") == "final"
+    assert envs.success_mode("longhorizon/pick-place-3") == "any"
 
 
 @pytest.mark.parametrize(
@@ -71,7 +73,7 @@ def test_specs_all_tasks(task):
         assert td["next", keys.SUCCESS].dtype == torch.bool and td["next", keys.SUCCESS].shape == (2, 1)
         assert keys.DEPTH not in td.keys(True)  # dropped after DepthToPointCloud
         assert keys.PIXELS not in td.keys() and keys.WRIST_IMAGE not in td.keys()  # not requested
-        expected = 9 if task.startswith("metaworld/") else {"door": 28, "hammer": 26, "pen": 24, "relocate": 30}[
+        expected = 9 if not task.startswith("adroit/") else {"door": 28, "hammer": 26, "pen": 24, "relocate": 30}[
             task.split("/")[1]
         ]
         assert td[keys.AGENT_POS].shape == (2, 2, expected)

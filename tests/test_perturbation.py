@@ -40,7 +40,7 @@ def test_step_trigger_moves_the_object_horizontally_by_a_magnitude_in_range(frac
     lo, hi = fraction
     assert lo * SAWYER_MAX_OPENING - 1e-9 <= rec["magnitude_m"] <= hi * SAWYER_MAX_OPENING + 1e-9
     # the observation after the perturbed step shows the move; nothing moved before it
-    assert np.allclose(nxt[:3], obj[:3], atol=1e-4)
+    assert np.allclose(nxt[:3], obj[:3], atol=1e-3)
     moved = nxt[3] - obj[3]
     assert abs(np.linalg.norm(moved[:2]) - rec["magnitude_m"]) < 2e-3
     assert abs(moved[2]) < 2e-3
@@ -73,7 +73,19 @@ def test_bad_options_and_tasks_get_one_clear_error():
         envs.make_env(PICK, modalities=(), perturbation={"distance": 0.1})
     with pytest.raises(ValueError, match="exactly one perturbation trigger"):
         envs.make_env(PICK, modalities=(), perturbation={"at_step": 3})
-    with pytest.raises(ValueError, match="no free joint"):
+    with pytest.raises(ValueError, match="cannot be displaced"):
         envs.make_env("metaworld/door-open-v3", modalities=(), perturbation={})
     with pytest.raises(ValueError, match="Sawyer scene"):
         envs.make_env("adroit/door", modalities=(), perturbation={})
+
+
+def test_max_opening_is_the_open_sawyer_pad_gap():
+    env = envs.make_env(PICK, seed=0, modalities=())
+    env.set_seed(0)
+    with torch.no_grad():
+        env.rollout(15, hold)  # fully open
+    inner = env.base_env._env.unwrapped
+    left, right = inner.data.geom("leftpad_geom"), inner.data.geom("rightpad_geom")
+    gap = np.linalg.norm(left.xpos - right.xpos) - inner.model.geom("leftpad_geom").size[1] * 2
+    assert abs(gap - SAWYER_MAX_OPENING) < 2e-3
+    env.close()

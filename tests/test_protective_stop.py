@@ -7,6 +7,7 @@ import torch
 import envs
 from colaflow import keys
 from colaflow.eval import evaluate
+from envs.multi_pick_place import ACTION_SCALE
 from envs.protective_stop import FRANKA_MAX_ACCELERATION, commanded_kinematics
 
 TASK = "longhorizon/pick-place-3"
@@ -62,7 +63,7 @@ def test_smooth_motion_runs_to_the_step_limit():
     assert td.shape[0] == 160 and not bool(td["next", keys.PROTECTIVE_STOP].any())
     assert bool(td["next", keys.TRUNCATED][-1]) and not bool(td["next", keys.TERMINATED].any())
     # the same quantities, computed offline, are below every limit (the monitor is not merely silent)
-    k = commanded_kinematics(td[keys.ACTION].numpy(), scale=0.006, dt=0.0125)
+    k = commanded_kinematics(td[keys.ACTION].numpy(), scale=ACTION_SCALE, dt=env.base_env._env.dt)
     assert k["acceleration"].max() < FRANKA_MAX_ACCELERATION and k["velocity"].max() > 0.1
 
 
