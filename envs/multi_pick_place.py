@@ -12,9 +12,9 @@ it; success is all objects placed, and `objects_placed` (0..3) is the progress m
 The arm, gripper, mocap end-effector control (4-d action: hand dx, dy, dz, gripper) and cameras
 are MetaWorld's own (`SawyerXYZEnv` on the package's `sawyer_pick_place_v3.xml`); the objects and
 pads are added to that model with `MjSpec` at load time (no package file is copied or changed).
-The hand moves at most `ACTION_SCALE` metres per step (half MetaWorld's 1 cm), which keeps the
-expert at a careful pace and makes an episode ~470 steps, i.e. ~59 calls of an 8-action chunk
-policy (docs/ablations.md).
+The hand moves at most `ACTION_SCALE` metres per step (MetaWorld: 1 cm), which keeps the expert
+at a careful pace: an episode needs more than 50 calls of an 8-action chunk policy (the expert's
+episode lengths: docs/experts.md, `## Long horizon`).
 
 Seeding: `reset(seed=s)` reseeds the env's generator (gymnasium convention); unseeded resets
 continue that stream, so `env.set_seed(s); env.reset()` is reproducible.
