@@ -1,5 +1,5 @@
 """Benchmark environments (MetaWorld v3, Adroit, the long-horizon task) as TorchRL envs, and their
-experts (DESIGN §3, docs/ablations.md)."""
+experts (docs/architecture.md "Environments", docs/ablations.md)."""
 
 from __future__ import annotations
 

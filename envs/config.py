@@ -21,7 +21,8 @@ class EnvConfig:
 
     Args:
         episode_len: step limit of an episode (StepCounter truncation). None: the task's default
-            (`envs.registry.default_episode_len`: 200 (DESIGN §3), 750 for `longhorizon/pick-place-3`).
+            (`envs.registry.default_episode_len`: 200, docs/architecture.md "Environments"; 750 for
+            `longhorizon/pick-place-3`).
         n_obs_steps: length of the leading history dim on observation keys.
         modalities: which of `point_cloud`, `wrist_image`, `pixels` to render; the rest are not
             rendered at all (speed). `()` gives a state-only env.

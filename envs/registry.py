@@ -12,7 +12,7 @@ METAWORLD_TASKS: tuple[str, ...] = tuple(sorted(metaworld.ALL_V3_ENVIRONMENTS))
 ADROIT_TASKS: tuple[str, ...] = ("door", "hammer", "pen", "relocate")
 LONGHORIZON_TASKS: tuple[str, ...] = ("pick-place-3",)
 SUITES: tuple[str, ...] = ("metaworld", "adroit", "longhorizon")
-DEFAULT_EPISODE_LEN = 200  # DESIGN §3, for MetaWorld and Adroit
+DEFAULT_EPISODE_LEN = 200  # MetaWorld and Adroit (docs/architecture.md "Environments")
 
 
 def list_tasks() -> list[str]:
@@ -41,8 +41,8 @@ def parse_task(task: str) -> tuple[str, str]:
 
 
 def success_mode(task: str) -> Literal["any", "final"]:
-    """How an episode's success is judged: MetaWorld and long-horizon at any step (the episode ends
-    there), Adroit at the final step (DESIGN §3)."""
+    """How an episode's success is judged: MetaWorld and long-horizon at any step, Adroit at the final
+    step (docs/architecture.md "Environments")."""
     suite, _ = parse_task(task)
     return "final" if suite == "adroit" else "any"
 

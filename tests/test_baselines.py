@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-import yaml
+from conftest import load_script
 from tensordict import TensorDict
 
 from colaflow import keys
@@ -23,9 +23,10 @@ from colaflow.modules.idp3_encoder import IDP3Encoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
+from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta
-from colaflow.policies.diffusion2d import crop_images
-from colaflow.policies.registry import build_method
+from colaflow.policies.dp import crop_images
+from colaflow.policies.registry import build_method, compose_method_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "method"
 SM = ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2)
@@ -46,7 +47,7 @@ IMAGE_STAGES = {("dp", "main"), ("rdp", "latent"), ("rdp_vq", "latent")}  # ResN
 
 
 def method_cfg(cfg_id: str) -> dict:
-    cfg = yaml.safe_load((CONFIGS / f"{cfg_id}.yaml").read_text())
+    cfg = compose_method_config(cfg_id, CONFIGS.parent)
     assert cfg["id"] == cfg_id
     return {**cfg, **TINY[cfg_id]}
 
@@ -121,22 +122,22 @@ def test_baseline_trains_predicts_and_steps_a_real_env(cfg_id, data, env):
 def test_unknown_method_and_option_errors(data):
     stats, _ = data
     with pytest.raises(ValueError, match="Known methods.*dp3.*flowpolicy"):
-        build_method({"name": "dp4"}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "dp4"}, SM, MinMaxNormalizer(stats))
     with pytest.raises(ValueError, match="unknown option.*'down_dim'.*valid options"):
-        build_method({"name": "dp3", "down_dim": [8]}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "dp3", "down_dim": [8]}, SM, MinMaxNormalizer(stats))
     with pytest.raises(ValueError, match="encoder must be 'dp3' or 'idp3'"):
-        build_method({"name": "dp3", "encoder": "pointnet"}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "dp3", "encoder": "pointnet"}, SM, MinMaxNormalizer(stats))
     with pytest.raises(ValueError, match=r"statistics for \['point_cloud'\]"):
         no_pcd = {k: v for k, v in stats.items() if k != keys.POINT_CLOUD}
-        build_method({"name": "flowpolicy"}, SM, MinMaxNormalizer(no_pcd))
+        build_method({"id": "flowpolicy"}, SM, MinMaxNormalizer(no_pcd))
     with pytest.raises(ValueError, match="divisible"):  # 16 steps cannot be compressed 8x twice
-        build_method({"name": "rdp", "conv_layer_num": 4, **UNET_TINY}, SM, MinMaxNormalizer(stats))
+        build_method({"id": "rdp", "conv_layer_num": 4, **UNET_TINY}, SM, MinMaxNormalizer(stats))
 
 
 def test_idp3_name_selects_the_multistage_encoder(data):
     stats, _ = data
     m = build_method(method_cfg("idp3"), SM, MinMaxNormalizer(stats))
-    assert isinstance(m.obs_encoder.point_encoder, IDP3Encoder) and m.name == "idp3"
+    assert isinstance(m.obs_encoder.point_encoder, IDP3Encoder) and m.id == "idp3"
     assert m.diffusion.num_train_timesteps == 50 and m.diffusion.prediction_type == "sample"
     d = build_method(method_cfg("dp3"), SM, MinMaxNormalizer(stats))
     assert isinstance(d.obs_encoder.point_encoder, DP3Encoder) and d.obs_encoder.out_dim == 64 + 64
@@ -195,7 +196,7 @@ def test_ddim_sampler_recovers_the_data_with_an_oracle_denoiser(prediction_type)
     loss = DiffusionLoss(Oracle(), prediction_type=prediction_type, num_inference_steps=10)
     out = loss.sample(torch.randn(4, 2, 2), cond=torch.zeros(4, 1))
     assert torch.allclose(out, c, atol=1e-4)
-    assert float(loss(c.clone(), torch.zeros(4, 1))["loss_diffusion"]) < 1e-8  # the oracle has zero loss
+    assert float(loss(loss_input(c.clone(), torch.zeros(4, 1)))["loss_diffusion"]) < 1e-8  # the oracle: zero loss
 
 
 def test_point_encoders_are_permutation_invariant_and_sized():
@@ -237,10 +238,7 @@ def test_chunk_policy_accepts_unbatched_observations(data):
 
 
 def test_latency_benchmark_times_every_method_and_keeps_other_doc_sections(tmp_path):
-    import sys
-
-    sys.path.insert(0, str(CONFIGS.parents[2] / "benchmarks"))
-    import benchmark_latency
+    benchmark_latency = load_script("benchmarks/benchmark_latency.py")
 
     doc = tmp_path / "bench.md"
     doc.write_text("# Benchmarks\n\nkept section\n")

@@ -1,4 +1,4 @@
-"""Experts that write `action` for an env made by `envs.make_env` (DESIGN §3).
+"""Experts that write `action` for an env made by `envs.make_env` (docs/architecture.md "Environments").
 
 MetaWorld: the package's scripted `Sawyer<Task>V3Policy` on `observation`. Long horizon: the
 scripted controller of `envs.experts.multi_pick_place` on the task's privileged `observation`. Adroit: the heuristic
