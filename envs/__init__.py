@@ -1,11 +1,12 @@
-"""Benchmark environments (MetaWorld v3, Adroit) as TorchRL envs, and their experts (docs/architecture.md "Environments")."""
+"""Benchmark environments (MetaWorld v3, Adroit, the long-horizon task) as TorchRL envs, and their
+experts (docs/architecture.md "Environments", docs/ablations.md)."""
 
 from __future__ import annotations
 
 from torchrl.envs import TransformedEnv
 
 from envs.config import EnvConfig
-from envs.registry import list_tasks, parse_task, success_mode
+from envs.registry import default_episode_len, list_tasks, parse_task, success_mode
 
 
 def make_env(
@@ -20,11 +21,12 @@ def make_env(
 
     Keys: `observation` [D] (raw state, for experts), `agent_pos` [To, S], and, as
     `config.modalities` asks, `point_cloud` [To, N, 3] (world frame), `wrist_image` and `pixels`
-    [To, 3, H, W] uint8; `success` [1] bool, `step_count`, `is_init`, done/terminated/truncated, reward.
+    [To, 3, H, W] uint8; `success` [1] bool, `step_count`, `is_init`, done/terminated/truncated, reward;
+    `objects_placed` [1] on the long-horizon task, `protective_stop` [1] with `config.protective_stop`.
     `To = n_obs_steps` (default `config.n_obs_steps`, 1); the history dim is always present.
 
     Args:
-        task: e.g. 'metaworld/reach-v3' or 'adroit/door'. Unknown names raise a ValueError listing
+        task: e.g. 'metaworld/reach-v3', 'adroit/door' or 'longhorizon/pick-place-3'. Unknown names raise a ValueError listing
             close matches.
         seed: if given, `env.set_seed(seed)` is called: the next `env.reset()` is reproducible.
         n_obs_steps: history length To (overrides `config.n_obs_steps`).
@@ -34,14 +36,28 @@ def make_env(
     config = (config or EnvConfig()).replace(**overrides)
     if n_obs_steps is not None:
         config = config.replace(n_obs_steps=n_obs_steps)
+    if config.episode_len is None:
+        config = config.replace(episode_len=default_episode_len(task))
     if suite == "metaworld":
         from envs.metaworld_env import make_metaworld_env
 
         env = make_metaworld_env(name, seed=seed, config=config)
+    elif suite == "longhorizon":
+        from envs.multi_pick_place import make_multi_pick_place_env
+
+        env = make_multi_pick_place_env(name, seed=seed, config=config)
     else:
         from envs.adroit_env import make_adroit_env
 
         env = make_adroit_env(name, seed=seed, config=config)
+    if config.perturbation is not None:
+        from envs.perturbation import add_perturbation
+
+        add_perturbation(env, config.perturbation)
+    if config.protective_stop not in (None, False):
+        from envs.protective_stop import add_protective_stop
+
+        add_protective_stop(env, config.protective_stop)
     if seed is not None:
         env.set_seed(seed)
     return env
@@ -54,4 +70,4 @@ def make_expert(task: str, env: TransformedEnv):
     return _make_expert(task, env)
 
 
-__all__ = ["EnvConfig", "list_tasks", "make_env", "make_expert", "parse_task", "success_mode"]
+__all__ = ["EnvConfig", "default_episode_len", "list_tasks", "make_env", "make_expert", "parse_task", "success_mode"]

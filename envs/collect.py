@@ -15,7 +15,7 @@ from pathlib import Path
 from colaflow.data.collect import collect_demos
 from colaflow.data.dataset import DatasetExistsError, DemoWriter, dataset_state, load_demo_meta
 from colaflow.errors import ConfigError
-from envs import EnvConfig, make_env, make_expert, parse_task, success_mode
+from envs import EnvConfig, default_episode_len, make_env, make_expert, parse_task, success_mode
 
 
 def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
@@ -47,6 +47,8 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
     env = make_env(task, n_obs_steps=1, **overrides)
     expert = make_expert(task, env)
     cfg = EnvConfig().replace(**overrides)
+    if cfg.episode_len is None:
+        cfg = cfg.replace(episode_len=default_episode_len(task))
     writer = DemoWriter(out, task=task, target_episodes=episodes, overwrite=overwrite,
                         info={"env": dataclasses.asdict(cfg), "seed0": seed0,
                               "expert": type(expert).__name__, "success_mode": success_mode(task)})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,7 +20,9 @@ class EnvConfig:
     """Settings of `envs.make_env`. `None` fields take the task's default (see `envs.registry`).
 
     Args:
-        episode_len: step limit of an episode (StepCounter truncation). 200 by default (docs/architecture.md "Environments").
+        episode_len: step limit of an episode (StepCounter truncation). None: the task's default
+            (`envs.registry.default_episode_len`: 200, docs/architecture.md "Environments"; 750 for
+            `longhorizon/pick-place-3`).
         n_obs_steps: length of the leading history dim on observation keys.
         modalities: which of `point_cloud`, `wrist_image`, `pixels` to render; the rest are not
             rendered at all (speed). `()` gives a state-only env.
@@ -32,9 +35,13 @@ class EnvConfig:
         n_points: points kept after farthest point sampling.
         terminate_on_success: end the episode at the first success step (MetaWorld default True;
             Adroit False, since its success is judged at the final step).
+        perturbation: None (off), or the fields of `envs.perturbation.PerturbationSpec` as a mapping
+            (`{}` for the defaults): displace the target object once per episode.
+        protective_stop: None/False (off), True (the Franka limits) or the fields of
+            `envs.protective_stop.ProtectiveStopSpec`: end the episode on too violent a command.
     """
 
-    episode_len: int = 200
+    episode_len: int | None = None
     n_obs_steps: int = 1
     modalities: tuple[str, ...] = RENDERED_KEYS
     pc_camera: str | None = None
@@ -46,6 +53,8 @@ class EnvConfig:
     crop_max: Vec3 | None = None
     n_points: int = 512
     terminate_on_success: bool | None = None
+    perturbation: Mapping[str, Any] | None = None
+    protective_stop: Mapping[str, Any] | bool | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "modalities", tuple(self.modalities))
@@ -53,7 +62,7 @@ class EnvConfig:
         if unknown:
             raise ValueError(f"Unknown modalities {unknown}; choose from {list(RENDERED_KEYS)} (or () for state only).")
         for name in ("episode_len", "n_obs_steps", "n_points"):
-            if int(getattr(self, name)) < 1:
+            if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise ValueError(f"EnvConfig.{name} must be >= 1, got {getattr(self, name)}.")
         for name in ("depth_size", "image_size"):
             size = tuple(getattr(self, name))

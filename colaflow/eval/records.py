@@ -24,6 +24,8 @@ class EpisodeRecord:
     chunk_latency_ms: list[float]  # every chunk-policy call of the episode, as timed in the rollout
     smoothness: dict[str, float] | None  # see colaflow.eval.metrics.smoothness; None below 4 steps
     success_steps: list[int] = field(default_factory=list)  # steps (1-based) whose success flag was set
+    objects_placed: int | None = None  # final `objects_placed` of a multi-object task, else None
+    info: dict[str, Any] = field(default_factory=dict)  # episode_info() of the env's transforms
     frames: np.ndarray | None = None  # [steps + 1, H, W, 3] uint8 when recorded
     observations: list[TensorDictBase] | None = None  # recorded chunk-policy inputs (first episode)
     clipped_actions: int | None = None  # actions the policy's ActionClip stage had to clip (None: no such stage)
@@ -56,6 +58,8 @@ class EvalResult:
         counted = [e for e in self.episodes if e.counted_actions]
         clip_fraction = (sum(e.clipped_actions for e in counted) / sum(e.counted_actions for e in counted)
                          if counted else None)
+        placed = [e.objects_placed for e in self.episodes if e.objects_placed is not None]
+        stopped = [e.info.get("protective_stop") is not None for e in self.episodes]
         lat, pcd, roll = self.latency or {}, self.pcd_latency or {}, self.rollout_latency or {}
         return {
             "pc_success": 100.0 * self.success_rate,
@@ -70,6 +74,10 @@ class EvalResult:
             "s_freq_mean": mean_of("s_freq"),
             "jerk_phys_mean": mean_of("jerk_phys"),
             "steps_mean": float(np.mean([e.steps for e in self.episodes])),
+            "objects_placed_mean": float(np.mean(placed)) if placed else None,
+            "protective_stops": int(sum(stopped)),
+            "failures_other": int(sum(not e.success and not s for e, s in zip(self.episodes, stopped, strict=True))),
+            "perturbed_episodes": int(sum(e.info.get("perturbation") is not None for e in self.episodes)),
             "latency_ms_mean": lat.get("mean_ms"),
             "pcd_latency_ms_median": pcd.get("median_ms"),
             "pcd_latency_ms_p95": pcd.get("p95_ms"),

@@ -70,6 +70,17 @@ def env_control_dt(env: EnvBase) -> float:
     return float(dt)
 
 
+def episode_info(env: EnvBase) -> dict[str, Any]:
+    """What the env's transforms recorded about the episode just played (``episode_info()`` of each,
+    e.g. ``perturbation`` and ``protective_stop`` from envs/perturbation.py, envs/protective_stop.py)."""
+    info: dict[str, Any] = {}
+    for t in env_transforms(env):
+        report = getattr(t, "episode_info", None)
+        if callable(report):
+            info.update(report())
+    return info
+
+
 def step_limit(env: EnvBase) -> int | None:
     """``max_steps`` of the env's StepCounter (its episode length), None without one."""
     limits = [t.max_steps for t in env_transforms(env) if isinstance(t, StepCounter) and t.max_steps]
@@ -187,6 +198,7 @@ class EpisodeRunner:
         acts = np.stack(actions).astype(np.float32)
         success = success_from_flags(flags, self.success_mode)
         clipped, counted = clip_counts(self.policy) or (None, None)
+        placed = nxt.get(keys.OBJECTS_PLACED, None)
         score = None
         if len(acts) >= MIN_STEPS:
             score = smoothness(acts, self.action_low, self.action_high, fs=1.0 / self.control_dt)
@@ -198,6 +210,8 @@ class EpisodeRunner:
             chunk_latency_ms=times,
             smoothness=score,
             success_steps=[i + 1 for i, f in enumerate(flags) if f],
+            objects_placed=None if placed is None else int(placed.reshape(-1)[0]),
+            info=episode_info(self.env),
             frames=np.stack(frames) if frames is not None else None,
             observations=observations,
             clipped_actions=clipped,
