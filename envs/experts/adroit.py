@@ -4,7 +4,8 @@
 the env's normalised actuator targets). The controllers read privileged simulator state from
 ``gym_env.unwrapped.model/data`` (handle, latch and hinge; ball and target; hammer, nail and board) and
 run a small phase machine: reach, grasp, act on the object, hold. Door, hammer and relocate are scripted;
-pen (in-hand reorientation) searches a fixed posture library with a simulator lookahead.
+pen (in-hand reorientation) is a sampling-based predictive controller that plans on a copy of the
+simulator state.
 
 Arm actuators are stiff affine servos (force = g*ctrl + b1*q) that sag under gravity: joint targets are
 turned into controls with gravity compensation (``qfrc_bias``). Palm (or held-tool) motions are damped
@@ -389,44 +390,98 @@ class HammerExpert(_Grasper):
 
 
 class PenExpert(_Expert):
-    """Pen reorientation by posture search (no scripted finger gait reaches it): every ``SEGMENT`` steps,
-    simulate holding each posture of a fixed random library (and the current one) for ``HORIZON`` steps on
-    a scratch copy of the simulator, and hold the posture that ends with the pen best aligned with the
-    target while staying near its goal position. Deterministic given the state; about 4 s per episode."""
+    """Pen reorientation by sampling-based predictive control with the simulator as the model.
+
+    The env judges success at its final step only (pen axis within ~18 degrees of the target's, pen
+    within 7.5 cm of the goal ball). The pen rests stably on the open palm, while receding-horizon
+    control from the first step (short horizons, cost on alignment and drift) tended to roll it off the
+    hand, so the hand holds still until ``WINDOW`` steps before the episode's end, then shoots: candidate sequences of one to three held finger/wrist postures (random ones, and
+    perturbations of the incumbent plan) are simulated to the final step on a scratch ``MjData``
+    started from the exact current state (``mj_getState``/``mj_setState``, same model, so a
+    prediction is what the env will do), and the one whose final state scores best (misalignment,
+    drift from the goal ball, pen speed) is executed. Every ``REPLAN`` steps the shrunk remainder is
+    planned again with the incumbent among the candidates, so the predicted final cost never rises;
+    once the incumbent is predicted to succeed, planning stops. The episode's length is the gym
+    env's ``spec.max_episode_steps`` (the step counter restarts at every reset). Deterministic given
+    the state: the sampler is reseeded at every reset."""
 
     NEEDS = ("object_top", "object_bottom", "target_top", "target_bottom", "eps_ball", "Object")
-    LIBRARY, SEGMENT, HORIZON = 64, 25, 25
-    DRIFT = 0.04  # pen-to-goal distance (m) tolerated before the score is penalised (success is < 0.075)
+    WINDOW, REPLAN = 50, 5  # final steps that are planned; replanning period within them
+    FIRST, LATER = 160, 32  # candidates at the first plan and at each replan
+    SIGMA = 0.3  # perturbation of the incumbent's postures (normalised action units)
+    COS, DIST = 0.95, 0.075  # the env's success thresholds
 
     def __init__(self, gym_env) -> None:
         super().__init__(gym_env)
         m = self.rig.m
-        self.library = np.random.default_rng(0).uniform(-1.0, 1.0, (self.LIBRARY, m.nu))
-        self.scratch = mujoco.MjData(m)
+        spec = getattr(gym_env, "spec", None)
+        self.horizon = int(getattr(spec, "max_episode_steps", None) or 200)
         self.frame_skip = int(getattr(self.rig.env, "frame_skip", 5))
+        self.scratch = mujoco.MjData(m)
+        self.state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self.state = np.zeros(mujoco.mj_stateSize(m, self.state_spec))
+        self.sites = [m.site(n).id for n in ("object_top", "object_bottom", "target_top", "target_bottom",
+                                             "eps_ball")]
+        self.pen = m.body("Object").id
 
-    def _score(self, d: mujoco.MjData) -> float:
-        pen = d.site("object_top").xpos - d.site("object_bottom").xpos
-        goal = d.site("target_top").xpos - d.site("target_bottom").xpos
+    def reset(self) -> None:
+        super().reset()
+        self.sampler = np.random.default_rng(0)
+        self.plan: np.ndarray | None = None
+        self.predicted = (np.inf, False)  # (final cost, success) of the plan, as simulated
+
+    def final_cost(self, d: mujoco.MjData) -> tuple[float, bool]:
+        """Cost of a final state (0 when aligned past the margin, near the goal and still) and success."""
+        top, bottom, t_top, t_bottom, ball = (d.site_xpos[i] for i in self.sites)
+        pen, goal = top - bottom, t_top - t_bottom
         cos = float(pen @ goal / (np.linalg.norm(pen) * np.linalg.norm(goal)))
-        drift = float(np.linalg.norm(d.body("Object").xpos - d.site("eps_ball").xpos))
-        return cos - 3.0 * max(0.0, drift - self.DRIFT)
+        dist = float(np.linalg.norm(d.xpos[self.pen] - ball))
+        v, w = d.qvel[-6:-3], d.qvel[-3:]
+        cost = max(0.0, self.COS + 0.03 - cos) + 2.0 * max(0.0, dist - 0.05) + 0.002 * (w @ w) + 0.05 * (v @ v)
+        return cost, cos > self.COS and dist < self.DIST
+
+    def simulate(self, seq: np.ndarray) -> tuple[float, bool]:
+        """Final cost of executing ``seq`` (normalised actions, one per env step) from the saved state."""
+        r, sd = self.rig, self.scratch
+        mujoco.mj_setState(r.m, sd, self.state, self.state_spec)
+        for a in seq:
+            sd.ctrl[:] = r.mean + a * r.rng
+            mujoco.mj_step(r.m, sd, nstep=self.frame_skip)
+        return self.final_cost(sd)
+
+    def candidates(self, steps: int, n: int) -> list[np.ndarray]:
+        """``n`` sequences of ``steps`` actions made of one to three held postures: half perturb the
+        incumbent plan (each segment by its own offset), half are drawn uniformly."""
+        rs, nu, out = self.sampler, self.rig.m.nu, []
+        for i in range(n):
+            cuts = np.sort(rs.integers(1, steps, rs.integers(0, 3))) if steps > 1 else np.zeros(0, int)
+            bounds = [0, *cuts, steps]
+            if self.plan is not None and i % 2 == 0:
+                seq = self.plan[:steps].copy()
+                for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+                    seq[a:b] += rs.normal(0.0, self.SIGMA, nu)
+            else:
+                seq = np.empty((steps, nu))
+                for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+                    seq[a:b] = rs.uniform(-1.0, 1.0, nu)
+            out.append(np.clip(seq, -1.0, 1.0))
+        return out
 
     def act(self) -> np.ndarray:
-        r, m, d, sd = self.rig, self.rig.m, self.rig.d, self.scratch
-        if self.t_phase % self.SEGMENT == 0:
-            current = self.memo.get("posture", np.zeros(m.nu))
-            best, best_score = current, -np.inf
-            for a in np.vstack([current[None], self.library]):
-                sd.qpos[:], sd.qvel[:], sd.act[:] = d.qpos, d.qvel, d.act
-                sd.qacc_warmstart[:], sd.time = d.qacc_warmstart, d.time
-                sd.ctrl[:] = r.mean + a * r.rng
-                mujoco.mj_step(m, sd, nstep=self.frame_skip * self.HORIZON)
-                score = self._score(sd)
-                if score > best_score:
-                    best, best_score = a, score
-            self.memo["posture"] = best
-        return self.memo["posture"].astype(np.float32)
+        r, left = self.rig, self.horizon - self.t_phase
+        if "rest" not in self.memo:  # the posture the episode starts in, which the pen rests on
+            self.memo["rest"] = np.clip((r.q_act() - r.mean) / r.rng, -1.0, 1.0)
+        if left > self.WINDOW or left < 1:
+            return self.memo["rest"].astype(np.float32)
+        if self.plan is None or ((self.WINDOW - left) % self.REPLAN == 0 and not self.predicted[1]):
+            mujoco.mj_getState(r.m, r.d, self.state, self.state_spec)
+            first = self.plan is None
+            cands = ([] if first else [self.plan[:left]]) + self.candidates(left, self.FIRST if first else self.LATER)
+            scores = [self.simulate(s) for s in cands]
+            best = min(range(len(cands)), key=lambda i: scores[i][0])
+            self.plan, self.predicted = cands[best], scores[best]
+        action, self.plan = self.plan[0], self.plan[1:]
+        return action.astype(np.float32)
 
 
 _EXPERTS: dict[str, type[_Expert]] = {
