@@ -41,9 +41,10 @@ HOW = {
     "hammer": "hammer grasps the handle, turns the face towards the nail and strikes along the nail's axis "
               "until it is flush",
     "relocate": "relocate grasps the ball from above and moves the palm until the ball sits on the target",
-    "pen": "pen is a sampling-based predictive controller (`envs/experts/adroit_pen.py`): at every replanning "
-           "step it rolls candidate finger-target sequences out on a copy of the simulator and executes "
-           "the cheapest (pen misalignment with the target, drift from the goal ball, pen speed)",
+    "pen": "pen is a sampling-based predictive controller (`PenExpert`): the hand rests until the last 50 "
+           "steps, then candidate sequences of one to three held postures are simulated to the final step "
+           "on a scratch copy of the simulator state and the one whose final state is best aligned, nearest "
+           "the goal ball and slowest is executed, replanned every 5 steps with the incumbent kept",
 }
 
 
@@ -72,6 +73,8 @@ def measure_seeds(task: str, seeds: list[int]) -> list[dict]:
             ok, first, _ = run_episode(env, expert, seed)
             out.append({"seed": seed, "final": ok, "first": first,
                         "wall": time.perf_counter() - wall, "cpu": time.process_time() - cpu})
+            print(f"{task} seed {seed}: final {ok}, first success step {first}, {out[-1]['wall']:.1f} s, "
+                  f"{out[-1]['cpu']:.1f} CPU s", flush=True)
     finally:
         env.close()
     return out
