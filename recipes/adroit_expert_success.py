@@ -5,7 +5,8 @@
 
 Each task runs the raw gymnasium env ``AdroitHand<Task>-v1`` (its own 200-step limit) for episodes
 ``reset(seed=s)``, s = seed0 .. seed0+episodes-1, driven by ``envs.experts.adroit.make_adroit_expert``.
-Success is the env's ``info["success"]`` at the final step (docs/experts.md); the fraction of episodes
+Success is the env's ``info["success"]`` at the final step (docs/architecture.md
+"Environments"); the fraction of episodes
 that were successful at any step is reported beside it, with the wall-clock and CPU seconds per episode
 (the time one demonstration costs to collect). ``--workers`` spreads the seeds over processes; the
 experts restart deterministically at every reset, so the numbers do not depend on it. Only the doc's

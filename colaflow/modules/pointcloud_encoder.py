@@ -9,6 +9,10 @@ Input: the output of ``FPSGroup`` for each observation frame, ``pcd_groups`` [..
 - Center branch ``f_c``: a light point-wise MLP over the G center coordinates, max-pooled to a
   compact global context vector.
 
+With ``cloud_range=(lo, hi)`` (the dataset's per-axis bounds of the cloud) the centers are mapped to
+[-1, 1] and the offsets scaled by the same per-axis factor before encoding, as DP3 and Flow Policy
+normalise their clouds; without it the world-frame metres go in as they are (the original encoder).
+
 Each of the To frames is encoded with shared weights; the per-frame features are concatenated and
 projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim].
 """
@@ -37,18 +41,26 @@ class PointwiseResBlock(nn.Module):
 
 
 class LocalGroupEncoder(nn.Module):
-    """``offsets [M, G, k, 3] -> [M, out_dim]``: residual point-wise conv per group, max+mean over k, then over G."""
+    """``offsets [M, G, k, 3] -> [M, out_dim]``: residual point-wise conv per group, max+mean over k, then over G.
 
-    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 1):
+    With ``center_aware`` each group's feature gets a linear embedding of its center added before the
+    pooling over groups (as PointNet++'s set abstraction keeps where each local shape is); otherwise the
+    branch is translation invariant and says what shapes the scene holds, not where.
+    """
+
+    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 1, center_aware: bool = False):
         super().__init__()
         self.stem = nn.Sequential(nn.Linear(3, channels), nn.ReLU())
         self.blocks = nn.Sequential(*[PointwiseResBlock(channels) for _ in range(n_blocks)])
         self.group_proj = nn.Sequential(nn.LayerNorm(2 * channels), nn.Linear(2 * channels, out_dim), nn.ReLU())
+        self.center_pos = nn.Linear(3, out_dim) if center_aware else None
         self.out = nn.Sequential(nn.Linear(2 * out_dim, out_dim), nn.LayerNorm(out_dim))
 
-    def forward(self, offsets: Tensor) -> Tensor:
+    def forward(self, offsets: Tensor, centers: Tensor | None = None) -> Tensor:
         x = self.blocks(self.stem(offsets))  # [M, G, k, C]
         x = self.group_proj(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the k points
+        if self.center_pos is not None:
+            x = x + self.center_pos(centers)
         return self.out(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the G groups
 
 
@@ -72,19 +84,27 @@ class PointCloudEncoder(nn.Module):
         local_dim, center_dim: output sizes of the two branches.
         channels: width of the local residual point-wise backbone; n_blocks: its residual blocks.
         center_hidden: hidden width of the center MLP.
+        cloud_range: optional per-axis ``(lo [3], hi [3])`` bounds; maps the cloud to [-1, 1] per axis.
+        center_aware: the local branch adds each group's center embedding before pooling over groups.
     """
 
     def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
-                 n_blocks: int = 1, center_hidden: int = 64):
+                 n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None,
+                 center_aware: bool = False):
         super().__init__()
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
         self.n_obs_steps = n_obs_steps
         self.local_dim, self.center_dim = local_dim, center_dim
-        self.local = LocalGroupEncoder(local_dim, channels, n_blocks)
+        self.local = LocalGroupEncoder(local_dim, channels, n_blocks, center_aware)
         self.center = CenterEncoder(center_dim, center_hidden)
         self.local_proj = nn.Linear(n_obs_steps * local_dim, local_dim) if n_obs_steps > 1 else nn.Identity()
         self.center_proj = nn.Linear(n_obs_steps * center_dim, center_dim) if n_obs_steps > 1 else nn.Identity()
+        self.normalize = cloud_range is not None
+        if self.normalize:
+            lo, hi = (torch.as_tensor(b, dtype=torch.float32).reshape(3) for b in cloud_range)
+            self.register_buffer("cloud_mid", (lo + hi) / 2)
+            self.register_buffer("cloud_scale", 2.0 / (hi - lo).clamp(min=1e-6))
 
     def forward(self, groups: Tensor, centers: Tensor) -> tuple[Tensor, Tensor]:
         if groups.dim() < 4 or groups.shape[-1] != 3 or centers.shape[-1] != 3:
@@ -99,7 +119,9 @@ class PointCloudEncoder(nn.Module):
                 f"expected {self.n_obs_steps} frames of G groups: groups {tuple(groups.shape)}, "
                 f"centers {tuple(centers.shape)}"
             )
-        f_l = self.local(groups.reshape(-1, g, k, 3))  # [M*To, local_dim]
+        if self.normalize:
+            groups, centers = groups * self.cloud_scale, (centers - self.cloud_mid) * self.cloud_scale
+        f_l = self.local(groups.reshape(-1, g, k, 3), centers.reshape(-1, g, 3))  # [M*To, local_dim]
         f_c = self.center(centers.reshape(-1, g, 3))
         f_l = self.local_proj(f_l.reshape(*lead, to * self.local_dim))
         f_c = self.center_proj(f_c.reshape(*lead, to * self.center_dim))
