@@ -3,15 +3,19 @@
     python recipes/colaflow_offline.py                     # default task and CPU budget
     python recipes/colaflow_offline.py method=dp3          # any method of the project
     python recipes/colaflow_offline.py +preset=paper       # the paper's full protocol
+    python recipes/colaflow_offline.py -m hydra/launcher=submitit_local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
 
 Reads like a script, top to bottom: collect (if the dataset is absent), build the windows and
 normaliser, build the method, train every stage (resumes from ``out/checkpoint``), evaluate
-``eval.episodes`` seeded episodes and write ``out/results.json`` with plots.
+``eval.episodes`` seeded episodes and write ``out/results.json`` with plots. A run whose
+``out/results.json`` exists and matches the config is skipped (``skip_finished``), so a sweep
+(``-m``, docs/benchmarks.md "Sweeps") resumes where it stopped.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -29,6 +33,7 @@ from colaflow.policies.registry import build_method
 from colaflow.training.trainer import TrainConfig, fit
 
 RENDERED = (keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS)
+RECIPES = str(Path(__file__).resolve().parent)
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
@@ -71,7 +76,23 @@ def build(cfg: DictConfig, dataset: DemoDataset):
     return method, train, val
 
 
+def finished_run(cfg: DictConfig) -> dict | None:
+    """The results of this exact run if ``out/results.json`` already holds them (``skip_finished``)."""
+    from colaflow.eval.sweep import finished_results
+
+    if not cfg.get("skip_finished", False):
+        return None
+    doc = finished_results(cfg.out, OmegaConf.to_container(cfg, resolve=True))
+    if doc is not None:
+        print(f"[{cfg.method.id} | {cfg.task} | seed {cfg.seed}] finished: {Path(cfg.out) / 'results.json'} "
+              "matches this config; skipping (skip_finished=false redoes it)")
+    return doc
+
+
 def run(cfg: DictConfig) -> dict:
+    done = finished_run(cfg)
+    if done is not None:
+        return done
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)  # initial weights; the trainer seeds its own streams
     out = Path(cfg.out)
@@ -110,6 +131,8 @@ def run(cfg: DictConfig) -> dict:
 
 @hydra.main(version_base=None, config_path="configs", config_name="colaflow_offline")
 def main(cfg: DictConfig) -> None:
+    if RECIPES not in sys.path:  # a launcher's job process (submitit) starts without recipes/ on its path
+        sys.path.insert(0, RECIPES)
     run(cfg)
 
 

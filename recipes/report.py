@@ -1,43 +1,146 @@
-"""Compare evaluations: grouped bars of success, latency and smoothness, and the paper's table.
+"""Tabulate evaluations: the paper's Table II, success per suite group, a per-task table, figures.
 
+    python recipes/report.py outputs/sweeps/quick                       # a sweep folder (docs/benchmarks.md)
     python recipes/report.py outputs/*/*/*/results.json --out outputs/report
-    python recipes/report.py run_a/results.json run_b/ --baseline dp3
+    python recipes/report.py run_a/results.json run_b/ --baseline dp3 --suite paper37
 
-Each argument is a results.json (or a folder holding one) written by recipes/evaluate.py. Runs of
-one method and task with different training seeds are averaged (mean ± std). Writes
-``report.md`` (the Markdown table, Table II's layout) and ``report.png`` into ``--out``.
+Each argument is a results.json, a folder holding one, or a sweep folder (every results.json below
+it is read). Runs of one method and task with different training seeds are averaged (mean ± std
+over seeds). The suite groups (Adroit; MetaWorld easy / medium / hard / very hard) come from
+``--suite`` or from the runs' own config (``suite=`` of the sweep). The runs a sweep expects come
+from its ``multirun.yaml`` and from suite x (method, seed) seen; the report says how many are
+missing and marks itself PARTIAL when any are. Writes ``report.md``, ``report.png`` (per task) and
+``smoothness.png`` (per group, lower is smoother) into ``--out`` (default: ``<sweep>/report``).
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
-from colaflow.eval.plots import plot_report
-from colaflow.eval.results import group_stats, load_results, paper_table
+from omegaconf import OmegaConf
+
+from colaflow.eval.plots import plot_group_bars, plot_report
+from colaflow.eval.results import (
+    GROUP_NAMES,
+    benchmark_of,
+    group_stats,
+    group_table,
+    load_results,
+    paper_table,
+    seed_group_stats,
+    task_table,
+)
+from colaflow.eval.sweep import expected_runs, find_results, missing_runs
+
+SUITES = Path(__file__).resolve().parent / "configs" / "suite"
+
+
+def suite_groups(name: str) -> dict[str, list[str]]:
+    """The groups of ``recipes/configs/suite/<name>.yaml``."""
+    path = SUITES / f"{name}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in SUITES.glob("*.yaml"))
+        raise SystemExit(f"no suite {name!r} (no {path}); known suites: {', '.join(known)}")
+    return {g: list(t) for g, t in OmegaConf.load(path).suite.groups.items()}
+
+
+def _groups(docs: Sequence[Mapping[str, Any]], suite: str | None) -> tuple[dict[str, list[str]], str | None]:
+    """Suite groups: ``--suite``, else the runs' config, else one group per benchmark."""
+    if suite:
+        return suite_groups(suite), suite
+    for d in docs:
+        s = (d.get("config") or {}).get("suite") or {}
+        if s.get("groups"):
+            return {g: list(t) for g, t in s["groups"].items()}, s.get("name")
+    by_bench: dict[str, list[str]] = {}
+    for d in docs:
+        by_bench.setdefault(benchmark_of(d["task"]), [])
+        if d["task"] not in by_bench[benchmark_of(d["task"])]:
+            by_bench[benchmark_of(d["task"])].append(d["task"])
+    return by_bench, None
+
+
+def _load(paths: Sequence[str]) -> tuple[list[dict[str, Any]], list[Path], list[Path]]:
+    """Results documents, their files, and the sweep folders among ``paths``."""
+    files: list[Path] = []
+    sweeps: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir() and not (p / "results.json").is_file():
+            found = find_results(p)
+            if not found and not (p / "multirun.yaml").is_file():
+                raise SystemExit(f"{p} holds no results.json and no multirun.yaml; pass a sweep folder or results files")
+            files += found
+            sweeps.append(p)
+        else:
+            files.append(p / "results.json" if p.is_dir() else p)
+    return [load_results(f) for f in files], files, sweeps
+
+
+def expected(docs: Sequence[Mapping[str, Any]], sweeps: Sequence[Path],
+             groups: Mapping[str, Sequence[str]] | None) -> list[tuple[str, str, int]]:
+    """Runs the report should cover: each sweep's launched runs, and every suite task for each
+    (method, seed) that has results (when the suite is known)."""
+    runs: list[tuple[str, str, int]] = []
+    for s in sweeps:
+        runs += expected_runs(s) or []
+    if groups is not None:
+        seen = sorted({(d["method"], d["seed"]) for d in docs}, key=str)
+        runs += [(m, t, s) for m, s in seen for ts in groups.values() for t in ts]
+    return list(dict.fromkeys(runs))
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("results", nargs="+", help="results.json files (or folders holding one)")
-    parser.add_argument("--out", default="outputs/report", help="folder for report.md and report.png")
-    parser.add_argument(
-        "--baseline", default="dp3", help="method the Δ columns compare against (default dp3)"
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("results", nargs="+", help="results.json files, folders holding one, or sweep folders")
+    parser.add_argument("--out", default=None, help="folder for the report (default: <sweep>/report or outputs/report)")
+    parser.add_argument("--baseline", default="dp3", help="method the Δ columns compare against (default dp3)")
+    parser.add_argument("--suite", default=None, help="suite whose groups to use (default: from the runs' config)")
     args = parser.parse_args(argv)
-    docs = [load_results(p) for p in args.results]
-    table = paper_table(docs, baseline=args.baseline)
-    out = Path(args.out)
+
+    docs, files, sweeps = _load(args.results)
+    if not docs:
+        raise SystemExit(f"no finished runs under {', '.join(args.results)} yet; nothing to tabulate")
+    groups, suite = _groups(docs, args.suite)
+    want = expected(docs, sweeps, groups if suite else None)
+    missing = missing_runs(want, docs)
+    out = Path(args.out) if args.out else (sweeps[0] / "report" if len(sweeps) == 1 else Path("outputs/report"))
     out.mkdir(parents=True, exist_ok=True)
+
+    table = paper_table(docs, baseline=args.baseline)
+    groups_present = {g: t for g, t in groups.items() if any(d["task"] in t for d in docs)}
+    status = (f"**PARTIAL**: {len(missing)} of {len(want)} expected runs are missing (listed at the end); "
+              "the tables average the finished runs only." if missing
+              else f"Complete: all {len(want)} expected runs are here." if want else "")
     png = plot_report(group_stats(docs), out / "report.png")
-    sources = "\n".join(f"- `{p}`" for p in args.results)
-    (out / "report.md").write_text(
-        f"# Evaluation report\n\n{table}\n\n![success, latency and smoothness]({png.name})\n\nResults files:\n{sources}\n"
-    )
+    smooth_png = plot_group_bars(seed_group_stats(docs, groups_present, "smoothness_mean"), out / "smoothness.png",
+                                 ylabel="smoothness (lower is smoother)", group_names=GROUP_NAMES,
+                                 title="Trajectory smoothness per suite group" + (" (PARTIAL)" if missing else ""))
+    group_of = {t: g for g, ts in groups.items() for t in ts}
+    tag = " (PARTIAL)" if missing else ""
+    sections = [
+        f"# Evaluation report{': suite ' + suite if suite else ''}{tag}",
+        status,
+        f"## Table II (the paper's layout){tag}\n\nSuccess (%) per benchmark: per training seed the mean over "
+        "its tasks, then mean ± std over seeds; Avg. averages the benchmarks; Avg. Time is the mean "
+        f"per-run median chunk-policy latency; Δ against {args.baseline}.\n\n{table}",
+        f"## Success per suite group{tag}\n\nMetaWorld grouped as DP3 groups it; mean ± std over seeds "
+        f"(tasks per group in brackets).\n\n{group_table(docs, groups_present)}",
+        f"## Smoothness per suite group{tag}\n\n{group_table(docs, groups_present, 'smoothness_mean', '.4f')}"
+        f"\n\n![smoothness per group]({smooth_png.name})",
+        f"## Per task{tag}\n\n{task_table(docs, group_of)}\n\n![success, latency and smoothness]({png.name})",
+    ]
+    if missing:
+        sections.append("## Missing runs\n\n" + "\n".join(f"- {m} | {t} | seed {s}" for m, t, s in missing))
+    listed = "\n".join(f"- `{p}`" for p in files) if len(files) <= 40 else f"{len(files)} results files under " + \
+        ", ".join(f"`{s}`" for s in sweeps)
+    sections.append(f"Results files:\n{listed}")
+    (out / "report.md").write_text("\n\n".join(s for s in sections if s) + "\n")
+    print(status or f"{len(docs)} runs")
     print(table)
-    print(f"wrote {out / 'report.md'}, {png}")
+    print(f"wrote {out / 'report.md'}, {png}, {smooth_png}")
     return table
 
 

@@ -5,6 +5,7 @@
   joint-trajectory figure.
 - `plot_smoothness_hist`: per-episode smoothness scores.
 - `plot_report`: grouped bars of success, latency and smoothness per task and method.
+- `plot_group_bars`: one metric per suite group and method (the report's smoothness figure).
 """
 
 from __future__ import annotations
@@ -134,5 +135,41 @@ def plot_report(
         ax.set_xticks(x, [t.split("/", 1)[-1] for t in tasks], rotation=30, ha="right", fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     axes[0, 0].legend(fontsize=8, ncol=min(4, len(methods)))
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_group_bars(
+    stats: Mapping[str, Mapping[str, tuple[float | None, float | None, int]]],
+    path: str | os.PathLike,
+    *,
+    ylabel: str,
+    title: str = "",
+    group_names: Mapping[str, str] | None = None,
+) -> Path:
+    """Grouped bars: suite groups on the x axis, one bar per method, error bars = std over seeds.
+
+    ``stats[method][group] = (mean, std, n_seeds)`` (`colaflow.eval.results.seed_group_stats`); the
+    report draws the paper's smoothness figure with it (lower is smoother).
+    """
+    if not stats:
+        raise ValueError("no results to plot")
+    methods = list(stats)
+    groups = list(next(iter(stats.values())))
+    names = dict(group_names or {})
+    width = 0.8 / len(methods)
+    x = np.arange(len(groups))
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.5 * len(groups) * len(methods) + 2.5), 3.4))
+    for j, m in enumerate(methods):
+        means = [stats[m][g][0] for g in groups]
+        stds = [stats[m][g][1] if stats[m][g][2] > 1 else None for g in groups]
+        ax.bar(x + (j - (len(methods) - 1) / 2) * width, [np.nan if v is None else v for v in means], width,
+               yerr=[0.0 if s is None else s for s in stds], capsize=2, label=m)
+    ax.set_xticks(x, [names.get(g, g) for g in groups], rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, ncol=min(4, len(methods)))
+    if title:
+        ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, path)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -324,4 +324,74 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
             str(r["n_seeds"]),
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# --- suite groups (Adroit; MetaWorld easy / medium / hard / very hard as DP3 groups them) ----------
+GROUP_NAMES = {
+    "adroit": "Adroit",
+    "metaworld_easy": "MetaWorld easy",
+    "metaworld_medium": "MetaWorld medium",
+    "metaworld_hard": "MetaWorld hard",
+    "metaworld_very_hard": "MetaWorld very hard",
+}
+
+
+def seed_group_stats(
+    docs: list[Mapping[str, Any]], groups: Mapping[str, Sequence[str]], metric: str = "pc_success"
+) -> dict[str, dict[str, tuple[float | None, float | None, int]]]:
+    """``{method: {group: (mean, std, n_seeds)}}``: per training seed the mean of ``metric`` over the
+    group's tasks that seed has, then mean ± std (population) over seeds, as `paper_table` does."""
+    _check_unique(docs)
+    out: dict[str, dict[str, tuple[float | None, float | None, int]]] = {}
+    for method in sorted({d["method"] for d in docs}):
+        out[method] = {}
+        for group, tasks in groups.items():
+            by_seed: dict[Any, list[float]] = {}
+            for d in docs:
+                v = d["aggregated"].get(metric)
+                if d["method"] == method and d["task"] in set(tasks) and v is not None:
+                    by_seed.setdefault(d["seed"], []).append(float(v))
+            means = [float(np.mean(v)) for _, v in sorted(by_seed.items(), key=lambda kv: str(kv[0]))]
+            out[method][group] = (*_mean_std(means), len(means))
+    return out
+
+
+def group_table(
+    docs: list[Mapping[str, Any]], groups: Mapping[str, Sequence[str]], metric: str = "pc_success",
+    spec: str = ".1f",
+) -> str:
+    """Markdown table: one row per method, one column per suite group (mean ± std over seeds)."""
+    stats = seed_group_stats(docs, groups, metric)
+    header = ["Method", *[f"{GROUP_NAMES.get(g, g)} ({len(t)})" for g, t in groups.items()], "Seeds"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for method, row in stats.items():
+        seeds = len({d["seed"] for d in docs if d["method"] == method})
+        cells = [_pm(m, s, n, spec) for m, s, n in row.values()]
+        lines.append("| " + " | ".join([method, *cells, str(seeds)]) + " |")
+    return "\n".join(lines)
+
+
+def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None = None) -> str:
+    """Markdown table per task and method: success, latency and smoothness (mean ± std over seeds)."""
+    stats = group_stats(docs)
+    group_of = dict(group_of or {})
+    order = list(GROUP_NAMES) + sorted(set(group_of.values()) - set(GROUP_NAMES))
+    n_seeds = {}
+    for d in docs:
+        n_seeds.setdefault((d["method"], d["task"]), set()).add(d["seed"])
+
+    def rank(key: tuple[str, str]) -> tuple:
+        g = group_of.get(key[1], benchmark_of(key[1]))
+        return (order.index(g) if g in order else len(order), key[1], key[0])
+
+    lines = ["| task | group | method | success (%) | latency median (ms) | smoothness | seeds |",
+             "|---|---|---|---:|---:|---:|---:|"]
+    for key in sorted(stats, key=rank):
+        s, n = stats[key], len(n_seeds[key])
+        group = GROUP_NAMES.get(group_of.get(key[1], ""), group_of.get(key[1], benchmark_of(key[1])))
+        lines.append(
+            f"| {key[1]} | {group} | {key[0]} | {_pm(*s['pc_success'], n)} | "
+            f"{_pm(*s['latency_ms_median'], n, '.2f')} | {_pm(*s['smoothness_mean'], n, '.4f')} | {n} |"
+        )
     return "\n".join(lines)

@@ -1,9 +1,12 @@
 # The main job: python recipes/colaflow_offline.py  (collect demos if absent -> train -> evaluate)
 # Any method of the project: method=dp3 | flowpolicy | vqflow | colaflow_nowrist | ...
 # The paper's full protocol: +preset=paper
+# A sweep over a task suite (docs/benchmarks.md, "Sweeps"):
+#   python recipes/colaflow_offline.py -m hydra/launcher=submitit_local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
 defaults:
   - method: colaflow_nowrist   # the paper's simulation protocol uses no wrist camera (Table I); method=colaflow adds it
   - _self_
+  - suite: null              # suite=quick | paper37 (recipes/configs/suite/): the tasks of a sweep, with their groups
 
 task: metaworld/door-open-v3
 seed: 0
@@ -46,9 +49,26 @@ eval:
   latency_calls: 50
   progress: true
 
+skip_finished: true         # a run whose out/results.json exists and matches this config is not redone (sweeps resume)
+
+sweep:                      # multirun (-m) only
+  dir: outputs/sweeps/${oc.select:suite.name,multirun}   # suite=... runs write out=<dir>/<method>/<task>/seed<seed>
+  max_parallel: 2           # runs at once (hydra's sweeper batches); null on a cluster (the launcher's array_parallelism limits)
+
+resources:                  # per run, read by hydra/launcher=local|slurm (recipes/configs/hydra/launcher/)
+  cpus: 1
+  gpus: 0
+  mem_gb: 8
+  timeout_min: 720
+
 hydra:
   run:
     dir: ${out}/hydra
+  sweep:
+    dir: ${sweep.dir}
+    subdir: ${method.id}/${task}/seed${seed}/hydra
+  sweeper:
+    max_batch_size: ${sweep.max_parallel}
   output_subdir: null
   job:
     chdir: false

@@ -1,0 +1,124 @@
+"""Sweeps over task x method x seed: which runs are finished, which a sweep expects, which are missing.
+
+A sweep is a Hydra multirun of ``recipes/colaflow_offline.py`` (docs/benchmarks.md, "Sweeps").
+Every run writes ``<out>/results.json``; a run whose results file exists and was made with the same
+configuration is finished and is not redone, so an interrupted sweep resumes by running it again.
+The runs a sweep expects are read back from the ``multirun.yaml`` Hydra writes into the sweep folder,
+expanded by Hydra's own sweeper, so the report can say how many are missing.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from colaflow.eval.results import load_results
+
+IGNORED_KEYS = frozenset(
+    {"out", "suite", "sweep", "resources", "skip_finished", "data.overwrite", "train.resume",
+     "train.checkpoint_every", "train.log_every"}
+)
+"""Config keys that do not change a run's results (where it is written, how it is scheduled)."""
+EVAL_KEYS = ("episodes", "seed0", "latency_calls", "video_episodes")
+"""Evaluation settings a results file must share with the config (``eval.num_envs`` gives the same
+episodes, ``eval.progress`` only draws a bar)."""
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping) and v:
+            flat.update(_flatten(v, key + "."))
+        else:
+            flat[key] = v
+    return flat
+
+
+def _ignored(key: str) -> bool:
+    return any(key == k or key.startswith(k + ".") for k in IGNORED_KEYS)
+
+
+def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """``key: saved -> current`` for every setting that differs between a results file's ``config``
+    and a run's resolved config (`IGNORED_KEYS` aside; of ``eval`` only `EVAL_KEYS`)."""
+    saved, current = dict(saved), dict(current)
+    s_eval, c_eval = saved.pop("eval", {}) or {}, current.pop("eval", {}) or {}
+    diffs = [f"eval.{k}: {s_eval.get(k)!r} -> {c_eval.get(k)!r}" for k in EVAL_KEYS if s_eval.get(k) != c_eval.get(k)]
+    fs, fc = _flatten(saved), _flatten(current)
+    for key in sorted(set(fs) | set(fc)):
+        if _ignored(key):
+            continue
+        a, b = fs.get(key, "<unset>"), fc.get(key, "<unset>")
+        if a != b:
+            diffs.append(f"{key}: {a!r} -> {b!r}")
+    return diffs
+
+
+def finished_results(out_dir: str | os.PathLike, run_cfg: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The results document of a finished run at ``out_dir`` made with ``run_cfg``, else None.
+
+    Raises ``FileExistsError`` when ``out_dir/results.json`` exists but was made with another
+    configuration: redoing it would overwrite a different experiment's results.
+    """
+    path = Path(out_dir) / "results.json"
+    if not path.is_file():
+        return None
+    doc = load_results(path)
+    diffs = config_differences(doc["config"], run_cfg)
+    if diffs:
+        shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
+        raise FileExistsError(
+            f"{path} was made with another configuration ({shown}); choose another out= (or sweep.dir=), "
+            "or delete that run folder to redo it"
+        )
+    return doc
+
+
+# --- what a sweep expects --------------------------------------------------------------------------
+def sweep_jobs(overrides: Iterable[str], sweeper_params: Mapping[str, str] | None = None) -> list[list[str]]:
+    """The override list of every job of a multirun, expanded by Hydra's basic sweeper (the same
+    order in which it launches them): ``sweeper_params`` first, then the command-line overrides."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    args = [f"{k}={v}" for k, v in (sweeper_params or {}).items()] + list(overrides)
+    parsed = OverridesParser.create().parse_overrides(args)
+    return [list(job) for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
+
+
+def expected_runs(sweep_dir: str | os.PathLike) -> list[tuple[str, str, int]] | None:
+    """``(method, task, seed)`` of every run the sweep in ``sweep_dir`` was launched with (from its
+    ``multirun.yaml``), or None when the folder holds no ``multirun.yaml``."""
+    from omegaconf import OmegaConf
+
+    path = Path(sweep_dir) / "multirun.yaml"
+    if not path.is_file():
+        return None
+    cfg = OmegaConf.load(path)
+    hydra = cfg.hydra
+    params = OmegaConf.to_container(hydra.sweeper.params, resolve=False) if hydra.sweeper.get("params") else {}
+    jobs = sweep_jobs(list(hydra.overrides.task), params)
+    default_method = str(hydra.runtime.choices.get("method"))
+    runs = []
+    for job in jobs:
+        values = dict(o.split("=", 1) for o in job)
+        values = {k.lstrip("+"): v for k, v in values.items()}
+        runs.append((values.get("method", default_method), values.get("task", str(cfg.task)),
+                     int(values.get("seed", cfg.seed))))
+    return runs
+
+
+def find_results(root: str | os.PathLike) -> list[Path]:
+    """Every ``results.json`` below ``root`` (an evaluation folder of a checkpoint included)."""
+    return sorted(p for p in Path(root).rglob("results.json") if ".submitit" not in p.parts)
+
+
+def missing_runs(
+    expected: Iterable[tuple[str, str, int]], docs: Iterable[Mapping[str, Any]]
+) -> list[tuple[str, str, int]]:
+    """The expected ``(method, task, seed)`` runs that no results document covers."""
+    have = {(d["method"], d["task"], d["seed"]) for d in docs}
+    return [r for r in expected if r not in have]

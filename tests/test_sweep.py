@@ -1,0 +1,206 @@
+"""Task suites, skip-finished, Hydra multiruns with the Submitit launcher, the SLURM script, the report."""
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+import envs
+from colaflow.eval.results import REQUIRED_AGGREGATED, SCHEMA_VERSION, group_table, seed_group_stats
+from colaflow.eval.sweep import config_differences, expected_runs, finished_results, sweep_jobs
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "recipes" / "configs"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONWARNINGS": "ignore"}
+
+# Flow Policy's 37 simulation tasks (zql-kk/FlowPolicy, FlowPolicy/flow_policy_3d/config/task/*.yaml)
+FLOWPOLICY_METAWORLD = """assembly button-press-wall button-press coffee-pull dial-turn disassemble door-close
+door-open door-unlock drawer-close faucet-close faucet-open hammer hand-insert handle-press handle-pull lever-pull
+peg-insert-side peg-unplug-side pick-place-wall pick-place plate-slide-back-side plate-slide-back plate-slide-side
+plate-slide push reach-wall reach shelf-place soccer stick-pull stick-push window-close window-open""".split()
+# DP3's MetaWorld groups (from Seo et al.); every MetaWorld task not listed is "easy"
+DP3_GROUPS = {
+    "metaworld_medium": "basketball bin-picking box-close coffee-pull coffee-push hammer peg-insert-side push-wall "
+                        "soccer sweep sweep-into".split(),
+    "metaworld_hard": "assembly hand-insert pick-out-of-hole pick-place push push-back".split(),
+    "metaworld_very_hard": "shelf-place disassemble stick-pull stick-push pick-place-wall".split(),
+}
+
+
+def _suite(name):
+    cfg = OmegaConf.load(CONFIGS / "suite" / f"{name}.yaml")
+    return {g: list(t) for g, t in cfg.suite.groups.items()}, cfg.hydra.sweeper.params.task.split(",")
+
+
+def _dp3_group(task):
+    if task.startswith("adroit/"):
+        return "adroit"
+    name = task.removeprefix("metaworld/").removesuffix("-v3")
+    return next((g for g, names in DP3_GROUPS.items() if name in names), "metaworld_easy")
+
+
+def test_paper37_is_flow_policys_task_list_with_dp3_groups():
+    groups, swept = _suite("paper37")
+    tasks = [t for ts in groups.values() for t in ts]
+    assert sorted(swept) == sorted(tasks) and len(set(tasks)) == len(tasks) == 37
+    assert sorted(groups["adroit"]) == ["adroit/door", "adroit/hammer", "adroit/pen"]
+    assert sorted(t for t in tasks if t.startswith("metaworld/")) == sorted(
+        f"metaworld/{n}-v3" for n in FLOWPOLICY_METAWORLD)
+    assert {g: len(t) for g, t in groups.items()} == {
+        "adroit": 3, "metaworld_easy": 21, "metaworld_medium": 4, "metaworld_hard": 4, "metaworld_very_hard": 5}
+    assert all(_dp3_group(t) == g for g, ts in groups.items() for t in ts)
+    assert set(tasks) <= set(envs.list_tasks())
+
+
+def test_quick_suite_is_a_small_part_of_paper37_with_the_same_groups():
+    groups, swept = _suite("quick")
+    tasks = [t for ts in groups.values() for t in ts]
+    assert sorted(swept) == sorted(tasks) and len(tasks) == 6
+    p37, _ = _suite("paper37")
+    assert all(t in p37[g] for g, ts in groups.items() for t in ts)
+    assert len(groups["adroit"]) == 2
+    assert all(groups.get(g) for g in ("metaworld_medium", "metaworld_hard", "metaworld_very_hard"))
+
+
+def _compose(overrides):
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
+        return compose("colaflow_offline", overrides=overrides)
+
+
+def test_suite_sends_runs_into_the_sweep_folder_and_a_plain_run_stays_where_it_was():
+    cfg = _compose(["suite=quick", "method=dp3", "task=adroit/door", "seed=2"])
+    assert cfg.out == "outputs/sweeps/quick/dp3/adroit/door/seed2" and cfg.suite.name == "quick"
+    assert _compose([]).out == "outputs/colaflow_nowrist/metaworld/door-open-v3/seed0"
+
+
+def test_sweep_jobs_follow_hydras_basic_sweeper():
+    jobs = sweep_jobs(["method=a,b", "seed=0,1", "suite=quick"], {"task": "adroit/door,metaworld/reach-v3"})
+    assert len(jobs) == 8 and jobs[0] == ["task=adroit/door", "method=a", "seed=0", "suite=quick"]
+    assert jobs[-1] == ["task=metaworld/reach-v3", "method=b", "seed=1", "suite=quick"]
+    # a task on the command line replaces the suite's list
+    assert len(sweep_jobs(["task=adroit/door"], {"task": "adroit/door,adroit/pen"})) == 1
+
+
+def _results_doc(cfg, success=50.0, smooth=0.1):
+    run_cfg = OmegaConf.to_container(cfg, resolve=True)
+    agg = {k: 1.0 for k in REQUIRED_AGGREGATED}
+    agg.update(pc_success=success, success_rate=success / 100, smoothness_mean=smooth, latency_ms_median=5.0)
+    return {"schema_version": SCHEMA_VERSION, "method": cfg.method.id, "task": cfg.task, "seed": cfg.seed,
+            "checkpoint": None, "n_episodes": cfg.eval.episodes, "aggregated": agg, "per_episode": [],
+            "config": run_cfg}
+
+
+def test_finished_results_match_the_config_and_refuse_another(tmp_path):
+    cfg = _compose(["task=adroit/door", "train.steps.flow=7", f"out={tmp_path}"])
+    assert finished_results(tmp_path, OmegaConf.to_container(cfg, resolve=True)) is None  # nothing there yet
+    (tmp_path / "results.json").write_text(json.dumps(_results_doc(cfg)))
+    same = _compose(["task=adroit/door", "train.steps.flow=7", f"out={tmp_path}", "eval.num_envs=1",
+                     "eval.progress=false", "suite=quick"])  # none of these changes the results
+    assert finished_results(tmp_path, OmegaConf.to_container(same, resolve=True))["task"] == "adroit/door"
+    other = _compose(["task=adroit/door", "train.steps.flow=8", "eval.episodes=3", f"out={tmp_path}"])
+    with pytest.raises(FileExistsError, match=r"another configuration \(eval.episodes: 50 -> 3; train.steps.flow: 7 -> 8\)"):
+        finished_results(tmp_path, OmegaConf.to_container(other, resolve=True))
+    assert config_differences({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}) == ["a.c: '<unset>' -> 2"]
+
+
+def _run(cmd, **kw):
+    return subprocess.run([sys.executable, *cmd], cwd=ROOT, env=ENV, capture_output=True, text=True, **kw)
+
+
+@pytest.mark.slow
+def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_changed_config(tmp_path):
+    """A real multirun through hydra-submitit-launcher: every run already has matching results, so each
+    job process skips it; two runs at a time (sweep.max_parallel=2); then one results file made with
+    other settings makes its job fail with the differing keys; the report reads the real multirun.yaml."""
+    sweep = tmp_path / "sweep"
+    common = ["suite=quick", f"sweep.dir={sweep}", "train.steps.flow=3"]
+    tasks, methods = ["metaworld/door-open-v3", "adroit/hammer"], ["colaflow_nowrist", "dp3"]
+    for i, (t, m) in enumerate((t, m) for t in tasks for m in methods):
+        cfg = _compose([*common, f"task={t}", f"method={m}", "seed=0"])
+        Path(cfg.out).mkdir(parents=True)
+        (Path(cfg.out) / "results.json").write_text(json.dumps(_results_doc(cfg, success=10.0 * i)))
+    cmd = ["recipes/colaflow_offline.py", "-m", "hydra/launcher=submitit_local", *common,
+           f"task={','.join(tasks)}", f"method={','.join(methods)}", "seed=0"]
+    proc = _run(cmd, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    logs = sorted((sweep / ".submitit").glob("*/*_log.out"))
+    assert len(logs) == 4 and all("matches this config; skipping" in p.read_text() for p in logs)
+    arrays = [d for d in (sweep / ".submitit").iterdir() if d.is_dir() and any(d.glob("*_submitted.pkl"))]
+    assert sorted(len(list(d.glob("*_log.out"))) for d in arrays) == [2, 2]  # two batches of two runs
+    runs = expected_runs(sweep)
+    assert sorted(runs) == sorted((m, t, 0) for t in tasks for m in methods)
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from report import main as report_main
+
+    table = report_main([str(sweep)])
+    md = (sweep / "report" / "report.md").read_text()
+    # 4 finished runs, 12 expected: each (method, seed) seen x the 6 tasks of suite=quick
+    assert "**PARTIAL**: 8 of 12 expected runs are missing" in md and "- dp3 | adroit/door | seed 0" in md
+    assert "| dp3 | 30.0 | 10.0 | 20.0 | +0.0 |" in table  # Adroit (hammer 30), MetaWorld (door-open 10)
+    assert (sweep / "report" / "smoothness.png").stat().st_size > 5000
+
+    bad = json.loads((sweep / "dp3/adroit/hammer/seed0/results.json").read_text())
+    bad["config"]["train"]["steps"]["flow"] = 4
+    (sweep / "dp3/adroit/hammer/seed0/results.json").write_text(json.dumps(bad))
+    proc = _run(cmd, timeout=400)
+    assert proc.returncode != 0
+    assert "was made with another configuration (train.steps.flow: 4 -> 3)" in proc.stderr + proc.stdout
+
+
+def _fake_cluster_bin(folder: Path, capture: Path) -> None:
+    """``srun`` (submitit only checks that it exists) and an ``sbatch`` that keeps the script it gets."""
+    folder.mkdir()
+    scripts = {"srun": "#!/bin/sh\nexit 0\n",
+               "sbatch": f"#!/bin/sh\ncp \"$1\" {capture}\necho 'Submitted batch job 4242'\n"}
+    for name, text in scripts.items():
+        (folder / name).write_text(text)
+        (folder / name).chmod(stat.S_IRWXU)
+
+
+def test_slurm_launcher_writes_the_run_resources_into_the_sbatch_script(tmp_path):
+    """hydra/launcher=slurm end to end up to sbatch (a stand-in that records the generated script)."""
+    capture = tmp_path / "job.sh"
+    _fake_cluster_bin(tmp_path / "bin", capture)
+    env = {**ENV, "PATH": f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}"}
+    cmd = [sys.executable, "recipes/colaflow_offline.py", "-m", "hydra/launcher=slurm", "suite=quick",
+           "method=colaflow_nowrist,dp3", "seed=0", "sweep.max_parallel=null", f"sweep.dir={tmp_path / 'sw'}",
+           "resources.gpus=1", "resources.cpus=4", "resources.mem_gb=32", "resources.timeout_min=600",
+           "hydra.launcher.partition=gpu", "device=cuda"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 900
+        while not capture.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+        time.sleep(0.5)
+    finally:
+        if proc.poll() is None:  # it now waits for the cluster to run the jobs
+            os.killpg(proc.pid, signal.SIGTERM)
+        out = proc.communicate(timeout=60)[0]
+    assert capture.exists(), out[-3000:]
+    script = capture.read_text()
+    for line in ("#SBATCH --cpus-per-task=4", "#SBATCH --gpus-per-node=1", "#SBATCH --mem=32GB",
+                 "#SBATCH --time=600", "#SBATCH --partition=gpu", "#SBATCH --array=0-11%64",
+                 "#SBATCH --job-name=colaflow_offline"):
+        assert line in script, script
+    assert "-m submitit.core._submit" in script and str(tmp_path / "sw" / ".submitit") in script
+
+
+def test_group_table_is_the_mean_over_tasks_per_seed_then_over_seeds():
+    def doc(m, t, s, v):
+        return {"method": m, "task": t, "seed": s, "aggregated": {"pc_success": v}}
+
+    docs = [doc("a", "x", 0, 10.0), doc("a", "y", 0, 30.0), doc("a", "x", 1, 40.0), doc("a", "y", 1, 40.0),
+            doc("a", "z", 0, 90.0)]
+    stats = seed_group_stats(docs, {"g1": ["x", "y"], "g2": ["z"]})
+    assert stats["a"]["g1"] == (30.0, 10.0, 2) and stats["a"]["g2"] == (90.0, 0.0, 1)
+    assert group_table(docs, {"g1": ["x", "y"], "g2": ["z"]}).splitlines()[2] == "| a | 30.0 ± 10.0 | 90.0 | 2 |"
