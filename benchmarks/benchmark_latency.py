@@ -90,8 +90,16 @@ def build(cfg_id: str, widths: str, obs: TensorDict, n_obs_steps: int):
     return method, method.chunk_policy()
 
 
-def measure(policies: dict, obs: dict, rounds: int, warmup: int) -> dict[str, list[float]]:
-    """Interleaved timing: ``warmup`` untimed calls each, then ``rounds`` round-robin timed calls."""
+def measure(policies: dict, obs: dict, rounds: int, warmup: int,
+            device: torch.device | None = None) -> dict[str, list[float]]:
+    """Interleaved timing: ``warmup`` untimed calls each, then ``rounds`` round-robin timed calls.
+
+    On CUDA the clock is read after ``torch.cuda.synchronize`` on both sides of each call, so a
+    figure is the call's whole GPU work, not its kernel launches."""
+    def sync() -> None:
+        if device is not None and device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     names = list(policies)
     times: dict[str, list[float]] = {n: [] for n in names}
     with torch.no_grad():
@@ -101,8 +109,10 @@ def measure(policies: dict, obs: dict, rounds: int, warmup: int) -> dict[str, li
         for r in range(rounds):
             for n in names[r % len(names):] + names[: r % len(names)]:
                 td = obs[n].clone()
+                sync()
                 t0 = time.perf_counter()
                 policies[n](td)
+                sync()
                 times[n].append((time.perf_counter() - t0) * 1e3)
     return times
 
@@ -202,7 +212,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--task", default="metaworld/door-open-v3")
     p.add_argument("--write", type=Path, default=None, help="markdown file to write the table into")
     p.add_argument("--profile", action="store_true", help="per-module time of each method instead of the table")
+    p.add_argument("--device", default="cpu", help="auto | cpu | cuda (default cpu: the tables above)")
     args = p.parse_args(argv)
+    from colaflow.device import resolve_device
+
+    device = resolve_device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     load0 = os.getloadavg()
@@ -210,7 +224,8 @@ def main(argv: list[str] | None = None) -> dict:
     methods, policies, obs = {}, {}, {}
     for cfg_id in args.methods:
         methods[cfg_id], policies[cfg_id] = build(cfg_id, args.widths, obs_full, args.n_obs_steps)
-        obs[cfg_id] = obs_full.select(*methods[cfg_id].obs_keys)
+        obs[cfg_id] = obs_full.select(*methods[cfg_id].obs_keys).to(device)
+        methods[cfg_id].to(device)
     params = {n: sum(p.numel() for p in m.parameters()) for n, m in methods.items()}
     cmd = "python benchmarks/benchmark_latency.py " + " ".join(argv if argv is not None else sys.argv[1:])
     if args.profile:
@@ -224,13 +239,14 @@ def main(argv: list[str] | None = None) -> dict:
         if args.write is not None:
             write_section(args.write, f"profile-{args.widths}", text)
         return {}
-    times = measure(policies, obs, args.rounds, args.warmup)
+    times = measure(policies, obs, args.rounds, args.warmup, device)
     load1 = os.getloadavg()
     results = {n: {**summarize_ms(t), "params": params[n]} for n, t in times.items()}
     text = "\n".join([
         f"Chunk-policy latency, `--widths {args.widths}` ({dt.date.today().isoformat()}): batch 1, "
         f"`torch.no_grad`, {args.warmup} warm-up calls per method, {args.rounds} timed calls per method "
-        f"interleaved round-robin, torch threads = {torch.get_num_threads()}, torch {torch.__version__}.",
+        f"interleaved round-robin, torch threads = {torch.get_num_threads()}, torch {torch.__version__}"
+        + (f", on {torch.cuda.get_device_name(device)} (CUDA-synchronised timing)." if device.type == "cuda" else "."),
         f"Machine: {machine()}; load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end "
         "(a shared machine: other jobs ran at the same time).",
         "Weights freshly initialised; observation: one real MetaWorld door-open reset "

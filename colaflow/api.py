@@ -5,12 +5,17 @@ from __future__ import annotations
 import inspect
 from pathlib import Path
 
+from colaflow.device import OnDevice, resolve_device
 from colaflow.policies.executor import ChunkExecutor
 from colaflow.training.checkpoint import check_compatible, load_checkpoint, read_meta
 
 
-def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None):
+def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
+                device: str | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
+
+    ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
+    it reads and writes CPU TensorDicts (``colaflow.device.OnDevice``), so the env stays as it is.
 
     With ``env`` the checkpoint's action size is checked against the env's action spec. The
     env must come from ``envs.make_env(task, n_obs_steps=...)`` with the checkpoint's
@@ -28,6 +33,10 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
             )
         kwargs["steps"] = sample_steps
     chunk = method.chunk_policy(**kwargs)
+    dev = resolve_device(device)
+    if dev.type != "cpu":
+        method.to(dev)
+        chunk = OnDevice(chunk, dev)
     sm = method.shape_meta
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=sm.n_action_steps)
 

@@ -27,6 +27,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset, dataset_state
 from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats, split_episodes
+from colaflow.device import place, resolve_device
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.registry import build_method
@@ -93,6 +94,7 @@ def run(cfg: DictConfig) -> dict:
     done = finished_run(cfg)
     if done is not None:
         return done
+    device = resolve_device(cfg.device)  # a bad device= fails here, before any work
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)  # initial weights; the trainer seeds its own streams
     out = Path(cfg.out)
@@ -100,6 +102,7 @@ def run(cfg: DictConfig) -> dict:
     t_start = time.perf_counter()
     dataset = DemoDataset(ensure_demos(cfg))
     method, train_windows, val_windows = build(cfg, dataset)
+    place(device, method, train_windows, val_windows)  # nothing moves on the CPU
     run_cfg = OmegaConf.to_container(cfg, resolve=True)
     meta = {"dataset": str(cfg.data.dir), "dataset_fingerprint": dataset.meta["fingerprint"],
             "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys)}
@@ -118,7 +121,7 @@ def run(cfg: DictConfig) -> dict:
 
     results = evaluate_checkpoint(ckpt, episodes=cfg.eval.episodes, seed0=cfg.eval.seed0, num_envs=cfg.eval.num_envs,
                                   out_dir=out, video_episodes=cfg.eval.video_episodes,
-                                  latency_calls=cfg.eval.latency_calls, progress=cfg.eval.progress,
+                                  latency_calls=cfg.eval.latency_calls, progress=cfg.eval.progress, device=cfg.device,
                                   extra={"train_summary": summary, "train_s": train_s})
     total = time.perf_counter() - t_start
     agg = results["aggregated"]

@@ -56,7 +56,7 @@ def run(cfg: DictConfig) -> dict:
         raise ValueError(
             "checkpoint=DIR is required (a folder written by training), or use policy=expert task=..."
         )
-    return evaluate_checkpoint(cfg.checkpoint, out_dir=cfg.out_dir, task=cfg.task, **common)
+    return evaluate_checkpoint(cfg.checkpoint, out_dir=cfg.out_dir, task=cfg.task, device=cfg.device, **common)
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="evaluate")

@@ -2,11 +2,13 @@
 
 import json
 import os
+import re
 import signal
 import stat
 import subprocess
 import sys
 import time
+from datetime import datetime
 from pathlib import Path
 
 import pytest
@@ -111,6 +113,12 @@ def test_finished_results_match_the_config_and_refuse_another(tmp_path):
     assert config_differences({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}) == ["a.c: '<unset>' -> 2"]
 
 
+def _span(log: str) -> tuple[datetime, datetime]:
+    """Start and end of a submitit job from its log's first and last ``submitit INFO (time)`` lines."""
+    stamps = re.findall(r"submitit INFO \((\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+)\)", log)
+    return tuple(datetime.strptime(s, "%Y-%m-%d %H:%M:%S,%f") for s in (stamps[0], stamps[-1]))
+
+
 def _run(cmd, **kw):
     return subprocess.run([sys.executable, *cmd], cwd=ROOT, env=ENV, capture_output=True, text=True, **kw)
 
@@ -131,10 +139,11 @@ def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_chang
            f"task={','.join(tasks)}", f"method={','.join(methods)}", "seed=0"]
     proc = _run(cmd, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    logs = sorted((sweep / ".submitit").glob("*/*_log.out"))
-    assert len(logs) == 4 and all("matches this config; skipping" in p.read_text() for p in logs)
-    arrays = [d for d in (sweep / ".submitit").iterdir() if d.is_dir() and any(d.glob("*_submitted.pkl"))]
-    assert sorted(len(list(d.glob("*_log.out"))) for d in arrays) == [2, 2]  # two batches of two runs
+    logs = [p.read_text() for p in sorted((sweep / ".submitit").glob("*/*_log.out"))]
+    assert len(logs) == 4 and all("matches this config; skipping" in t for t in logs)
+    assert (proc.stdout + proc.stderr).count("Submitit 'local' sweep output dir") == 2  # two batches ...
+    spans = [_span(t) for t in logs]
+    assert max(sum(a <= t < b for a, b in spans) for t, _ in spans) <= 2  # ... so never more than 2 at once
     runs = expected_runs(sweep)
     assert sorted(runs) == sorted((m, t, 0) for t in tasks for m in methods)
 
@@ -189,7 +198,7 @@ def test_slurm_launcher_writes_the_run_resources_into_the_sbatch_script(tmp_path
     assert capture.exists(), out[-3000:]
     script = capture.read_text()
     for line in ("#SBATCH --cpus-per-task=4", "#SBATCH --gpus-per-node=1", "#SBATCH --mem=32GB",
-                 "#SBATCH --time=600", "#SBATCH --partition=gpu", "#SBATCH --array=0-11%64",
+                 "#SBATCH --time=600", "#SBATCH --partition=gpu", "#SBATCH --array=0-11%12",
                  "#SBATCH --job-name=colaflow_offline"):
         assert line in script, script
     assert "-m submitit.core._submit" in script and str(tmp_path / "sw" / ".submitit") in script

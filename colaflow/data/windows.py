@@ -69,8 +69,15 @@ class WindowIndex:
     def __len__(self) -> int:
         return self.obs_idx.shape[0]
 
+    def to(self, device: torch.device | str) -> WindowIndex:
+        """Move the frames and indices to ``device`` (once, e.g. a GPU before training); returns self."""
+        self.frames = self.frames.to(device)
+        self.obs_idx, self.act_idx, self.pad = (t.to(device) for t in (self.obs_idx, self.act_idx, self.pad))
+        return self
+
     def get(self, index: torch.Tensor) -> TensorDict:
         """Windows at ``index`` as a batch: obs keys ``[B, To, ...]``, ``action_chunk``, ``action_is_pad``."""
+        index = index.to(self.obs_idx.device)
         out = TensorDict({}, batch_size=[index.numel()])
         oi = self.obs_idx[index]
         for k in self.obs_keys:

@@ -34,10 +34,10 @@ def global_camera(task: str) -> str | None:
     return getattr(importlib.import_module(where[0]), where[1], None) if where else None
 
 
-def _checkpoint_policy(checkpoint: str, env: Any) -> Any:
+def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None) -> Any:
     import colaflow
 
-    return colaflow.load_policy(checkpoint, env=env)
+    return colaflow.load_policy(checkpoint, env=env, device=device)
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -188,10 +188,12 @@ def evaluate_checkpoint(
     task: str | None = None,
     env_overrides: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
+    device: str | None = None,
     **kwargs: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``); results go to ``out_dir``
-    (default: ``eval/`` beside the checkpoint). ``kwargs`` go to `run_evaluation`."""
+    (default: ``eval/`` beside the checkpoint). The policy computes on ``device`` (auto, cpu,
+    cuda; default CPU) in every worker. ``kwargs`` go to `run_evaluation`."""
     import colaflow
     from colaflow.training.checkpoint import read_meta
 
@@ -209,7 +211,7 @@ def evaluate_checkpoint(
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,
-        policy_factory=functools.partial(_checkpoint_policy, ckpt),
+        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device),
         method=str(meta["method"]),
         seed=cfg.get("seed"),
         checkpoint=ckpt,

@@ -24,6 +24,18 @@ IGNORED_KEYS = frozenset(
 EVAL_KEYS = ("episodes", "seed0", "latency_calls", "video_episodes")
 """Evaluation settings a results file must share with the config (``eval.num_envs`` gives the same
 episodes, ``eval.progress`` only draws a bar)."""
+ADDED_KEYS = {"device": "cpu", "train.amp": False}
+"""Settings added after results files were first written, with the value that reproduces what runs
+did before the key existed: a results file without the key matches a config holding that value
+(``device=auto`` counts as ``cpu`` where torch sees no GPU)."""
+
+
+def _current(key: str, value: Any) -> Any:
+    if key == "device" and value == "auto":
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return value
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -52,6 +64,8 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
         if _ignored(key):
             continue
         a, b = fs.get(key, "<unset>"), fc.get(key, "<unset>")
+        if a == "<unset>" and key in ADDED_KEYS and _current(key, b) == ADDED_KEYS[key]:
+            continue
         if a != b:
             diffs.append(f"{key}: {a!r} -> {b!r}")
     return diffs

@@ -9,6 +9,7 @@ trains its flow on the frozen EMA VAE).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Mapping
@@ -39,6 +40,7 @@ class TrainConfig:
     grad_clip: float = 10.0
     checkpoint_every: int = 500
     log_every: int = 50
+    amp: bool = False  # bf16 autocast of the forward and loss (mixed precision; meant for device=cuda)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -65,6 +67,14 @@ class TrainConfig:
 
 class TrainingInterrupted(RuntimeError):
     """Raised by ``stop_after`` (tests and budgets) after a checkpoint was written."""
+
+
+def _autocast(method: PolicyMethod, amp: bool) -> contextlib.AbstractContextManager:
+    """bf16 autocast on the model's device when ``amp``, else nothing (the default, full precision)."""
+    if not amp:
+        return contextlib.nullcontext()
+    device = next(method.parameters()).device
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
 
 def _rng_state(gen: torch.Generator) -> dict[str, torch.Tensor]:
@@ -145,7 +155,8 @@ def fit(
         while step < total:
             idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
             batch = train_windows.get(idx)
-            losses = method.compute_loss(stage, batch)
+            with _autocast(method, cfg.amp):
+                losses = method.compute_loss(stage, batch)
             loss = sum(losses.values())
             if not torch.isfinite(loss):
                 bad = {k: float(v) for k, v in losses.items()}

@@ -11,6 +11,7 @@ defaults:
 task: metaworld/door-open-v3
 seed: 0
 threads: 1                 # torch intra-op threads (fixed, recorded in results; eval workers run 1 each)
+device: auto               # auto | cpu | cuda: training, evaluation and latency (auto: CUDA if torch sees a GPU)
 out: outputs/${method.id}/${task}/seed${seed}
 
 env:
@@ -37,6 +38,7 @@ train:
     flow: 1500
     main: 1500
   grad_clip: 10.0
+  amp: false               # bf16 mixed precision for training (for device=cuda)
   checkpoint_every: 500
   log_every: 50
   resume: true

@@ -11,6 +11,7 @@ task: null                 # default: the checkpoint's task (required for policy
 episodes: 50               # paper: 50 rollouts per task
 seed0: 0                   # episode i plays seed seed0 + i (demonstrations use 100000+)
 threads: 1                 # torch intra-op threads, fixed for rollouts and latency; recorded
+device: auto               # auto | cpu | cuda: where the policy computes (auto: CUDA if torch sees a GPU)
 out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
 
 env:                       # envs.EnvConfig overrides; null keeps the checkpoint's / the default
