@@ -8,12 +8,8 @@ from conftest import TASK, TINY_COLAFLOW, train_tiny
 from safetensors.torch import load_file
 
 from colaflow import keys
-from colaflow.data.dataset import DemoDataset
-from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats
 from colaflow.device import OnDevice, place, resolve_device
-from colaflow.modules.normalizer import MinMaxNormalizer
-from colaflow.policies.base import ShapeMeta
-from colaflow.policies.registry import build_method
+from colaflow.training.setup import build_run
 from colaflow.training.trainer import TrainConfig, fit
 
 CUDA = torch.cuda.is_available()
@@ -22,11 +18,8 @@ needs_cuda = pytest.mark.skipif(not CUDA, reason="no CUDA GPU on this machine (t
 
 def _method_and_windows(dataset):
     torch.manual_seed(0)
-    frames = DemoDataset(dataset).frames
-    method = build_method(TINY_COLAFLOW, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2),
-                          MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION])))
-    frames, extra = apply_frame_transforms(frames, method.frame_transforms())
-    return method, WindowIndex(frames, list(method.obs_keys) + extra, 2, 16)
+    run = build_run(TINY_COLAFLOW, dataset, n_obs_steps=2)
+    return run.method, run.train
 
 
 def _fit(dataset, ckpt, device="cpu", amp=False):
@@ -89,13 +82,13 @@ def test_training_on_cuda_keeps_data_and_model_there(tiny_dataset, tmp_path):
 
 @needs_cuda
 def test_cuda_policy_drives_a_cpu_env_and_latency_is_synchronised(tiny_dataset, tmp_path):
-    import colaflow
     import envs
+    from colaflow.api import load_policy, policy_env_kwargs
     from colaflow.eval.latency import measure_latency
 
     ckpt = train_tiny(tiny_dataset, tmp_path / "ckpt")
-    env = envs.make_env(**colaflow.policy_env_kwargs(ckpt))
-    policy = colaflow.load_policy(ckpt, env=env, device="cuda")
+    env = envs.make_env(**policy_env_kwargs(ckpt))
+    policy = load_policy(ckpt, env=env, device="cuda")
     td = env.rollout(10, policy)
     assert td.get(keys.ACTION).device.type == "cpu" and td.get(keys.ACTION).shape == (10, 4)
     obs = env.reset()

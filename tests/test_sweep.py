@@ -12,6 +12,7 @@ from datetime import datetime
 from pathlib import Path
 
 import pytest
+from conftest import load_script
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -147,10 +148,7 @@ def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_chang
     runs = expected_runs(sweep)
     assert sorted(runs) == sorted((m, t, 0) for t in tasks for m in methods)
 
-    sys.path.insert(0, str(ROOT / "recipes"))
-    from report import main as report_main
-
-    table = report_main([str(sweep)])
+    table = load_script("recipes/report.py").main([str(sweep)])
     md = (sweep / "report" / "report.md").read_text()
     # 4 finished runs, 12 expected: each (method, seed) seen x the 6 tasks of suite=quick
     assert "**PARTIAL**: 8 of 12 expected runs are missing" in md and "- dp3 | adroit/door | seed 0" in md
