@@ -4,13 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from colaflow.device import OnDevice, resolve_device
 from colaflow.io.checkpoint import check_compatible, load_checkpoint, read_meta
 from colaflow.policies.action_clip import ActionClip, with_action_clip
 from colaflow.policies.executor import ChunkExecutor
 
 
-def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None):
+def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
+                device: str | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
+
+    ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
+    it reads and writes CPU TensorDicts (``colaflow.device.OnDevice``), so the env stays as it is.
 
     With ``env`` the checkpoint's action size is checked against the env's action spec. The
     env must come from ``envs.make_env(task, n_obs_steps=...)`` with the checkpoint's
@@ -25,6 +30,10 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
     method, cfg, meta = load_checkpoint(checkpoint_dir)
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
+    dev = resolve_device(device)
+    if dev.type != "cpu":
+        method.to(dev)
+        chunk = OnDevice(chunk, dev)
     sm = method.shape_meta
     if env is not None:
         clip = ActionClip.from_spec(env.action_spec, count_steps=sm.n_action_steps)

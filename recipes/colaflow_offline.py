@@ -3,12 +3,15 @@
     python recipes/colaflow_offline.py                     # default task and CPU budget
     python recipes/colaflow_offline.py method=dp3          # any method of the project
     python recipes/colaflow_offline.py +preset=paper       # the paper's full protocol
+    python recipes/colaflow_offline.py -m hydra/launcher=submitit_local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
 
 Reads like a script, top to bottom: check every setting, lock the run folder, collect (if the
 dataset is absent) and check the dataset is this run's, build the windows and normaliser, build
 the method, train every stage (resumes from ``out/checkpoint`` when it is the same run), evaluate
 ``eval.episodes`` seeded episodes and write ``out/results.json`` with plots. A user error prints one
 line and exits 2 (docs/reliability.md).
+A run whose ``out/results.json`` exists and matches the config is skipped (``skip_finished``), so a
+sweep (``-m``, docs/benchmarks.md "Sweeps") resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from colaflow.data.dataset import check_dataset_for_run, dataset_state, load_demo_meta
+from colaflow.device import place, resolve_device
 from colaflow.errors import RunFolderError, report_user_errors
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.training.resume import check_resume
@@ -90,13 +94,30 @@ def check_checkpoint(cfg: DictConfig, ckpt: Path, run_cfg: dict, fingerprint: st
         print(note)
 
 
+def finished_run(cfg: DictConfig) -> dict | None:
+    """The results of this exact run if ``out/results.json`` already holds them (``skip_finished``)."""
+    from colaflow.eval.sweep import finished_results
+
+    if not cfg.get("skip_finished", False):
+        return None
+    doc = finished_results(cfg.out, OmegaConf.to_container(cfg, resolve=True))
+    if doc is not None:
+        print(f"[{cfg.method.id} | {cfg.task} | seed {cfg.seed}] finished: {Path(cfg.out) / 'results.json'} "
+              "matches this config; skipping (skip_finished=false redoes it)")
+    return doc
+
+
 def run(cfg: DictConfig) -> dict:
     validate_run_config(OmegaConf.to_container(cfg, resolve=True))  # before any folder is made
+    done = finished_run(cfg)
+    if done is not None:
+        return done
+    device = resolve_device(cfg.device)  # a bad device= fails here, before any work
     with RunFolderLock(cfg.out):
-        return _run(cfg)
+        return _run(cfg, device)
 
 
-def _run(cfg: DictConfig) -> dict:
+def _run(cfg: DictConfig, device) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)  # initial weights; the trainer seeds its own streams
     out = Path(cfg.out)
@@ -106,6 +127,7 @@ def _run(cfg: DictConfig) -> dict:
                    val_fraction=cfg.data.val_fraction, seed=cfg.seed)
     tr.meta["action_spec"] = action_bounds(cfg.task)
     tcfg = train_config(OmegaConf.to_container(cfg.train, resolve=True), cfg.seed)
+    place(device, tr.method, tr.train, tr.val)  # nothing moves on the CPU
     ckpt = out / "checkpoint"
     check_checkpoint(cfg, ckpt, run_cfg, tr.meta["dataset_fingerprint"], tuple(tr.method.stages), len(tr.train))
     probe = make_probe(cfg, tr.meta["modalities"], tr.val)
@@ -128,7 +150,7 @@ def _run(cfg: DictConfig) -> dict:
 
     results = evaluate_checkpoint(ckpt, episodes=cfg.eval.episodes, seed0=cfg.eval.seed0, num_envs=cfg.eval.num_envs,
                                   out_dir=out, video_episodes=cfg.eval.video_episodes,
-                                  latency_calls=cfg.eval.latency_calls, progress=cfg.eval.progress,
+                                  latency_calls=cfg.eval.latency_calls, progress=cfg.eval.progress, device=cfg.device,
                                   extra={"train_summary": summary, "train_s": train_s, "learning_curve": curve})
     total = time.perf_counter() - t_start
     agg = results["aggregated"]

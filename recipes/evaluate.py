@@ -62,7 +62,7 @@ def run(cfg: DictConfig) -> dict:
             "checkpoint=DIR is required (a folder written by training), or use policy=expert task=..."
         )
     out = cfg.out_dir or Path(cfg.checkpoint).resolve().parent / "eval"
-    return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, out_dir=out, task=cfg.task, **common))
+    return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, out_dir=out, task=cfg.task, device=cfg.device, **common))
 
 
 def log_results(cfg: DictConfig, out: str | Path, results: dict) -> dict:

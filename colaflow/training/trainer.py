@@ -9,6 +9,7 @@ trains its flow on the frozen EMA VAE).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import warnings
@@ -41,6 +42,7 @@ class TrainConfig:
     grad_clip: float = 10.0
     checkpoint_every: int = 500
     log_every: int = 50
+    amp: bool = False  # bf16 autocast of the forward and loss (mixed precision; meant for device=cuda)
     seed: int = 0
     ema_power: float | None = None  # None: constant ema_decay (paper); 0.75: warm-up EMA of the reference recipes
     ema_max: float = 0.9999
@@ -92,6 +94,14 @@ def lr_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig, total: int, start
 
 class TrainingInterrupted(RuntimeError):
     """Raised by ``stop_after`` (tests and budgets) after a checkpoint was written."""
+
+
+def _autocast(method: PolicyMethod, amp: bool) -> contextlib.AbstractContextManager:
+    """bf16 autocast on the model's device when ``amp``, else nothing (the default, full precision)."""
+    if not amp:
+        return contextlib.nullcontext()
+    device = next(method.parameters()).device
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
 
 def _rng_state(gen: torch.Generator) -> dict[str, torch.Tensor]:
@@ -199,7 +209,8 @@ def fit(
             t_step, c_step = clock(), time.process_time()
             idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
             batch = train_windows.get(idx)
-            losses = method.compute_loss(stage, batch)
+            with _autocast(method, cfg.amp):
+                losses = method.compute_loss(stage, batch)
             loss = sum(losses.values())
             if not torch.isfinite(loss):
                 bad = {k: float(v) for k, v in losses.items()}

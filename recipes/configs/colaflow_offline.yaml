@@ -1,14 +1,18 @@
 # The main job: python recipes/colaflow_offline.py  (collect demos if absent -> train -> evaluate)
 # Any method of the project: method=dp3 | flowpolicy | vqflow | colaflow_nowrist | ...
 # The paper's full protocol: +preset=paper
+# A sweep over a task suite (docs/benchmarks.md, "Sweeps"):
+#   python recipes/colaflow_offline.py -m hydra/launcher=submitit_local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
 defaults:
   - method: colaflow_nowrist   # the paper's simulation protocol uses no wrist camera (Table I); method=colaflow adds it
   - _self_
   - override hydra/job_logging: stdout   # no log file: hydra makes no folder before the settings are checked
+  - suite: null              # suite=quick | paper37 (recipes/configs/suite/): the tasks of a sweep, with their groups
 
 task: metaworld/door-open-v3
 seed: 0
 threads: 1                 # torch intra-op threads (fixed, recorded in results; eval workers run 1 each)
+device: auto               # auto | cpu | cuda: training, evaluation and latency (auto: CUDA if torch sees a GPU)
 out: outputs/${method.id}/${task}/seed${seed}
 logger: csv                # csv | tensorboard | wandb (offline) | none; files under ${out}/logs
 
@@ -36,6 +40,7 @@ train:
     flow: 1500
     main: 1500
   grad_clip: 10.0
+  amp: false               # bf16 mixed precision for training (for device=cuda)
   ema_power: 0.75          # warm-up EMA of the diffusion/flow reference recipes; null: constant ema_decay (paper)
   ema_max: 0.9999
   lr_schedule: cosine      # cosine with warm-up (reference recipes) | constant (paper)
@@ -60,9 +65,26 @@ eval:
   latency_calls: 50
   progress: true
 
+skip_finished: true         # a run whose out/results.json exists and matches this config is not redone (sweeps resume)
+
+sweep:                      # multirun (-m) only
+  dir: outputs/sweeps/${oc.select:suite.name,multirun}   # suite=... runs write out=<dir>/<method>/<task>/seed<seed>
+  max_parallel: 2           # runs at once (hydra's sweeper batches); null on a cluster (the launcher's array_parallelism limits)
+
+resources:                  # per run, read by hydra/launcher=local|slurm (recipes/configs/hydra/launcher/)
+  cpus: 1
+  gpus: 0
+  mem_gb: 8
+  timeout_min: 720
+
 hydra:
   run:
     dir: .                 # nothing is created before validation (docs/reliability.md); out= is locked by the run
+  sweep:
+    dir: ${sweep.dir}
+    subdir: ${method.id}/${task}/seed${seed}/hydra
+  sweeper:
+    max_batch_size: ${sweep.max_parallel}
   output_subdir: null
   job:
     chdir: false
