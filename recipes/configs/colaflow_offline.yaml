@@ -6,8 +6,8 @@
 defaults:
   - method: colaflow_nowrist   # the paper's simulation protocol uses no wrist camera (Table I); method=colaflow adds it
   - _self_
-  - override hydra/job_logging: stdout   # no log file: hydra makes no folder before the settings are checked
   - suite: null              # suite=quick | paper37 (recipes/configs/suite/): the tasks of a sweep, with their groups
+  - override hydra/job_logging: stdout   # no log file: hydra makes no folder before the settings are checked
 
 task: metaworld/door-open-v3
 seed: 0
@@ -45,7 +45,8 @@ train:
   ema_max: 0.9999
   lr_schedule: cosine      # cosine with warm-up (reference recipes) | constant (paper)
   warmup_steps: 100
-  stage_lr: {}             # per-stage learning rate, e.g. {latent: 1.0e-3}; unset stages use lr
+  stage_lr:                # per-stage learning rate; unset stages use lr (docs/flow_diagnosis.md)
+    flow: 5.0e-4           # the latent flow's stage (CoLA-Flow, VQ-Flow): 5x lr learned 3-6x faster
   budget_s: null           # training-time budget over all stages (equal-time comparisons; probes excluded)
   budget_clock: wall       # wall | cpu (process CPU seconds: fair on a machine other jobs share, threads=1)
   curve:                   # learning curve: EMA weights probed during the last stage

@@ -10,6 +10,7 @@ train:
   ema_power: null          # the paper's constant EMA 0.95 (ema_decay) and constant learning rate
   lr_schedule: constant
   warmup_steps: 0
+  stage_lr: {}             # the paper's one learning rate (lr) for every stage
 data:
   episodes: 30
 eval:
