@@ -67,7 +67,7 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     _int(cfg, "seed", 0)
     _int(cfg, "threads", 1)
     _int(cfg, "env.n_obs_steps", 1)
-    _int(cfg, "env.episode_len", 1)
+    _int(cfg, "env.episode_len", 1, optional=True, hint=", or null for the task's default")
     episodes = _int(cfg, "data.episodes", 1, hint=" (demonstrations to collect and train on)")
     _int(cfg, "data.seed0", 0)
     _int(cfg, "data.max_attempts", episodes, optional=True, hint=" (at least data.episodes), or null for the default")
