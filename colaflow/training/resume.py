@@ -20,9 +20,11 @@ from colaflow.errors import ColaflowError
 from colaflow.io.checkpoint import read_config, read_meta
 
 NOT_COMPARED = ("out", "threads", "eval", "hydra", "train.resume", "train.checkpoint_every", "train.log_every",
-                "train.curve", "data.dir", "data.overwrite", "data.max_attempts", "data.seed0", "data.episodes")
+                "train.curve", "data.dir", "data.overwrite", "data.max_attempts", "data.seed0", "data.episodes",
+                "logger", "device", "suite", "sweep", "resources", "skip_finished")
 """Settings that do not change what training computes (the dataset itself is compared by fingerprint;
-``train.curve`` only probes the EMA weights)."""
+``train.curve`` only probes the EMA weights; logger, device and the sweep bookkeeping say where and how
+a run is written or scheduled)."""
 BUDGET = ("train.steps", "train.epochs", "train.default_epochs", "train.budget_s", "train.budget_clock")
 """Settings that set the budget of each stage; step budgets are compared as per-stage step counts, a
 time budget (``budget_s``) may change freely (the run stops where the time runs out)."""

@@ -122,13 +122,24 @@ def _save(ckpt_dir, method, run_cfg, meta, ema: ParamEMA, opt, gen, progress_inf
 
 def _run_probe(probe, ema: ParamEMA, method: PolicyMethod, logger, stage: str, step: int, global_step: int,
                train_s: float) -> None:
-    """One learning-curve point on the EMA weights (what a checkpoint of this moment would hold)."""
+    """One learning-curve point on the EMA weights (what a checkpoint of this moment would hold).
+
+    The probe's episodes reseed torch, numpy and ``random``; their states are restored afterwards, so a
+    run with a learning curve trains exactly as the same run without one."""
+    import random
+
+    import numpy as np
+
+    rng = (torch.get_rng_state(), np.random.get_state(), random.getstate())
     ema.swap()
     try:
         point = probe(method, stage, step, global_step, train_s)
     finally:
         ema.swap()
         method.train()
+        torch.set_rng_state(rng[0])
+        np.random.set_state(rng[1])
+        random.setstate(rng[2])
     if logger is not None:
         for k in ("success_rate", "val_chunk_mse"):
             if k in point:
