@@ -160,3 +160,32 @@ def test_default_and_paper_configs_compose_to_their_flows():
     assert (paper["objective"], paper["normalize_point_cloud"], paper["film_zero_init"]) == ("consistency", False, True)
     assert default["wrist"] is False and paper["wrist"] is False
     assert compose_method_config("vqflow", configs)["objective"] == "flow_matching"  # VQ-Flow: same flow
+
+
+def test_a_learning_curve_does_not_change_what_training_computes(tiny_dataset, tmp_path):
+    """Probe episodes reseed the global RNGs; the trainer restores them, so the weights are identical."""
+    import functools
+
+    from conftest import TASK, TINY_COLAFLOW
+
+    import envs
+    from colaflow.eval.curves import CurveProbe
+    from colaflow.training.setup import build_run
+    from colaflow.training.trainer import TrainConfig, fit
+
+    cfg = {**TINY_COLAFLOW, "objective": "flow_matching"}
+    weights = []
+    for i, with_probe in enumerate((False, True)):
+        torch.manual_seed(0)
+        tr = build_run(cfg, tiny_dataset, n_obs_steps=2)
+        env_fn = functools.partial(envs.make_env, TASK, n_obs_steps=2, modalities=("point_cloud",), episode_len=10)
+        probe = CurveProbe(env_fn, [3], "any", None, every_steps=2) if with_probe else None
+        run_cfg = {"task": TASK, "method": cfg, "seed": 0, "env": {"n_obs_steps": 2}}
+        try:
+            fit(tr.method, tr.train, TrainConfig(steps={"latent": 2, "flow": 4}, batch_size=4), tmp_path / f"c{i}",
+                run_cfg, {"modalities": ["point_cloud"]}, progress=False, probe=probe)
+        finally:
+            if probe is not None:
+                probe.close()
+        weights.append({k: v.clone() for k, v in tr.method.state_dict().items()})
+    assert probe.points and all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
