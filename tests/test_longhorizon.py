@@ -8,6 +8,7 @@ from torchrl.envs.utils import check_env_specs
 import envs
 from colaflow import keys
 from colaflow.eval import evaluate
+from colaflow.eval.results import build_results
 from colaflow.eval.runner import step_limit
 from envs.experts.multi_pick_place import parse
 from envs.multi_pick_place import MIN_SEPARATION, N_OBJECTS
@@ -99,7 +100,7 @@ def test_evaluation_reports_objects_placed():
         latency_warmup=0,
         pcd_steps=1,
     )
-    doc = result.to_json(method="expert", task=TASK, seed=None, checkpoint=None)
+    doc = build_results(result, method="expert", task=TASK, seed=None, checkpoint=None)
     ep = doc["per_episode"][0]
     assert ep["objects_placed"] == doc["aggregated"]["objects_placed_mean"] >= 1
     assert not ep["success"] and ep["protective_stop"] is None and ep["perturbation"] is None

@@ -7,6 +7,7 @@ import torch
 import envs
 from colaflow import keys
 from colaflow.eval import evaluate
+from colaflow.eval.results import build_results
 from envs.multi_pick_place import ACTION_SCALE
 from envs.protective_stop import FRANKA_MAX_ACCELERATION, commanded_kinematics
 
@@ -51,7 +52,7 @@ def test_alternating_command_is_stopped_and_counted_apart_from_failures():
         assert stop["quantity"] == "acceleration" and stop["value"] > FRANKA_MAX_ACCELERATION
     agg = result.aggregated()
     assert agg["protective_stops"] == 2 and agg["failures_other"] == 0
-    doc = result.to_json(method="alternating", task=TASK, seed=None, checkpoint=None)
+    doc = build_results(result, method="alternating", task=TASK, seed=None, checkpoint=None)
     assert doc["per_episode"][0]["protective_stop"]["limit"] == FRANKA_MAX_ACCELERATION
 
 
