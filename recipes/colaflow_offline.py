@@ -30,7 +30,7 @@ from colaflow.errors import RunFolderError, report_user_errors
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.training.resume import check_resume
 from colaflow.training.run_config import validate_run_config
-from colaflow.training.run_folder import RunFolderLock
+from colaflow.training.run_folder import MARKER, RunFolderLock
 from colaflow.training.setup import build_run
 from colaflow.training.trainer import TrainConfig, fit
 from envs.collect import collect
@@ -98,9 +98,14 @@ def finished_run(cfg: DictConfig) -> dict | None:
     """The results of this exact run if ``out/results.json`` already holds them (``skip_finished``)."""
     from colaflow.eval.sweep import finished_results
 
-    if not cfg.get("skip_finished", False):
-        return None
-    doc = finished_results(cfg.out, OmegaConf.to_container(cfg, resolve=True))
+    if not cfg.get("skip_finished", False) or not (Path(cfg.out) / MARKER).exists():
+        return None  # only a run folder this project made can hold a finished run (foreign files are refused)
+    try:
+        doc = finished_results(cfg.out, OmegaConf.to_container(cfg, resolve=True))
+    except FileExistsError:
+        if (Path(cfg.out) / "checkpoint").exists():
+            return None  # another configuration: the resume check names what differs and what to do
+        raise
     if doc is not None:
         print(f"[{cfg.method.id} | {cfg.task} | seed {cfg.seed}] finished: {Path(cfg.out) / 'results.json'} "
               "matches this config; skipping (skip_finished=false redoes it)")

@@ -55,7 +55,7 @@ def test_mixed_precision_changes_the_arithmetic_but_trains(tiny_dataset, tmp_pat
     a, a2, b = (load_file(str(tmp_path / d / "model.safetensors")) for d in ("fp32", "fp32b", "bf16"))
     assert all(torch.equal(a[k], a2[k]) for k in a)  # the default path is deterministic ...
     assert any(not torch.equal(a[k], b[k]) for k in a)  # ... and bf16 autocast really ran
-    losses = [k for k in full if not k.endswith("samples_per_s")]
+    losses = [k for k in full if not k.endswith("samples_per_s") and k not in ("train_cpu_s", "train_s")]  # timings vary
     assert losses and all(full[k] == again[k] for k in losses)
     assert all(torch.isfinite(v).all() for v in b.values())
     assert all(abs(mixed[k] - full[k]) < 0.5 * abs(full[k]) + 1e-3 for k in losses)  # close: bf16, not garbage

@@ -24,7 +24,8 @@ def recording(tmp_path_factory):
     finally:
         robot.close()
     k = frame.camera.intrinsics
-    raw = np.round(frame.depth / 0.001).astype(np.uint16)
+    units = np.round(frame.depth / 0.001)
+    raw = np.where(units <= np.iinfo(np.uint16).max, units, 0).astype(np.uint16)  # beyond z16's 65.5 m: no reading
     raw[10:20, 30:60] = 0  # a patch the camera could not see
     path = tmp_path_factory.mktemp("rs") / "capture.npz"
     np.savez(path, depth=raw, color_bgr=frame.rgb[..., ::-1], fx=k[0, 0], fy=k[1, 1], ppx=k[0, 2], ppy=k[1, 2],

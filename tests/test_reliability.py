@@ -248,7 +248,7 @@ def test_bad_settings_stop_the_main_job_before_any_work(tiny_dataset, tmp_path):
                      ("eval.video_episodes=3", "exceeds eval.episodes=1"),
                      ("data.val_fraction=1.5", "data.val_fraction=1.5"),
                      ("train.lr=-1", "train.lr=-1"),
-                     ("+method.variant_of=nosuch", "unknown method 'nosuch'"),
+                     ("method.variant_of=nosuch", "unknown method 'nosuch'"),
                      ("threads=0", "threads=0")]:
         with pytest.raises(ConfigError, match=msg):
             run(main_cfg(out, tiny_dataset, bad))

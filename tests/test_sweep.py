@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 import envs
 from colaflow.eval.results import REQUIRED_AGGREGATED, SCHEMA_VERSION, group_table, seed_group_stats
 from colaflow.eval.sweep import config_differences, expected_runs, finished_results, sweep_jobs
+from colaflow.training.run_folder import MARKER
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "recipes" / "configs"
@@ -136,6 +137,7 @@ def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_chang
         cfg = _compose([*common, f"task={t}", f"method={m}", "seed=0"])
         Path(cfg.out).mkdir(parents=True)
         (Path(cfg.out) / "results.json").write_text(json.dumps(_results_doc(cfg, success=10.0 * i)))
+        (Path(cfg.out) / MARKER).write_text(json.dumps({"format": "colaflow-run", "version": 1}))  # as a run leaves it
     cmd = ["recipes/colaflow_offline.py", "-m", "hydra/launcher=submitit_local", *common,
            f"task={','.join(tasks)}", f"method={','.join(methods)}", "seed=0"]
     proc = _run(cmd, timeout=400)

@@ -39,7 +39,7 @@ def check_not_foreign(folder: str | Path) -> None:
         return
     if not folder.is_dir():
         raise RunFolderError(f"out={folder} is a file, not a folder; choose another out=")
-    entries = sorted(p.name for p in folder.iterdir() if p.name != LOCK)
+    entries = sorted(p.name for p in folder.iterdir() if p.name not in (LOCK, "hydra"))  # hydra: a multirun job's own folder
     if entries and not _is_colaflow_folder(folder):
         shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
         raise RunFolderError(

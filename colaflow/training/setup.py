@@ -48,6 +48,8 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
         n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
         n_obs_steps=n_obs_steps,
     )
+    if method_cfg.get("normalize_point_cloud") and keys.POINT_CLOUD not in frames.keys():
+        check_dataset_keys(root, dataset.meta, [keys.POINT_CLOUD])  # the cloud's bounds come from the dataset
     stat_keys = [k for k in (keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD) if k in frames.keys()]
     method = build_method(method_cfg, shape_meta, MinMaxNormalizer(minmax_stats(frames, stat_keys)))
     obs_keys = list(method.obs_keys)
