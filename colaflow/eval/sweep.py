@@ -14,6 +14,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from colaflow.config_tree import flatten, under
 from colaflow.eval.results import load_results
 
 IGNORED_KEYS = frozenset(
@@ -38,19 +39,9 @@ def _current(key: str, value: Any) -> Any:
     return value
 
 
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    flat: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping) and v:
-            flat.update(_flatten(v, key + "."))
-        else:
-            flat[key] = v
-    return flat
-
 
 def _ignored(key: str) -> bool:
-    return any(key == k or key.startswith(k + ".") for k in IGNORED_KEYS)
+    return under(key, IGNORED_KEYS)
 
 
 def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
@@ -59,7 +50,7 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
     saved, current = dict(saved), dict(current)
     s_eval, c_eval = saved.pop("eval", {}) or {}, current.pop("eval", {}) or {}
     diffs = [f"eval.{k}: {s_eval.get(k)!r} -> {c_eval.get(k)!r}" for k in EVAL_KEYS if s_eval.get(k) != c_eval.get(k)]
-    fs, fc = _flatten(saved), _flatten(current)
+    fs, fc = flatten(saved), flatten(current)
     for key in sorted(set(fs) | set(fc)):
         if _ignored(key):
             continue

@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from colaflow.config_tree import flatten, under
 from colaflow.errors import ColaflowError
 from colaflow.io.checkpoint import read_config, read_meta
 
@@ -34,24 +35,14 @@ class ResumeError(ColaflowError):
     """The checkpoint in ``out=`` belongs to another run; the message names the differences."""
 
 
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping) and v:
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
 
 def _skipped(key: str) -> bool:
-    return any(key == p or key.startswith(p + ".") for p in NOT_COMPARED + BUDGET)
+    return under(key, NOT_COMPARED + BUDGET)
 
 
 def config_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     """``key: old -> new`` for every compared setting that differs."""
-    a, b = _flatten(old), _flatten(new)
+    a, b = flatten(old), flatten(new)
     return [f"{k}: {a.get(k, '<unset>')!r} -> {b.get(k, '<unset>')!r}"
             for k in sorted(set(a) | set(b)) if not _skipped(k) and a.get(k) != b.get(k)]
 
