@@ -26,6 +26,7 @@ from colaflow.eval.plots import plot_group_bars, plot_report
 from colaflow.eval.results import (
     GROUP_NAMES,
     benchmark_of,
+    common_runs,
     group_stats,
     group_table,
     load_results,
@@ -92,6 +93,17 @@ def expected(docs: Sequence[Mapping[str, Any]], sweeps: Sequence[Path],
     return list(dict.fromkeys(runs))
 
 
+def _like_for_like(docs: Sequence[Mapping[str, Any]], baseline: str) -> str:
+    """Table II over the (task, seed) pairs that every method finished, when that is a strict subset."""
+    common = common_runs(list(docs))
+    if not common or len(common) == len(docs) or len({d["method"] for d in docs}) < 2:
+        return ""
+    pairs = sorted({(d["task"], d["seed"]) for d in common}, key=str)
+    listed = ", ".join(f"{t} (seed {s})" for t, s in pairs)
+    return (f"## Table II on the runs every method finished (like-for-like, PARTIAL)\n\n"
+            f"{len(pairs)} task/seed pairs: {listed}.\n\n{paper_table(common, baseline=baseline)}")
+
+
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", nargs="+", help="results.json files, folders holding one, or sweep folders")
@@ -126,6 +138,7 @@ def main(argv: list[str] | None = None) -> str:
         f"## Table II (the paper's layout){tag}\n\nSuccess (%) per benchmark: per training seed the mean over "
         "its tasks, then mean ± std over seeds; Avg. averages the benchmarks; Avg. Time is the mean "
         f"per-run median chunk-policy latency; Δ against {args.baseline}.\n\n{table}",
+        _like_for_like(docs, args.baseline) if missing else "",
         f"## Success per suite group{tag}\n\nMetaWorld grouped as DP3 groups it; mean ± std over seeds "
         f"(tasks per group in brackets).\n\n{group_table(docs, groups_present)}",
         f"## Smoothness per suite group{tag}\n\n{group_table(docs, groups_present, 'smoothness_mean', '.4f')}"

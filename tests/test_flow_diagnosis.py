@@ -189,3 +189,27 @@ def test_a_learning_curve_does_not_change_what_training_computes(tiny_dataset, t
                 probe.close()
         weights.append({k: v.clone() for k, v in tr.method.state_dict().items()})
     assert probe.points and all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_paper_preset_trains_150_epochs_at_one_learning_rate():
+    """``+preset=paper`` replaces the default's step counts and per-stage learning rates: a ``{}`` in the
+    preset would merge into them and silently keep the CPU budget (the bug this guards)."""
+    from conftest import ROOT
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from colaflow.training.trainer import TrainConfig
+
+    def train_cfg(overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
+            train = OmegaConf.to_container(compose("colaflow_offline", overrides=overrides).train, resolve=True)
+        return TrainConfig(**{k: v for k, v in train.items() if k not in ("resume", "curve")})
+
+    default, paper = train_cfg([]), train_cfg(["+preset=paper"])
+    n_windows = 960  # 150 epochs of 960 windows at batch 96 = 1 500 steps
+    assert default.stage_steps("latent", n_windows) == 4000
+    for stage in ("latent", "flow", "main"):
+        assert paper.stage_steps(stage, n_windows) == 1500
+        assert (paper.stage_lr.get(stage) or paper.lr) == 1e-4
+    assert (default.stage_lr.get("flow"), default.stage_lr.get("latent")) == (5e-4, 1e-3)
+    assert (paper.ema_power, paper.ema_decay, paper.lr_schedule) == (None, 0.95, "constant")

@@ -17,7 +17,13 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import envs
-from colaflow.eval.results import REQUIRED_AGGREGATED, SCHEMA_VERSION, group_table, seed_group_stats
+from colaflow.eval.results import (
+    REQUIRED_AGGREGATED,
+    SCHEMA_VERSION,
+    common_runs,
+    group_table,
+    seed_group_stats,
+)
 from colaflow.eval.sweep import config_differences, expected_runs, finished_results, sweep_jobs
 from colaflow.training.run_folder import MARKER
 
@@ -213,3 +219,13 @@ def test_group_table_is_the_mean_over_tasks_per_seed_then_over_seeds():
     stats = seed_group_stats(docs, {"g1": ["x", "y"], "g2": ["z"]})
     assert stats["a"]["g1"] == (30.0, 10.0, 2) and stats["a"]["g2"] == (90.0, 0.0, 1)
     assert group_table(docs, {"g1": ["x", "y"], "g2": ["z"]}).splitlines()[2] == "| a | 30.0 ± 10.0 | 90.0 | 2 |"
+
+
+def test_like_for_like_keeps_only_the_task_seed_pairs_every_method_finished():
+    def doc(m, t, s, v):
+        return {"method": m, "task": t, "seed": s, "aggregated": {"pc_success": v}}
+
+    docs = [doc("a", "x", 0, 10.0), doc("b", "x", 0, 20.0), doc("a", "y", 0, 90.0), doc("b", "x", 1, 50.0)]
+    common = common_runs(docs)
+    assert sorted((d["method"], d["task"], d["seed"]) for d in common) == [("a", "x", 0), ("b", "x", 0)]
+    assert common_runs(docs[:2]) == docs[:2]

@@ -233,6 +233,16 @@ def _check_unique(docs: list[Mapping[str, Any]]) -> None:
         seen.add(key)
 
 
+def common_runs(docs: list[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The runs whose (task, seed) every method present has finished: the like-for-like subset of a
+    partial sweep (averages over different task sets are not comparable)."""
+    methods = {d["method"] for d in docs}
+    done: dict[tuple[str, Any], set[str]] = {}
+    for d in docs:
+        done.setdefault((d["task"], d["seed"]), set()).add(d["method"])
+    return [d for d in docs if done[(d["task"], d["seed"])] == methods]
+
+
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
     v = [x for x in values if x is not None]
     if not v:

@@ -47,6 +47,7 @@ train:
   warmup_steps: 100
   stage_lr:                # per-stage learning rate; unset stages use lr (docs/flow_diagnosis.md)
     flow: 5.0e-4           # the latent flow's stage (CoLA-Flow, VQ-Flow): 5x lr learned 3-6x faster
+    latent: 1.0e-3         # the action VAE (also RDP's): Adroit's latent replay 0 % -> 67 %, assembly 83 -> 100 %
   budget_s: null           # training-time budget over all stages (equal-time comparisons; probes excluded)
   budget_clock: wall       # wall | cpu (process CPU seconds: fair on a machine other jobs share, threads=1)
   curve:                   # learning curve: EMA weights probed during the last stage

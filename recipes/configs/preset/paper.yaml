@@ -5,12 +5,17 @@
 env:
   n_obs_steps: 12
 train:
-  steps: {}
+  steps:                   # null: the stage trains default_epochs (a {} would merge into, not replace, the default steps)
+    latent: null
+    flow: null
+    main: null
   default_epochs: 150
   ema_power: null          # the paper's constant EMA 0.95 (ema_decay) and constant learning rate
   lr_schedule: constant
   warmup_steps: 0
-  stage_lr: {}             # the paper's one learning rate (lr) for every stage
+  stage_lr:                # null: the paper's one learning rate (lr) for every stage
+    flow: null
+    latent: null
 data:
   episodes: 30
 eval:
