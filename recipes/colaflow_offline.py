@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from colaflow.data.dataset import check_dataset_for_run, dataset_state, load_demo_meta
 from colaflow.device import place, resolve_device
 from colaflow.errors import RunFolderError, report_user_errors
+from colaflow.eval.config import EvalConfig
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.training.resume import check_resume
 from colaflow.training.run_config import validate_run_config
@@ -114,15 +115,16 @@ def finished_run(cfg: DictConfig) -> dict | None:
 
 def run(cfg: DictConfig) -> dict:
     validate_run_config(OmegaConf.to_container(cfg, resolve=True))  # before any folder is made
+    eval_cfg = EvalConfig.from_dict(cfg.eval)
     done = finished_run(cfg)
     if done is not None:
         return done
     device = resolve_device(cfg.device)  # a bad device= fails here, before any work
     with RunFolderLock(cfg.out):
-        return _run(cfg, device)
+        return _run(cfg, device, eval_cfg)
 
 
-def _run(cfg: DictConfig, device) -> dict:
+def _run(cfg: DictConfig, device, eval_cfg: EvalConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)  # initial weights; the trainer seeds its own streams
     out = Path(cfg.out)
@@ -153,9 +155,7 @@ def _run(cfg: DictConfig, device) -> dict:
 
     from colaflow.eval.recipe import evaluate_checkpoint
 
-    results = evaluate_checkpoint(ckpt, episodes=cfg.eval.episodes, seed0=cfg.eval.seed0, num_envs=cfg.eval.num_envs,
-                                  out_dir=out, video_episodes=cfg.eval.video_episodes,
-                                  latency_calls=cfg.eval.latency_calls, progress=cfg.eval.progress, device=cfg.device,
+    results = evaluate_checkpoint(ckpt, eval_cfg, out_dir=out, device=cfg.device,
                                   extra={"train_summary": summary, "train_s": train_s, "learning_curve": curve})
     total = time.perf_counter() - t_start
     agg = results["aggregated"]

@@ -17,6 +17,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from colaflow.errors import ConfigError, report_user_errors
+from colaflow.eval.config import EvalConfig
 from colaflow.eval.recipe import evaluate_checkpoint, evaluate_expert
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.training.run_config import check_task
@@ -26,24 +27,8 @@ def run(cfg: DictConfig) -> dict:
     if cfg.episodes < 1:
         raise ConfigError(f"episodes={cfg.episodes}: an evaluation needs at least one episode")
     torch.set_num_threads(int(cfg.threads))
-    e = cfg.eval
+    settings = EvalConfig.from_dict(cfg.eval, episodes=cfg.episodes, seed0=cfg.seed0, threads=cfg.threads)
     env_overrides = {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items() if v is not None}
-    common = dict(
-        episodes=int(cfg.episodes),
-        seed0=int(cfg.seed0),
-        num_envs=int(e.num_envs),
-        threads=int(cfg.threads),
-        latency_calls=int(e.latency_calls),
-        latency_warmup=int(e.latency_warmup),
-        pcd_steps=int(e.pcd_steps),
-        video_episodes=int(e.video_episodes),
-        video_camera=e.video_camera,
-        video_size=tuple(e.video_size),
-        success_mode=e.success_mode,
-        plots=bool(e.plots),
-        progress=bool(e.progress),
-        env_overrides=env_overrides,
-    )
     if cfg.task is not None:
         check_task(cfg.task)
     if cfg.policy == "expert":
@@ -51,7 +36,8 @@ def run(cfg: DictConfig) -> dict:
             raise ConfigError("policy=expert needs task=..., e.g. task=metaworld/door-open-v3")
         out = cfg.out_dir or Path("outputs/eval/expert") / cfg.task
         return log_results(cfg, out, evaluate_expert(
-            cfg.task, out_dir=out, config=OmegaConf.to_container(cfg, resolve=True), **common
+            cfg.task, settings, out_dir=out, env_overrides=env_overrides,
+            config=OmegaConf.to_container(cfg, resolve=True),
         ))
     if cfg.policy != "checkpoint":
         raise ConfigError(
@@ -62,7 +48,8 @@ def run(cfg: DictConfig) -> dict:
             "checkpoint=DIR is required (a folder written by training), or use policy=expert task=..."
         )
     out = cfg.out_dir or Path(cfg.checkpoint).resolve().parent / "eval"
-    return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, out_dir=out, task=cfg.task, device=cfg.device, **common))
+    return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, settings, out_dir=out, task=cfg.task,
+                                                     env_overrides=env_overrides, device=cfg.device))
 
 
 def log_results(cfg: DictConfig, out: str | Path, results: dict) -> dict:

@@ -107,6 +107,7 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     from colaflow import keys
     from colaflow.data.dataset import DemoDataset
     from colaflow.data.windows import WindowIndex, minmax_stats
+    from colaflow.eval.config import EvalConfig
     from colaflow.eval.recipe import evaluate_checkpoint
     from colaflow.modules.normalizer import MinMaxNormalizer
     from colaflow.policies.base import ShapeMeta
@@ -130,11 +131,8 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     )
     doc = evaluate_checkpoint(
         ckpt,
-        episodes=2,
+        EvalConfig(episodes=2, latency_calls=3, pcd_steps=3, progress=False),
         env_overrides={"episode_len": 16},
-        latency_calls=3,
-        pcd_steps=3,
-        progress=False,
         verbose=False,
         extra={"train_s": 1.5},
     )

@@ -10,12 +10,13 @@ from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 import envs
 from colaflow import keys
-from colaflow.eval import evaluate
+from colaflow.eval import EvalConfig, evaluate
 from colaflow.eval.runner import latency_target, needs_batch_dim
 from colaflow.eval.video import write_video
 
 TASK = "metaworld/reach-v3"
 EPISODE_LEN = 40
+QUIET = EvalConfig(progress=False)
 
 
 def state_env():
@@ -79,7 +80,7 @@ def no_success_env():
 
 def test_expert_rollouts_record_success_actions_latency_and_smoothness():
     res = evaluate(
-        state_env, policy_factory=expert_factory, seeds=[0, 1, 2], progress=False, latency_calls=20
+        state_env, policy_factory=expert_factory, seeds=[0, 1, 2], config=EvalConfig(progress=False, latency_calls=20)
     )
     assert [e.seed for e in res.episodes] == [0, 1, 2]
     for e in res.episodes:
@@ -98,28 +99,28 @@ def test_expert_rollouts_record_success_actions_latency_and_smoothness():
     assert res.pcd_latency is None  # state-only env: no point-cloud transforms
     assert res.rollout_latency["n_calls"] == sum(e.steps for e in res.episodes) - 10
     # an episode is a function of its seed
-    again = evaluate(state_env, policy_factory=expert_factory, seeds=[1], progress=False, latency_calls=1)
+    again = evaluate(state_env, policy_factory=expert_factory, seeds=[1], config=EvalConfig(progress=False, latency_calls=1))
     np.testing.assert_array_equal(again.episodes[0].actions, res.episodes[1].actions)
 
 
 def test_chunk_executor_is_called_at_batch_one_and_replans_every_eight_steps():
     policy = MultiStepActorWrapper(ChunkModel(), n_steps=16, replan_interval=8)
     assert needs_batch_dim(policy) and isinstance(latency_target(policy), ChunkModel)
-    res = evaluate(state_env, policy, seeds=[3, 4], progress=False, latency_calls=5, latency_warmup=2)
+    res = evaluate(state_env, policy, seeds=[3, 4], config=EvalConfig(progress=False, latency_calls=5, latency_warmup=2))
     e = res.episodes[0]
     assert res.settings["policy_batched"] and res.settings["latency_target"] == "ChunkModel"
     assert len(e.chunk_latency_ms) == -(-e.steps // 8)  # one chunk call per 8 executed steps
     assert res.latency["n_calls"] == 5 and res.latency["warmup"] == 2
     # the policy's own generator is restarted per episode: seed 4 alone plays as it did after seed 3
-    alone = evaluate(state_env, policy, seeds=[4], progress=False, latency_calls=1)
+    alone = evaluate(state_env, policy, seeds=[4], config=EvalConfig(progress=False, latency_calls=1))
     np.testing.assert_array_equal(alone.episodes[0].actions, res.episodes[1].actions)
 
 
 def test_parallel_workers_reproduce_the_serial_episodes_of_a_stochastic_policy():
     seeds = [0, 1, 2]
-    kw = dict(policy_factory=noisy_factory, seeds=seeds, progress=False, latency_calls=2)
-    serial = evaluate(state_env, num_envs=1, **kw)
-    parallel = evaluate(state_env, num_envs=2, **kw)
+    cfg = EvalConfig(progress=False, latency_calls=2)
+    serial = evaluate(state_env, policy_factory=noisy_factory, seeds=seeds, config=cfg.replace(num_envs=1))
+    parallel = evaluate(state_env, policy_factory=noisy_factory, seeds=seeds, config=cfg.replace(num_envs=2))
     assert [e.seed for e in parallel.episodes] == seeds
     assert [e.success for e in parallel.episodes] == [e.success for e in serial.episodes]
     for a, b in zip(serial.episodes, parallel.episodes, strict=True):
@@ -134,7 +135,7 @@ def test_point_cloud_preprocessing_is_timed_separately():
         return envs.make_env(TASK, config=envs.EnvConfig(modalities=("point_cloud",), episode_len=12))
 
     res = evaluate(
-        pc_env, policy_factory=expert_factory, seeds=[0], progress=False, latency_calls=2, pcd_steps=4
+        pc_env, policy_factory=expert_factory, seeds=[0], config=EvalConfig(progress=False, latency_calls=2, pcd_steps=4)
     )
     assert res.pcd_latency["transforms"] == ["DepthToPointCloud"] and res.pcd_latency["n_calls"] == 4
     assert res.pcd_latency["median_ms"] > 0
@@ -146,11 +147,7 @@ def test_video_frames_from_a_render_and_written_to_a_file(tmp_path):
         state_env,
         policy_factory=expert_factory,
         seeds=[0, 1],
-        record_video=1,
-        video_camera="corner2",
-        video_size=(64, 64),
-        progress=False,
-        latency_calls=1,
+        config=EvalConfig(video_episodes=1, video_camera="corner2", video_size=(64, 64), progress=False, latency_calls=1),
     )
     first, second = res.episodes
     assert first.frames.shape == (first.steps + 1, 64, 64, 3) and first.frames.dtype == np.uint8
@@ -164,15 +161,15 @@ def test_video_frames_from_a_render_and_written_to_a_file(tmp_path):
 
 def test_video_without_pixels_or_camera_names_the_cameras():
     with pytest.raises(ValueError, match="corner2"):
-        evaluate(state_env, policy_factory=expert_factory, seeds=[0], record_video=1, progress=False)
+        evaluate(state_env, policy_factory=expert_factory, seeds=[0], config=EvalConfig(video_episodes=1, progress=False))
 
 
 def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="at least one seed"):
-        evaluate(state_env, policy_factory=expert_factory, seeds=[], progress=False)
+        evaluate(state_env, policy_factory=expert_factory, seeds=[], config=QUIET)
     with pytest.raises(KeyError, match="never reports 'success'"):
-        evaluate(no_success_env, policy_factory=expert_factory, seeds=[0], progress=False)
+        evaluate(no_success_env, policy_factory=expert_factory, seeds=[0], config=QUIET)
     with pytest.raises(ValueError, match=r"shape \(3,\), but the env expects \(4,\)"):
-        evaluate(state_env, WrongShape(), seeds=[0], progress=False)
+        evaluate(state_env, WrongShape(), seeds=[0], config=QUIET)
     with pytest.raises(ValueError, match="exactly one of policy"):
-        evaluate(state_env, seeds=[0], progress=False)
+        evaluate(state_env, seeds=[0], config=QUIET)

@@ -7,7 +7,7 @@ from torchrl.envs.utils import check_env_specs
 
 import envs
 from colaflow import keys
-from colaflow.eval import evaluate
+from colaflow.eval import EvalConfig, evaluate
 from colaflow.eval.results import build_results
 from colaflow.eval.runner import step_limit
 from envs.experts.multi_pick_place import parse
@@ -95,10 +95,7 @@ def test_evaluation_reports_objects_placed():
         lambda: state_env(episode_len=250),
         policy_factory=lambda env: envs.make_expert(TASK, env),
         seeds=[0],
-        progress=False,
-        latency_calls=2,
-        latency_warmup=0,
-        pcd_steps=1,
+        config=EvalConfig(progress=False, latency_calls=2, latency_warmup=0, pcd_steps=1),
     )
     doc = build_results(result, method="expert", task=TASK, seed=None, checkpoint=None)
     ep = doc["per_episode"][0]

@@ -7,7 +7,7 @@ import torch
 
 import envs
 from colaflow import keys
-from colaflow.eval import evaluate
+from colaflow.eval import EvalConfig, evaluate
 from envs.perturbation import SAWYER_MAX_OPENING
 
 PICK = "metaworld/pick-place-v3"
@@ -57,8 +57,8 @@ def test_draw_is_seeded_per_episode():
 
 def test_distance_trigger_on_the_long_task_and_the_expert_recovers():
     env_fn = lambda: envs.make_env(LONG, config=envs.EnvConfig.state_only(perturbation={"within": 0.1, "seed": 0}))  # noqa: E731
-    result = evaluate(env_fn, policy_factory=lambda env: envs.make_expert(LONG, env), seeds=[0], progress=False,
-                      latency_calls=2, latency_warmup=0, pcd_steps=1)
+    result = evaluate(env_fn, policy_factory=lambda env: envs.make_expert(LONG, env), seeds=[0],
+                      config=EvalConfig(progress=False, latency_calls=2, latency_warmup=0, pcd_steps=1))
     ep = result.episodes[0]
     rec = ep.info["perturbation"]
     assert rec is not None and rec["step"] > 10  # fired on the approach, not at once

@@ -6,7 +6,7 @@ import torch
 
 import envs
 from colaflow import keys
-from colaflow.eval import evaluate
+from colaflow.eval import EvalConfig, evaluate
 from colaflow.eval.results import build_results
 from envs.multi_pick_place import ACTION_SCALE
 from envs.protective_stop import FRANKA_MAX_ACCELERATION, commanded_kinematics
@@ -45,7 +45,7 @@ def test_alternating_command_is_stopped_and_counted_apart_from_failures():
     # amplitude 0.25: 0.12 m/s, so the start from rest (9.6 m/s^2) is within the limit and only the
     # reversal (19.2 m/s^2) is not
     result = evaluate(lambda: env_fn(), policy_factory=lambda env: Alternating(0.25), seeds=[0, 1],
-                      progress=False, latency_calls=2, latency_warmup=0, pcd_steps=1)
+                      config=EvalConfig(progress=False, latency_calls=2, latency_warmup=0, pcd_steps=1))
     for ep in result.episodes:
         stop = ep.info["protective_stop"]
         assert stop is not None and ep.steps == stop["step"] == 2 and not ep.success

@@ -288,6 +288,7 @@ def test_loaded_policy_keeps_actions_inside_the_spec_and_eval_reports_clipping(t
 
     import colaflow
     import envs
+    from colaflow.eval.config import EvalConfig
     from colaflow.eval.recipe import evaluate_checkpoint
     from colaflow.io.checkpoint import load_checkpoint
 
@@ -303,8 +304,8 @@ def test_loaded_policy_keeps_actions_inside_the_spec_and_eval_reports_clipping(t
     assert raw.abs().max() > 1.0, "the test checkpoint must predict actions outside the box"
     a = batch.get(keys.ACTION)
     assert a.min() >= -1.0 and a.max() <= 1.0
-    doc = evaluate_checkpoint(ckpt, episodes=1, out_dir=tmp_path / "eval", latency_calls=2, progress=False,
-                              plots=False, env_overrides={"episode_len": 10}, verbose=False)
+    doc = evaluate_checkpoint(ckpt, EvalConfig(episodes=1, latency_calls=2, progress=False, plots=False),
+                              out_dir=tmp_path / "eval", env_overrides={"episode_len": 10}, verbose=False)
     ep = doc["per_episode"][0]
     assert ep["counted_actions"] == 16  # 2 chunks x the 8 executed actions
     assert 0 < ep["clipped_actions"] <= 16
@@ -359,6 +360,7 @@ def test_reading_a_checkpoint_changes_nothing_and_the_writer_recovers(tiny_check
 
 
 def test_checkpoint_config_interpolations_are_resolved(tiny_checkpoint, tmp_path, monkeypatch):
+    from colaflow.eval.config import EvalConfig
     from colaflow.eval.recipe import evaluate_checkpoint
     from colaflow.io.checkpoint import CheckpointError
 
@@ -368,13 +370,13 @@ def test_checkpoint_config_interpolations_are_resolved(tiny_checkpoint, tmp_path
     assert "\nseed: 0\n" in text
     (ckpt / "config.yaml").write_text(text.replace("\nseed: 0\n", "\nseed: ${oc.env:COLAFLOW_TEST_SEED}\n"))
     monkeypatch.setenv("COLAFLOW_TEST_SEED", "3")
-    doc = evaluate_checkpoint(ckpt, episodes=1, out_dir=tmp_path / "eval", latency_calls=2, progress=False,
-                              plots=False, env_overrides={"episode_len": 5}, verbose=False)
+    doc = evaluate_checkpoint(ckpt, EvalConfig(episodes=1, latency_calls=2, progress=False, plots=False),
+                              out_dir=tmp_path / "eval", env_overrides={"episode_len": 5}, verbose=False)
     written = (tmp_path / "eval" / "results.json").read_text()
     assert "${" not in written and doc["seed"] == 3 and json.loads(written)["config"]["seed"] == 3
     monkeypatch.delenv("COLAFLOW_TEST_SEED")
     with pytest.raises(CheckpointError, match="config.yaml cannot be read or resolved"):
-        evaluate_checkpoint(ckpt, episodes=1, out_dir=tmp_path / "eval2", progress=False, verbose=False)
+        evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), out_dir=tmp_path / "eval2", verbose=False)
 
 
 # --- 13. each final loss is logged once ---------------------------------------------------------

@@ -1,5 +1,6 @@
 """Evaluation: seeded rollouts, success, latency, smoothness, results files, plots and videos (docs/evaluation.md)."""
 
+from colaflow.eval.config import EvalConfig
 from colaflow.eval.latency import measure_env_transforms, measure_latency
 from colaflow.eval.metrics import freq_score, jerk_score, normalize_actions, smoothness
 from colaflow.eval.records import EpisodeRecord, EvalResult
@@ -10,6 +11,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "EpisodeRecord",
     "EpisodeRunner",
+    "EvalConfig",
     "EvalResult",
     "build_results",
     "evaluate",

@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from colaflow.eval.config import EvalConfig
 from colaflow.eval.plots import plot_actions, plot_smoothness_hist
 from colaflow.eval.results import build_results, summary_line, summary_table, write_results
 from colaflow.eval.runner import EvalResult, evaluate
@@ -55,62 +56,38 @@ def run_evaluation(
     seed: int | None,
     checkpoint: str | None,
     out_dir: str | os.PathLike,
-    episodes: int = 50,
-    seed0: int = 0,
-    num_envs: int = 1,
-    threads: int | None = None,
-    latency_calls: int = 50,
-    latency_warmup: int = 10,
-    pcd_steps: int = 30,
-    video_episodes: int = 0,
-    video_camera: str | None = None,
-    video_size: tuple[int, int] = (256, 256),
-    success_mode: str | None = None,
-    plots: bool = True,
-    progress: bool = True,
+    eval_config: EvalConfig | None = None,
     config: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
-    """Evaluate ``policy_factory(env)`` on ``task`` and write ``out_dir/results.json``, ``actions.npz``,
-    plots (``actions_seed<s>.png``, ``smoothness_hist.png``) and videos (``video_seed<s>.mp4``).
+    """Evaluate ``policy_factory(env)`` on ``task`` with the settings ``eval_config`` (`EvalConfig`;
+    default ``EvalConfig()``) and write ``out_dir/results.json``, ``actions.npz``, plots
+    (``actions_seed<s>.png``, ``smoothness_hist.png``) and videos (``video_seed<s>.mp4``).
 
-    Returns the results document. ``extra`` entries are added at its top level.
+    Returns the results document: ``config`` (the run's config) is stored with the evaluation's
+    settings as its ``eval`` entry, and ``extra`` entries are added at its top level.
     """
     import envs
 
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}; an evaluation needs at least one episode")
+    cfg = eval_config if eval_config is not None else EvalConfig()
     env_fn = functools.partial(envs.make_env, task, **dict(env_kwargs))
-    if video_episodes and video_camera is None:
+    video_camera = cfg.video_camera
+    if cfg.video_episodes and video_camera is None:
         modalities = env_kwargs.get("modalities")
         modalities = envs.EnvConfig().modalities if modalities is None else modalities
         video_camera = None if "pixels" in modalities else global_camera(task)
-    result = evaluate(
-        env_fn,
-        policy_factory=policy_factory,
-        seeds=[seed0 + i for i in range(episodes)],
-        success_mode=success_mode or envs.success_mode(task),
-        num_envs=num_envs,
-        threads=threads,
-        latency_warmup=latency_warmup,
-        latency_calls=latency_calls,
-        pcd_steps=pcd_steps,
-        record_video=video_episodes,
-        video_camera=video_camera,
-        video_size=tuple(video_size),
-        progress=progress,
-        desc=f"{method} {task}",
-    )
+    cfg = cfg.replace(video_camera=video_camera, success_mode=cfg.success_mode or envs.success_mode(task))
+    result = evaluate(env_fn, policy_factory=policy_factory, config=cfg, desc=f"{method} {task}")
     eval_opts = {
-        "episodes": episodes,
-        "seed0": seed0,
-        "num_envs": num_envs,
+        "episodes": cfg.episodes,
+        "seed0": cfg.seed0,
+        "num_envs": cfg.num_envs,
         "threads": result.settings["threads"],
-        "latency_calls": latency_calls,
-        "latency_warmup": latency_warmup,
-        "pcd_steps": pcd_steps,
-        "video_episodes": video_episodes,
+        "latency_calls": cfg.latency_calls,
+        "latency_warmup": cfg.latency_warmup,
+        "pcd_steps": cfg.pcd_steps,
+        "video_episodes": cfg.video_episodes,
         "video_camera": video_camera,
         "env_kwargs": dict(env_kwargs),
     }
@@ -132,7 +109,7 @@ def run_evaluation(
         result,
         out,
         title=f"{method} on {task}",
-        plots=plots,
+        plots=cfg.plots,
         dim_names=ACTION_NAMES.get(task.split("/", 1)[0]),
     )
     if verbose:
@@ -180,20 +157,18 @@ def write_artifacts(
 
 def evaluate_checkpoint(
     checkpoint: str | os.PathLike,
+    eval_config: EvalConfig | None = None,
     *,
-    episodes: int = 50,
-    seed0: int = 0,
-    num_envs: int = 1,
     out_dir: str | os.PathLike | None = None,
     task: str | None = None,
     env_overrides: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
     device: str | None = None,
-    **kwargs: Any,
+    verbose: bool = True,
 ) -> dict[str, Any]:
-    """Evaluate a checkpoint folder on its own task (or ``task``); results go to ``out_dir``
-    (default: ``eval/`` beside the checkpoint). The policy computes on ``device`` (auto, cpu,
-    cuda; default CPU) in every worker. ``kwargs`` go to `run_evaluation`."""
+    """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
+    to ``out_dir`` (default: ``eval/`` beside the checkpoint). The policy computes on ``device``
+    (auto, cpu, cuda; default CPU) in every worker."""
     from colaflow.api import policy_env_kwargs
     from colaflow.io.checkpoint import read_config, read_meta
 
@@ -214,24 +189,24 @@ def evaluate_checkpoint(
         seed=cfg.get("seed"),
         checkpoint=ckpt,
         out_dir=out_dir if out_dir is not None else Path(ckpt).resolve().parent / "eval",
-        episodes=episodes,
-        seed0=seed0,
-        num_envs=num_envs,
+        eval_config=eval_config,
         config=cfg,
         extra=extra,
-        **kwargs,
+        verbose=verbose,
     )
 
 
 def evaluate_expert(
     task: str,
+    eval_config: EvalConfig | None = None,
     *,
     out_dir: str | os.PathLike,
     env_overrides: Mapping[str, Any] | None = None,
-    **kwargs: Any,
+    config: Mapping[str, Any] | None = None,
+    verbose: bool = True,
 ) -> dict[str, Any]:
-    """Evaluate the task's expert (``envs.make_expert``); the env is state-only unless
-    ``env_overrides`` asks for modalities."""
+    """Evaluate the task's expert (``envs.make_expert``) with ``eval_config``; the env is
+    state-only unless ``env_overrides`` asks for modalities."""
     env_kwargs: dict[str, Any] = {"modalities": ()}
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
     return run_evaluation(
@@ -242,5 +217,7 @@ def evaluate_expert(
         seed=None,
         checkpoint=None,
         out_dir=out_dir,
-        **kwargs,
+        eval_config=eval_config,
+        config=config,
+        verbose=verbose,
     )

@@ -35,8 +35,8 @@ from tqdm.auto import tqdm
 
 from colaflow import keys
 from colaflow.data.collect import success_from_flags
+from colaflow.eval.config import EvalConfig
 from colaflow.eval.latency import (
-    DEFAULT_WARMUP,
     PCD_TRANSFORMS,
     env_transforms,
     fixed_threads,
@@ -370,41 +370,32 @@ def evaluate(
     env_fn: Callable[[], EnvBase],
     policy: Policy | None = None,
     *,
-    seeds: Sequence[int],
+    config: EvalConfig | None = None,
+    seeds: Sequence[int] | None = None,
     policy_factory: Callable[[EnvBase], Policy] | None = None,
-    success_mode: SuccessMode = "any",
-    num_envs: int = 1,
     max_steps: int | None = None,
     control_dt: float | None = None,
     batch_policy: bool | None = None,
-    threads: int | None = None,
-    latency_warmup: int = DEFAULT_WARMUP,
-    latency_calls: int = 50,
-    pcd_steps: int = 30,
     pcd_transforms: Sequence[str] = PCD_TRANSFORMS,
-    record_video: int = 0,
-    video_camera: str | None = None,
-    video_size: tuple[int, int] = (256, 256),
-    progress: bool = True,
     desc: str = "eval",
 ) -> EvalResult:
     """Run one seeded episode per entry of ``seeds`` and measure latency (module docstring).
 
     ``env_fn`` builds one unbatched env (called once per process). Give the policy directly or as
-    ``policy_factory(env)`` (e.g. an expert that reads its env's simulator). ``num_envs > 1`` plays
-    episodes in that many spawned worker processes (one torch thread each); the env factory and the
-    policy are sent there with cloudpickle. ``threads`` fixes torch's thread count for the
-    serial rollouts and the latency measurement (None keeps the current count; it is recorded).
-    ``record_video`` episodes (the first ones) keep their frames, from ``pixels`` or a render of
-    ``video_camera``.
+    ``policy_factory(env)`` (e.g. an expert that reads its env's simulator). ``config`` holds the
+    evaluation settings (`EvalConfig`; default ``EvalConfig()``): ``seeds`` defaults to its
+    ``seeds``; ``success_mode`` None is ``"any"`` here (this runner knows no suite); ``num_envs > 1``
+    plays episodes in that many spawned worker processes (one torch thread each), the env factory
+    and the policy sent there with cloudpickle; ``threads`` fixes torch's thread count for the
+    serial rollouts and the latency measurement (None keeps the current count; it is recorded);
+    the first ``video_episodes`` episodes keep their frames, from ``pixels`` or a render of
+    ``video_camera`` (``plots`` is the caller's: `colaflow.eval.recipe.write_artifacts`).
     """
-    seeds = [int(s) for s in seeds]
+    cfg = config if config is not None else EvalConfig()
+    seeds = [int(s) for s in (cfg.seeds if seeds is None else seeds)]
     if not seeds:
         raise ValueError("no episodes to run: pass at least one seed (episodes=0 is not an evaluation)")
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if success_mode not in ("any", "final"):
-        raise ValueError(f"success_mode must be 'any' or 'final', got {success_mode!r}")
+    success_mode = cfg.success_mode or "any"
     t_start = time.perf_counter()
     spec = {
         "env_fn": env_fn,
@@ -414,11 +405,11 @@ def evaluate(
         "max_steps": max_steps,
         "control_dt": control_dt,
         "batch_policy": batch_policy,
-        "video_camera": video_camera,
-        "video_size": tuple(video_size),
+        "video_camera": cfg.video_camera,
+        "video_size": cfg.video_size,
     }
-    with fixed_threads(threads) as n_threads:
-        episodes, local = _rollouts(spec, seeds, num_envs, record_video, progress, desc)
+    with fixed_threads(cfg.threads) as n_threads:
+        episodes, local = _rollouts(spec, seeds, cfg.num_envs, cfg.video_episodes, cfg.progress, desc)
         if local is None:
             local = EpisodeRunner(**spec)  # latency is measured here, in this process, at batch 1
         try:
@@ -428,8 +419,8 @@ def evaluate(
                 latency = measure_latency(
                     local.target,
                     first.observations,
-                    n=latency_calls,
-                    warmup=latency_warmup,
+                    n=cfg.latency_calls,
+                    warmup=cfg.latency_warmup,
                     threads=n_threads,
                 )
             pcd = measure_env_transforms(
@@ -437,27 +428,27 @@ def evaluate(
                 first.actions,
                 seed=first.seed,
                 class_names=pcd_transforms,
-                n=pcd_steps,
-                warmup=latency_warmup,
+                n=cfg.pcd_steps,
+                warmup=cfg.latency_warmup,
                 threads=n_threads,
             )
         finally:
             local.close()
     rollout = None
-    if num_envs == 1:
-        calls = [t for e in episodes for t in e.chunk_latency_ms][latency_warmup:]
-        rollout = {**summarize_ms(calls), "warmup": latency_warmup} if calls else None
+    if cfg.num_envs == 1:
+        calls = [t for e in episodes for t in e.chunk_latency_ms][cfg.latency_warmup:]
+        rollout = {**summarize_ms(calls), "warmup": cfg.latency_warmup} if calls else None
     for e in episodes:
         e.observations = None  # only needed for the latency measurement
     settings = {
-        "num_envs": num_envs,
+        "num_envs": cfg.num_envs,
         "success_mode": success_mode,
         "control_dt": local.control_dt,
         "max_steps": local.max_steps,
         "threads": n_threads,
         "interop_threads": torch.get_num_interop_threads(),
-        "latency_warmup": latency_warmup,
-        "latency_calls": latency_calls,
+        "latency_warmup": cfg.latency_warmup,
+        "latency_calls": cfg.latency_calls,
         "latency_batch_size": 1,
         "policy_batched": local.batched,
         "latency_target": type(local.target).__name__,
