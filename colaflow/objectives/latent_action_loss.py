@@ -14,18 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from colaflow import keys
 from colaflow.objectives.loss_module import KeyedLoss
-from colaflow.objectives.reductions import masked_mean
-
-
-def gaussian_kl(mean: Tensor, std: Tensor) -> Tensor:
-    """Element-wise ``KL(N(mean, std^2) || N(0, 1))``."""
-    return 0.5 * (mean.square() + std.square() - 1.0) - torch.log(std)
+from colaflow.objectives.reductions import gaussian_kl, masked_mean
 
 
 def second_difference(x: Tensor, dim: int = -2) -> Tensor:

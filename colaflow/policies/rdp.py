@@ -37,6 +37,7 @@ from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.autoencoder_loss import AutoencoderLoss
 from colaflow.objectives.diffusion_loss import DiffusionLoss
 from colaflow.objectives.loss_module import loss_input
+from colaflow.objectives.reductions import gaussian_kl
 from colaflow.policies.base import ShapeMeta, check_positive
 from colaflow.policies.chunk_denoiser import (
     GlobalCondDenoiser,
@@ -219,7 +220,7 @@ class RDPMethod(PointCloudDenoiser):
             return h.transpose(1, 2), h.new_zeros(())
         mean, logvar = self.gauss.posterior(h)
         z = mean + torch.randn_like(mean) * (0.5 * logvar).exp() if sample else mean
-        kl = 0.5 * (mean.square() + logvar.exp() - 1.0 - logvar).sum(dim=(1, 2)).mean()
+        kl = gaussian_kl(mean, logvar=logvar).sum(dim=(1, 2)).mean()
         return z.transpose(1, 2), kl
 
     def decode(self, z: Tensor, fast: Tensor | None) -> tuple[Tensor, Tensor]:
