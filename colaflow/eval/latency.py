@@ -93,16 +93,11 @@ def measure_latency(
     device = module_device(chunk_policy)
     if device is not None:
         obs_list = [obs.to(device) for obs in obs_list]
-    times: list[float] = []
+    timer = CallTimer(chunk_policy, device=device)
     with fixed_threads(threads) as n_threads, torch.no_grad():
         for i in range(warmup + n):
-            obs = obs_list[i % len(obs_list)].clone()
-            _sync(device)
-            t0 = time.perf_counter()
-            chunk_policy(obs)
-            _sync(device)
-            if i >= warmup:
-                times.append((time.perf_counter() - t0) * 1e3)
+            timer.timed(chunk_policy, obs_list[i % len(obs_list)].clone())
+    times = timer.times[warmup:]
     return {
         **summarize_ms(times),
         "warmup": warmup,
@@ -130,36 +125,86 @@ def env_transforms(env: EnvBase) -> list[Any]:
 
 
 class CallTimer:
-    """Accumulates wall time spent in the ``_call`` of selected transforms (patched per instance)."""
+    """Wall time (``time.perf_counter``) of each call of some callables, in ms, appended to ``times``.
 
-    def __init__(self, transforms: Sequence[Any]):
-        self.transforms = list(transforms)
-        self.elapsed = 0.0
-        self._orig: list[Any] = []
+    The one timer of the evaluation: the latency loop (`measure_latency`), the rollouts' per-call
+    times (``colaflow.eval.runner``) and the point-cloud preprocessing (`measure_env_transforms`).
+    Inside ``with timer:`` every call of ``targets`` is timed where it happens: a method named
+    ``method`` (e.g. a transform's ``_call``) is patched on each target instance, and without
+    ``method`` a ``torch.nn.Module`` target is timed by forward pre/post hooks; `call` times the
+    targets that nothing patches or hooks (a plain callable). With ``device`` on CUDA the clock waits
+    for the device at both ends. ``on_call(args)`` sees each call's arguments just before its clock
+    starts (the runner records the observations with it).
+    """
+
+    def __init__(
+        self,
+        targets: Any | Sequence[Any],
+        *,
+        method: str | None = None,
+        device: torch.device | None = None,
+        times: list[float] | None = None,
+        on_call: Callable[[tuple], None] | None = None,
+    ):
+        self.targets = list(targets) if isinstance(targets, (list, tuple)) else [targets]
+        self.method, self.device, self.on_call = method, device, on_call
+        self.times: list[float] = [] if times is None else times
+        self._hooks: list[Any] = []
+        self._attached: list[Any] = []  # targets timed by a patch or hooks inside ``with``
+        self._popped = 0
+        self._t0 = 0.0
+
+    def _start(self, _module: Any = None, args: tuple = ()) -> None:
+        if self.on_call is not None:
+            self.on_call(args)
+        _sync(self.device)
+        self._t0 = time.perf_counter()
+
+    def _stop(self, *_: Any) -> None:
+        _sync(self.device)
+        self.times.append((time.perf_counter() - self._t0) * 1e3)
+
+    def timed(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)``, timed."""
+        self._start(None, args)
+        try:
+            return fn(*args)
+        finally:
+            self._stop()
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)``; timed here when ``fn`` is a target that no patch or hook times already."""
+        if any(fn is t for t in self.targets) and not any(fn is t for t in self._attached):
+            return self.timed(fn, *args)
+        return fn(*args)
 
     def __enter__(self) -> CallTimer:
-        for t in self.transforms:
-            orig = t._call
-            self._orig.append(orig)
+        for t in self.targets:
+            if self.method is not None:
+                orig = getattr(t, self.method)
 
-            def timed(td, _orig=orig):
-                t0 = time.perf_counter()
-                try:
-                    return _orig(td)
-                finally:
-                    self.elapsed += time.perf_counter() - t0
+                def timed(*args, _orig=orig):
+                    return self.timed(_orig, *args)
 
-            t._call = timed
+                setattr(t, self.method, timed)
+                self._attached.append(t)
+            elif isinstance(t, torch.nn.Module):
+                self._hooks += [t.register_forward_pre_hook(self._start), t.register_forward_hook(self._stop)]
+                self._attached.append(t)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for t in self.transforms:
-            del t._call  # drop the instance attribute; the class method shows through again
-        self._orig.clear()
+        if self.method is not None:
+            for t in self._attached:
+                delattr(t, self.method)  # drop the instance attribute; the class method shows through again
+        for h in self._hooks:
+            h.remove()
+        self._attached, self._hooks = [], []
 
     def pop_ms(self) -> float:
-        """Time accumulated since the last call, in ms."""
-        ms, self.elapsed = self.elapsed * 1e3, 0.0
+        """Time of the calls since the last ``pop_ms``, summed, in ms."""
+        ms = sum(self.times[self._popped:])
+        self._popped = len(self.times)
         return ms
 
 
@@ -189,7 +234,7 @@ def measure_env_transforms(
     if acts.shape[0] == 0:
         raise ValueError("need at least one action to replay for the preprocessing timing")
     times: list[float] = []
-    with fixed_threads(threads) as n_threads, torch.no_grad(), CallTimer(selected) as timer:
+    with fixed_threads(threads) as n_threads, torch.no_grad(), CallTimer(selected, method="_call") as timer:
         env.set_seed(seed)
         td = env.reset()
         timer.pop_ms()

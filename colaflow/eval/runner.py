@@ -38,6 +38,7 @@ from colaflow.data.collect import success_from_flags
 from colaflow.eval.config import EvalConfig
 from colaflow.eval.latency import (
     PCD_TRANSFORMS,
+    CallTimer,
     env_transforms,
     fixed_threads,
     measure_env_transforms,
@@ -128,6 +129,19 @@ def seed_everything(seed: int, policy: Any = None) -> None:
                     value.manual_seed(seed)
 
 
+def _recorder(observations: list | None) -> Callable[[tuple], None] | None:
+    """``on_call`` of the rollout's `CallTimer`: keeps a clone of each call's input TensorDict in
+    ``observations``, at most ``MAX_RECORDED_OBS`` (None: record nothing)."""
+    if observations is None:
+        return None
+
+    def record(args: tuple) -> None:
+        if args and len(observations) < MAX_RECORDED_OBS and isinstance(args[0], TensorDictBase):
+            observations.append(args[0].detach().clone())
+
+    return record
+
+
 class EpisodeRunner:
     """One env and one policy in one process; plays seeded episodes (used serially and by workers)."""
 
@@ -181,7 +195,8 @@ class EpisodeRunner:
         observations: list[TensorDictBase] | None = [] if record_obs else None
         actions: list[np.ndarray] = []
         flags: list[bool] = []
-        with torch.no_grad(), _CallTimes(self.target, times, observations, self._device) as timer:
+        with torch.no_grad(), CallTimer(self.target, device=self._device, times=times,
+                                        on_call=_recorder(observations)) as timer:
             td = self.env.reset()
             frames = [self.frames.frame(td)] if record_frames else None
             for _ in range(self.max_steps):
@@ -218,7 +233,7 @@ class EpisodeRunner:
             counted_actions=counted,
         )
 
-    def _act(self, td: TensorDictBase, timer: _CallTimes) -> TensorDictBase:
+    def _act(self, td: TensorDictBase, timer: CallTimer) -> TensorDictBase:
         inp = td.unsqueeze(0) if self.batched else td
         out = timer.call(self.policy, inp)
         if out is None:
@@ -253,54 +268,6 @@ class EpisodeRunner:
         self.frames.close()
         if not self.env.is_closed:
             self.env.close()
-
-
-class _CallTimes:
-    """Times every call of ``target`` (forward hooks on modules, a timed call for plain callables)
-    and optionally records its inputs (cloned, at most ``MAX_RECORDED_OBS``)."""
-
-    def __init__(
-        self, target: Any, times: list[float], observations: list | None, device: torch.device | None
-    ):
-        self.target, self.times, self.observations, self.device = target, times, observations, device
-        self._handles: list[Any] = []
-        self._t0 = 0.0
-
-    def _start(self, _module: Any = None, args: tuple = ()) -> None:
-        if self.observations is not None and args and len(self.observations) < MAX_RECORDED_OBS:
-            if isinstance(args[0], TensorDictBase):
-                self.observations.append(args[0].detach().clone())
-        if self.device is not None and self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        self._t0 = time.perf_counter()
-
-    def _stop(self, *_: Any) -> None:
-        if self.device is not None and self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        self.times.append((time.perf_counter() - self._t0) * 1e3)
-
-    def __enter__(self) -> _CallTimes:
-        if isinstance(self.target, torch.nn.Module):
-            self._handles = [
-                self.target.register_forward_pre_hook(self._start),
-                self.target.register_forward_hook(self._stop),
-            ]
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for h in self._handles:
-            h.remove()
-        self._handles = []
-
-    def call(self, policy: Policy, td: TensorDictBase) -> TensorDictBase:
-        """Call ``policy``; when it is the timed target and has no hooks, time the call itself."""
-        if self._handles or policy is not self.target:
-            return policy(td)
-        self._start(None, (td,))
-        try:
-            return policy(td)
-        finally:
-            self._stop()
 
 
 # --- worker processes ----------------------------------------------------------------------------
