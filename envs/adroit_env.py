@@ -28,10 +28,10 @@ from gymnasium_robotics.envs.adroit_hand import (
     AdroitHandPenEnv,
     AdroitHandRelocateEnv,
 )
-from torchrl.envs import GymWrapper, TransformedEnv
+from torchrl.envs import TransformedEnv
 
 from envs.config import EnvConfig
-from envs.stack import Scene, SuccessReader, build_env
+from envs.stack import Scene, SuccessReader, build_env, gym_base
 
 GYM_IDS = {
     "door": ("AdroitHandDoor-v1", AdroitHandDoorEnv),
@@ -112,8 +112,7 @@ def make_adroit_env(name: str, *, seed: int | None, config: EnvConfig) -> Transf
     if config.terminate_on_success:
         raise ValueError("Adroit success is judged at the final step; terminate_on_success=True is not supported.")
     gym_env = make_gym_env(name, config)
-    base = GymWrapper(gym_env, device="cpu")
-    base.set_info_dict_reader(SuccessReader())
+    base = gym_base(gym_env, SuccessReader())
     inner = gym_env.unwrapped
     read_qpos, n_hand = _hand_qpos_reader(inner)
     crop_min, crop_max = TASK_CROPS.get(name, DEFAULT_CROP)

@@ -19,11 +19,10 @@ import gymnasium as gym
 import metaworld  # registers the Meta-World/* gym ids
 import mujoco
 import numpy as np
-from torchrl.data import Unbounded
-from torchrl.envs import GymWrapper, TransformedEnv
+from torchrl.envs import EnvBase, TransformedEnv
 
 from envs.config import EnvConfig
-from envs.stack import Scene, SuccessReader, build_env
+from envs.stack import Scene, SuccessReader, build_env, gym_base
 
 PC_CAMERA = "corner2"
 PC_CAMERA_POS = (0.6, 0.295, 0.8)
@@ -98,21 +97,11 @@ def _agent_pos_reader(inner):
     return read
 
 
-def make_metaworld_env(name: str, *, seed: int | None, config: EnvConfig) -> TransformedEnv:
-    """TorchRL env of MetaWorld task `name` (keys and transforms: `envs.make_env`)."""
-    gym_env = make_gym_env(name, seed, config)
-    base = GymWrapper(gym_env, device="cpu")
-    base.set_info_dict_reader(SuccessReader())
-    # The goal slice of MT1's observation box has bounds [0, 0] and reset observations fall outside
-    # the box anyway (MetaWorld clips only on step), so the state spec is declared unbounded.
-    spec = base.observation_spec.clone()
-    obs = spec["observation"]
-    spec["observation"] = Unbounded(shape=obs.shape, dtype=obs.dtype, device=obs.device)
-    base.observation_spec = spec
-
-    inner = gym_env.unwrapped
-    crop_min, crop_max = TASK_CROPS.get(name, DEFAULT_CROP)
-    scene = Scene(
+def sawyer_scene(base: EnvBase, inner, crop: tuple[tuple[float, float, float], tuple[float, float, float]]) -> Scene:
+    """The `Scene` of MetaWorld's Sawyer arm (`inner`: the unwrapped `SawyerXYZEnv`): 9-dim
+    `agent_pos` (hand and both finger sites), `corner2` for the point cloud and the global view,
+    `gripperPOV` on the wrist; shared by the MT1 tasks and `longhorizon/pick-place-3`."""
+    return Scene(
         base_env=base,
         model_data=lambda: (inner.model, inner.data),
         agent_pos=_agent_pos_reader(inner),
@@ -120,7 +109,15 @@ def make_metaworld_env(name: str, *, seed: int | None, config: EnvConfig) -> Tra
         pc_camera=PC_CAMERA,
         wrist_camera=WRIST_CAMERA,
         pixels_camera=PC_CAMERA,
-        crop_min=crop_min,
-        crop_max=crop_max,
+        crop_min=crop[0],
+        crop_max=crop[1],
     )
-    return build_env(scene, config)
+
+
+def make_metaworld_env(name: str, *, seed: int | None, config: EnvConfig) -> TransformedEnv:
+    """TorchRL env of MetaWorld task `name` (keys and transforms: `envs.make_env`)."""
+    gym_env = make_gym_env(name, seed, config)
+    # The goal slice of MT1's observation box has bounds [0, 0] and reset observations fall outside
+    # the box anyway (MetaWorld clips only on step), so the state spec is declared unbounded.
+    base = gym_base(gym_env, SuccessReader(), unbounded_observation=True)
+    return build_env(sawyer_scene(base, gym_env.unwrapped, TASK_CROPS.get(name, DEFAULT_CROP)), config)

@@ -33,20 +33,14 @@ from gymnasium.spaces import Box
 from metaworld.asset_path_utils import full_V3_path_for
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 from tensordict import TensorDictBase
-from torchrl.data import Bounded, Categorical, Unbounded
-from torchrl.envs import GymWrapper, TransformedEnv
+from torchrl.data import Bounded, Categorical
+from torchrl.envs import TransformedEnv
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 from colaflow import keys
 from envs.config import EnvConfig
-from envs.metaworld_env import (
-    DEFAULT_CROP,
-    PC_CAMERA,
-    WRIST_CAMERA,
-    _agent_pos_reader,
-    _place_point_cloud_camera,
-)
-from envs.stack import Scene, build_env
+from envs.metaworld_env import DEFAULT_CROP, _place_point_cloud_camera, sawyer_scene
+from envs.stack import build_env, gym_base
 
 OBJECTS_PLACED = keys.OBJECTS_PLACED  # the progress metric: objects resting on their own pads
 
@@ -264,20 +258,5 @@ def make_multi_pick_place_env(name: str, *, seed: int | None, config: EnvConfig)
     """TorchRL env of `longhorizon/<name>` (keys and transforms: `envs.make_env`)."""
     terminate = True if config.terminate_on_success is None else config.terminate_on_success
     gym_env = SawyerMultiPickPlaceEnv(terminate_on_success=terminate, max_path_length=config.episode_len)
-    base = GymWrapper(gym_env, device="cpu")
-    base.set_info_dict_reader(PlacedReader())
-    spec = base.observation_spec.clone()
-    spec["observation"] = Unbounded(shape=spec["observation"].shape, dtype=spec["observation"].dtype)
-    base.observation_spec = spec
-    scene = Scene(
-        base_env=base,
-        model_data=lambda: (gym_env.model, gym_env.data),
-        agent_pos=_agent_pos_reader(gym_env),
-        agent_pos_dim=9,
-        pc_camera=PC_CAMERA,
-        wrist_camera=WRIST_CAMERA,
-        pixels_camera=PC_CAMERA,
-        crop_min=DEFAULT_CROP[0],
-        crop_max=DEFAULT_CROP[1],
-    )
-    return build_env(scene, config)
+    base = gym_base(gym_env, PlacedReader(), unbounded_observation=True)
+    return build_env(sawyer_scene(base, gym_env, DEFAULT_CROP), config)

@@ -1,7 +1,7 @@
 """The TorchRL transform stack every benchmark env shares (docs/architecture.md "Pipeline"; docs/architecture.md "Environments"; docs/pointcloud.md).
 
-A suite module (`metaworld_env`, `adroit_env`) builds the base `GymWrapper` and describes its scene
-in a `Scene`; `build_env` appends, in order: DoubleToFloat, StepCounter, InitTracker, the
+A suite module (`metaworld_env`, `adroit_env`, `multi_pick_place`) builds the base env (`gym_base`)
+and describes its scene in a `Scene`; `build_env` appends, in order: DoubleToFloat, StepCounter, InitTracker, the
 `agent_pos` readout, the requested camera renders (depth -> `DepthToPointCloud`, wrist RGB, global
 RGB) and the observation history. Modalities the config does not ask for are not rendered at all.
 """
@@ -17,7 +17,15 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import DoubleToFloat, EnvBase, InitTracker, StepCounter, Transform, TransformedEnv
+from torchrl.envs import (
+    DoubleToFloat,
+    EnvBase,
+    GymWrapper,
+    InitTracker,
+    StepCounter,
+    Transform,
+    TransformedEnv,
+)
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 from colaflow import keys
@@ -85,6 +93,20 @@ class Scene:
     pixels_camera: str
     crop_min: tuple[float, float, float]
     crop_max: tuple[float, float, float]
+
+
+def gym_base(gym_env: Any, info_reader: BaseInfoDictReader, *, unbounded_observation: bool = False) -> GymWrapper:
+    """The base TorchRL env of a suite: ``GymWrapper`` (CPU) around ``gym_env``, its info read by
+    ``info_reader``; ``unbounded_observation`` declares the raw ``observation`` unbounded (MetaWorld's
+    observation box is narrower than the observations it returns)."""
+    base = GymWrapper(gym_env, device="cpu")
+    base.set_info_dict_reader(info_reader)
+    if unbounded_observation:
+        spec = base.observation_spec.clone()
+        obs = spec["observation"]
+        spec["observation"] = Unbounded(shape=obs.shape, dtype=obs.dtype, device=obs.device)
+        base.observation_spec = spec
+    return base
 
 
 def check_camera(model: mujoco.MjModel, camera: str, what: str) -> str:
