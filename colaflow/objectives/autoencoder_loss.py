@@ -13,11 +13,10 @@ from dataclasses import dataclass
 from tensordict import TensorDict, TensorDictBase
 
 from colaflow import keys
-from colaflow.objectives.loss_module import KeyedLoss
-from colaflow.objectives.reductions import masked_mean
+from colaflow.objectives.loss_module import ChunkReconstructionLoss
 
 
-class AutoencoderLoss(KeyedLoss):
+class AutoencoderLoss(ChunkReconstructionLoss):
     """TensorDict with ``recon``, ``target`` [B, L, A], ``is_pad`` [B, L] (optional) and the scalar
     ``regularizer`` -> ``loss_recon`` (masked mean of the L1 or squared error) and ``loss_<reg>``
     (``weight`` x regularizer).
@@ -29,10 +28,7 @@ class AutoencoderLoss(KeyedLoss):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        recon: str = keys.ACTION_CHUNK_RECON
-        target: str = keys.ACTION_CHUNK_NORM
-        is_pad: str = keys.ACTION_IS_PAD
+    class _AcceptedKeys(ChunkReconstructionLoss._AcceptedKeys):
         regularizer: str = keys.LATENT_REG
 
     default_keys = _AcceptedKeys
@@ -47,9 +43,6 @@ class AutoencoderLoss(KeyedLoss):
         self.loss_keys = ("loss_recon", f"loss_{reg}")
 
     def forward(self, td: TensorDictBase) -> TensorDict:
-        k = self.tensor_keys
-        diff = td.get(k.recon) - td.get(k.target)
-        err = diff.abs() if self.norm == "l1" else diff.square()
-        reg = td.get(k.regularizer)
-        return TensorDict({"loss_recon": masked_mean(err, td.get(k.is_pad, None)),
+        reg = td.get(self.tensor_keys.regularizer)
+        return TensorDict({"loss_recon": self.reconstruction(td, self.norm),
                            self.loss_keys[1]: self.weight * reg}, batch_size=[])

@@ -18,8 +18,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from colaflow import keys
-from colaflow.objectives.loss_module import KeyedLoss
-from colaflow.objectives.reductions import gaussian_kl, masked_mean
+from colaflow.objectives.loss_module import ChunkReconstructionLoss
+from colaflow.objectives.reductions import gaussian_kl
 
 
 def second_difference(x: Tensor, dim: int = -2) -> Tensor:
@@ -28,7 +28,7 @@ def second_difference(x: Tensor, dim: int = -2) -> Tensor:
     return x.narrow(dim, 2, n - 2) - 2.0 * x.narrow(dim, 1, n - 2) + x.narrow(dim, 0, n - 2)
 
 
-class LatentActionLoss(KeyedLoss):
+class LatentActionLoss(ChunkReconstructionLoss):
     """TensorDict with the decoded chunk, its target, the posterior and the pad mask -> ``loss_recon``,
     ``loss_kl``, ``loss_smooth`` (already weighted: their sum is the loss).
 
@@ -40,12 +40,9 @@ class LatentActionLoss(KeyedLoss):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        recon: str = keys.ACTION_CHUNK_RECON
-        target: str = keys.ACTION_CHUNK_NORM
+    class _AcceptedKeys(ChunkReconstructionLoss._AcceptedKeys):
         mean: str = keys.LATENT_MEAN
         std: str = keys.LATENT_STD
-        is_pad: str = keys.ACTION_IS_PAD
 
     default_keys = _AcceptedKeys
     loss_keys = ("loss_recon", "loss_kl", "loss_smooth")
@@ -61,7 +58,7 @@ class LatentActionLoss(KeyedLoss):
         pred, target = td.get(k.recon), td.get(k.target)
         if pred.shape != target.shape:
             raise ValueError(f"decoded chunk {tuple(pred.shape)} and target {tuple(target.shape)} differ in shape")
-        recon = masked_mean((pred - target).square(), td.get(k.is_pad, None))
+        recon = self.reconstruction(td)
         kl = gaussian_kl(td.get(k.mean), td.get(k.std)).mean()
         smooth = second_difference(pred).square().mean() if pred.shape[-2] > 2 else pred.new_zeros(())
         return TensorDict(

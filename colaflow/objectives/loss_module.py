@@ -7,13 +7,14 @@ terms, already weighted, whose sum is the loss (docs/architecture.md, "Losses").
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import dataclass, fields
 
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.objectives import LossModule
 
 from colaflow import keys
+from colaflow.objectives.reductions import masked_mean
 
 
 class KeyedLoss(LossModule):
@@ -34,6 +35,26 @@ class KeyedLoss(LossModule):
     @property
     def out_keys(self) -> list[str]:
         return list(self.loss_keys)
+
+
+class ChunkReconstructionLoss(KeyedLoss):
+    """Base of the action autoencoders' losses (``LatentActionLoss``, ``AutoencoderLoss``): the decoded
+    chunk ``recon`` against its ``target`` ([B, L, A], normalised actions) over the real steps
+    (``is_pad`` [B, L], optional); a subclass adds its own keys and terms."""
+
+    @dataclass
+    class _AcceptedKeys:
+        recon: str = keys.ACTION_CHUNK_RECON
+        target: str = keys.ACTION_CHUNK_NORM
+        is_pad: str = keys.ACTION_IS_PAD
+
+    default_keys = _AcceptedKeys
+
+    def reconstruction(self, td: TensorDictBase, norm: str = "l2") -> Tensor:
+        """Mean of the squared (``norm="l2"``) or absolute (``"l1"``) error over the real steps."""
+        k = self.tensor_keys
+        diff = td.get(k.recon) - td.get(k.target)
+        return masked_mean(diff.abs() if norm == "l1" else diff.square(), td.get(k.is_pad, None))
 
 
 def loss_input(target: Tensor, condition: Tensor | dict[str, Tensor],
