@@ -1,4 +1,5 @@
-"""TorchRL transforms: MuJoCo camera rendering, depth -> point cloud, FPS grouping (docs/pointcloud.md)."""
+"""TorchRL transforms: MuJoCo camera rendering, depth -> point cloud, FPS grouping (docs/pointcloud.md);
+`ObservationTransform` (observation.py) is the base of the two point-cloud transforms."""
 
 from colaflow.transforms.camera import CameraParams, camera_names, mujoco_camera_params
 from colaflow.transforms.depth_to_pointcloud import (

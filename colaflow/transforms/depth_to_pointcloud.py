@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import Transform
 
 from colaflow.transforms.camera import CameraParams
+from colaflow.transforms.observation import ObservationTransform
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -77,7 +77,7 @@ def farthest_point_sample(points: ArrayLike, n: int, start_idx: int = 0, h: int 
     return points[idx.astype(np.int64)]
 
 
-class DepthToPointCloud(Transform):
+class DepthToPointCloud(ObservationTransform):
     """``depth`` [..., H, W] -> ``point_cloud`` [..., N, 3] f32, world frame, cropped, FPS-sampled.
 
     Args:
@@ -151,11 +151,9 @@ class DepthToPointCloud(Transform):
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         in_key, out_key = self.in_keys[0], self.out_keys[0]
-        depth = next_tensordict.get(in_key, None)
+        depth = self.observation_input(next_tensordict, "; render depth first")
         if depth is None:
-            if self.missing_tolerance:
-                return next_tensordict
-            raise KeyError(f"{type(self).__name__}: {in_key!r} not in the tensordict; render depth first")
+            return next_tensordict
         params = self._params()
         lead = depth.shape[:-2]
         flat = depth.reshape(-1, *depth.shape[-2:])
@@ -165,12 +163,6 @@ class DepthToPointCloud(Transform):
         if self.drop_depth:
             del next_tensordict[in_key]
         return next_tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         in_key, out_key = self.in_keys[0], self.out_keys[0]

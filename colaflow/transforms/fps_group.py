@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import Transform
+
+from colaflow.transforms.observation import ObservationTransform
 
 
 def torch_farthest_point_sample(points: torch.Tensor, n: int, start_idx: int = 0) -> torch.Tensor:
@@ -73,7 +74,7 @@ def fps_group(points: torch.Tensor, n_groups: int = 64, k: int = 16) -> tuple[to
     return centers.reshape(*lead, n_groups, 3), offsets.reshape(*lead, n_groups, k, 3)
 
 
-class FPSGroup(Transform):
+class FPSGroup(ObservationTransform):
     """``point_cloud`` [..., N, 3] -> ``pcd_centers`` [..., G, 3], ``pcd_groups`` [..., G, k, 3] offsets."""
 
     def __init__(
@@ -89,21 +90,13 @@ class FPSGroup(Transform):
         self.n_groups, self.k = int(n_groups), int(k)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        points = next_tensordict.get(self.in_keys[0], None)
+        points = self.observation_input(next_tensordict)
         if points is None:
-            if self.missing_tolerance:
-                return next_tensordict
-            raise KeyError(f"{type(self).__name__}: {self.in_keys[0]!r} not in the tensordict")
+            return next_tensordict
         centers, groups = fps_group(points, self.n_groups, self.k)
         next_tensordict.set(self.out_keys[0], centers)
         next_tensordict.set(self.out_keys[1], groups)
         return next_tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         spec = observation_spec[self.in_keys[0]]
