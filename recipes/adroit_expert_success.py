@@ -17,7 +17,6 @@ are kept with the command that measured them.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import shlex
 import sys
@@ -27,9 +26,9 @@ from pathlib import Path
 
 import gymnasium as gym
 import gymnasium_robotics
-from expert_success import update_doc  # sibling recipe: one writer of docs/experts.md sections
 
 from envs.experts.adroit import TASKS, make_adroit_expert
+from envs.experts.success_doc import write_section
 
 gym.register_envs(gymnasium_robotics)
 
@@ -188,11 +187,7 @@ def main(argv: list[str] | None = None) -> None:
               f"{row['episodes']}  ({row['seconds_per_episode']:.2f} s, {row['cpu_seconds_per_episode']:.2f} "
               "CPU s per episode)", flush=True)
     kept = kept_rows(args.doc.read_text(), set(args.tasks)) if args.doc.exists() else {}
-    update_doc(args.doc, "adroit", section(rows, command.strip(), kept))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1))
-    print(f"wrote {args.doc}")
+    write_section(args.doc, "adroit", section(rows, command.strip(), kept), rows, args.json)
 
 
 if __name__ == "__main__":

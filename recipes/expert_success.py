@@ -14,8 +14,6 @@ step, and the episode ends there; Adroit: at the final step). The suite's sectio
 from __future__ import annotations
 
 import argparse
-import json
-import re
 import shlex
 import sys
 import time
@@ -27,8 +25,7 @@ import envs
 from colaflow import keys
 from colaflow.data.collect import success_from_flags
 from envs.config import EnvConfig
-
-TITLES = {"metaworld": "MetaWorld", "adroit": "Adroit", "longhorizon": "Long horizon"}
+from envs.experts.success_doc import TITLES, write_section
 
 
 def measure_task(task: str, episodes: int, episode_len: int, seed0: int) -> dict:
@@ -88,38 +85,6 @@ def section(suite: str, rows: list[dict], command: str, episode_len: int, seed0:
     return "\n".join(lines) + "\n"
 
 
-DOC_HEAD = """# Expert demonstrations
-
-Experts write `action` for an env made by `envs.make_env(task)`; `envs.make_expert(task, env)` returns
-them as TensorDict modules. MetaWorld uses the package's scripted `Sawyer<Task>V3Policy` (from
-`metaworld.policies.ENV_POLICY_MAP`) on the raw `observation`; Adroit uses the heuristic controllers
-of `envs/experts/adroit.py`, which read privileged simulator state. Demonstrations keep only
-successful episodes (`recipes/collect_demos.py`).
-
-"""
-
-METAWORLD_PLACEHOLDER = """## MetaWorld
-
-Not measured yet: run `python recipes/expert_success.py --suite metaworld`.
-"""
-
-ADROIT_PLACEHOLDER = """## Adroit
-
-Rows for door, hammer, pen and relocate come from `python recipes/adroit_expert_success.py`.
-"""
-
-
-def update_doc(path: Path, suite: str, text: str) -> None:
-    """Replace (or add) the suite's `## ` section of the doc, keeping the rest."""
-    doc = path.read_text() if path.exists() else DOC_HEAD + METAWORLD_PLACEHOLDER + "\n" + ADROIT_PLACEHOLDER
-    pattern = re.compile(rf"^## {TITLES[suite]}\n.*?(?=^## |\Z)", re.S | re.M)
-    if pattern.search(doc):
-        doc = pattern.sub(lambda _: text + "\n", doc, count=1)
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text
-    path.write_text(doc.rstrip("\n") + "\n")
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--suite", choices=["metaworld", "longhorizon"], default="metaworld",
@@ -144,11 +109,8 @@ def main(argv: list[str] | None = None) -> None:
         row = measure_task(task, args.episodes, episode_len, args.seed0)
         rows.append(row)
         print(f"{task:40s} {row['successes']:3d}/{row['episodes']}  ({row['seconds']:.0f} s)", flush=True)
-    update_doc(args.doc, args.suite, section(args.suite, rows, command.strip(), episode_len, args.seed0))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1))
-    print(f"wrote {args.doc}")
+    write_section(args.doc, args.suite, section(args.suite, rows, command.strip(), episode_len, args.seed0), rows,
+                  args.json)
 
 
 if __name__ == "__main__":
