@@ -154,23 +154,29 @@ class CallTimer:
         self._popped = 0
         self._t0 = 0.0
 
-    def _start(self, _module: Any = None, args: tuple = ()) -> None:
+    def _begin(self, args: tuple) -> float:
         if self.on_call is not None:
             self.on_call(args)
         _sync(self.device)
-        self._t0 = time.perf_counter()
+        return time.perf_counter()
 
-    def _stop(self, *_: Any) -> None:
+    def _end(self, t0: float) -> None:
         _sync(self.device)
-        self.times.append((time.perf_counter() - self._t0) * 1e3)
+        self.times.append((time.perf_counter() - t0) * 1e3)
+
+    def _start(self, _module: Any, args: tuple) -> None:  # forward pre-hook
+        self._t0 = self._begin(args)
+
+    def _stop(self, *_: Any) -> None:  # forward hook
+        self._end(self._t0)
 
     def timed(self, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)``, timed."""
-        self._start(None, args)
+        t0 = self._begin(args)
         try:
             return fn(*args)
         finally:
-            self._stop()
+            self._end(t0)
 
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)``; timed here when ``fn`` is a target that no patch or hook times already."""
