@@ -35,9 +35,10 @@ from tqdm.auto import tqdm
 
 from colaflow import keys
 from colaflow.data.collect import success_from_flags
+from colaflow.eval.config import EvalConfig
 from colaflow.eval.latency import (
-    DEFAULT_WARMUP,
     PCD_TRANSFORMS,
+    CallTimer,
     env_transforms,
     fixed_threads,
     measure_env_transforms,
@@ -128,6 +129,19 @@ def seed_everything(seed: int, policy: Any = None) -> None:
                     value.manual_seed(seed)
 
 
+def _recorder(observations: list | None) -> Callable[[tuple], None] | None:
+    """``on_call`` of the rollout's `CallTimer`: keeps a clone of each call's input TensorDict in
+    ``observations``, at most ``MAX_RECORDED_OBS`` (None: record nothing)."""
+    if observations is None:
+        return None
+
+    def record(args: tuple) -> None:
+        if args and len(observations) < MAX_RECORDED_OBS and isinstance(args[0], TensorDictBase):
+            observations.append(args[0].detach().clone())
+
+    return record
+
+
 class EpisodeRunner:
     """One env and one policy in one process; plays seeded episodes (used serially and by workers)."""
 
@@ -181,7 +195,8 @@ class EpisodeRunner:
         observations: list[TensorDictBase] | None = [] if record_obs else None
         actions: list[np.ndarray] = []
         flags: list[bool] = []
-        with torch.no_grad(), _CallTimes(self.target, times, observations, self._device) as timer:
+        with torch.no_grad(), CallTimer(self.target, device=self._device, times=times,
+                                        on_call=_recorder(observations)) as timer:
             td = self.env.reset()
             frames = [self.frames.frame(td)] if record_frames else None
             for _ in range(self.max_steps):
@@ -218,7 +233,7 @@ class EpisodeRunner:
             counted_actions=counted,
         )
 
-    def _act(self, td: TensorDictBase, timer: _CallTimes) -> TensorDictBase:
+    def _act(self, td: TensorDictBase, timer: CallTimer) -> TensorDictBase:
         inp = td.unsqueeze(0) if self.batched else td
         out = timer.call(self.policy, inp)
         if out is None:
@@ -253,54 +268,6 @@ class EpisodeRunner:
         self.frames.close()
         if not self.env.is_closed:
             self.env.close()
-
-
-class _CallTimes:
-    """Times every call of ``target`` (forward hooks on modules, a timed call for plain callables)
-    and optionally records its inputs (cloned, at most ``MAX_RECORDED_OBS``)."""
-
-    def __init__(
-        self, target: Any, times: list[float], observations: list | None, device: torch.device | None
-    ):
-        self.target, self.times, self.observations, self.device = target, times, observations, device
-        self._handles: list[Any] = []
-        self._t0 = 0.0
-
-    def _start(self, _module: Any = None, args: tuple = ()) -> None:
-        if self.observations is not None and args and len(self.observations) < MAX_RECORDED_OBS:
-            if isinstance(args[0], TensorDictBase):
-                self.observations.append(args[0].detach().clone())
-        if self.device is not None and self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        self._t0 = time.perf_counter()
-
-    def _stop(self, *_: Any) -> None:
-        if self.device is not None and self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        self.times.append((time.perf_counter() - self._t0) * 1e3)
-
-    def __enter__(self) -> _CallTimes:
-        if isinstance(self.target, torch.nn.Module):
-            self._handles = [
-                self.target.register_forward_pre_hook(self._start),
-                self.target.register_forward_hook(self._stop),
-            ]
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for h in self._handles:
-            h.remove()
-        self._handles = []
-
-    def call(self, policy: Policy, td: TensorDictBase) -> TensorDictBase:
-        """Call ``policy``; when it is the timed target and has no hooks, time the call itself."""
-        if self._handles or policy is not self.target:
-            return policy(td)
-        self._start(None, (td,))
-        try:
-            return policy(td)
-        finally:
-            self._stop()
 
 
 # --- worker processes ----------------------------------------------------------------------------
@@ -370,41 +337,32 @@ def evaluate(
     env_fn: Callable[[], EnvBase],
     policy: Policy | None = None,
     *,
-    seeds: Sequence[int],
+    config: EvalConfig | None = None,
+    seeds: Sequence[int] | None = None,
     policy_factory: Callable[[EnvBase], Policy] | None = None,
-    success_mode: SuccessMode = "any",
-    num_envs: int = 1,
     max_steps: int | None = None,
     control_dt: float | None = None,
     batch_policy: bool | None = None,
-    threads: int | None = None,
-    latency_warmup: int = DEFAULT_WARMUP,
-    latency_calls: int = 50,
-    pcd_steps: int = 30,
     pcd_transforms: Sequence[str] = PCD_TRANSFORMS,
-    record_video: int = 0,
-    video_camera: str | None = None,
-    video_size: tuple[int, int] = (256, 256),
-    progress: bool = True,
     desc: str = "eval",
 ) -> EvalResult:
     """Run one seeded episode per entry of ``seeds`` and measure latency (module docstring).
 
     ``env_fn`` builds one unbatched env (called once per process). Give the policy directly or as
-    ``policy_factory(env)`` (e.g. an expert that reads its env's simulator). ``num_envs > 1`` plays
-    episodes in that many spawned worker processes (one torch thread each); the env factory and the
-    policy are sent there with cloudpickle. ``threads`` fixes torch's thread count for the
-    serial rollouts and the latency measurement (None keeps the current count; it is recorded).
-    ``record_video`` episodes (the first ones) keep their frames, from ``pixels`` or a render of
-    ``video_camera``.
+    ``policy_factory(env)`` (e.g. an expert that reads its env's simulator). ``config`` holds the
+    evaluation settings (`EvalConfig`; default ``EvalConfig()``): ``seeds`` defaults to its
+    ``seeds``; ``success_mode`` None is ``"any"`` here (this runner knows no suite); ``num_envs > 1``
+    plays episodes in that many spawned worker processes (one torch thread each), the env factory
+    and the policy sent there with cloudpickle; ``threads`` fixes torch's thread count for the
+    serial rollouts and the latency measurement (None keeps the current count; it is recorded);
+    the first ``video_episodes`` episodes keep their frames, from ``pixels`` or a render of
+    ``video_camera`` (``plots`` is the caller's: `colaflow.eval.recipe.write_artifacts`).
     """
-    seeds = [int(s) for s in seeds]
+    cfg = config if config is not None else EvalConfig()
+    seeds = [int(s) for s in (cfg.seeds if seeds is None else seeds)]
     if not seeds:
         raise ValueError("no episodes to run: pass at least one seed (episodes=0 is not an evaluation)")
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if success_mode not in ("any", "final"):
-        raise ValueError(f"success_mode must be 'any' or 'final', got {success_mode!r}")
+    success_mode = cfg.success_mode or "any"
     t_start = time.perf_counter()
     spec = {
         "env_fn": env_fn,
@@ -414,11 +372,11 @@ def evaluate(
         "max_steps": max_steps,
         "control_dt": control_dt,
         "batch_policy": batch_policy,
-        "video_camera": video_camera,
-        "video_size": tuple(video_size),
+        "video_camera": cfg.video_camera,
+        "video_size": cfg.video_size,
     }
-    with fixed_threads(threads) as n_threads:
-        episodes, local = _rollouts(spec, seeds, num_envs, record_video, progress, desc)
+    with fixed_threads(cfg.threads) as n_threads:
+        episodes, local = _rollouts(spec, seeds, cfg.num_envs, cfg.video_episodes, cfg.progress, desc)
         if local is None:
             local = EpisodeRunner(**spec)  # latency is measured here, in this process, at batch 1
         try:
@@ -428,8 +386,8 @@ def evaluate(
                 latency = measure_latency(
                     local.target,
                     first.observations,
-                    n=latency_calls,
-                    warmup=latency_warmup,
+                    n=cfg.latency_calls,
+                    warmup=cfg.latency_warmup,
                     threads=n_threads,
                 )
             pcd = measure_env_transforms(
@@ -437,27 +395,27 @@ def evaluate(
                 first.actions,
                 seed=first.seed,
                 class_names=pcd_transforms,
-                n=pcd_steps,
-                warmup=latency_warmup,
+                n=cfg.pcd_steps,
+                warmup=cfg.latency_warmup,
                 threads=n_threads,
             )
         finally:
             local.close()
     rollout = None
-    if num_envs == 1:
-        calls = [t for e in episodes for t in e.chunk_latency_ms][latency_warmup:]
-        rollout = {**summarize_ms(calls), "warmup": latency_warmup} if calls else None
+    if cfg.num_envs == 1:
+        calls = [t for e in episodes for t in e.chunk_latency_ms][cfg.latency_warmup:]
+        rollout = {**summarize_ms(calls), "warmup": cfg.latency_warmup} if calls else None
     for e in episodes:
         e.observations = None  # only needed for the latency measurement
     settings = {
-        "num_envs": num_envs,
+        "num_envs": cfg.num_envs,
         "success_mode": success_mode,
         "control_dt": local.control_dt,
         "max_steps": local.max_steps,
         "threads": n_threads,
         "interop_threads": torch.get_num_interop_threads(),
-        "latency_warmup": latency_warmup,
-        "latency_calls": latency_calls,
+        "latency_warmup": cfg.latency_warmup,
+        "latency_calls": cfg.latency_calls,
         "latency_batch_size": 1,
         "policy_batched": local.batched,
         "latency_target": type(local.target).__name__,
