@@ -1,4 +1,4 @@
-"""Velocity network ``v(x, tau, cond)`` over a short sequence of latent tokens (DESIGN.md §5).
+"""Velocity network ``v(x, tau, cond)`` over a short sequence of latent tokens (docs/architecture.md, "Flow defaults").
 
 Used by ``ConsistencyFlow`` for CoLA-Flow's latent trajectory ``Z`` [B, K, Dz] and reusable for any
 token latent (VQ-Flow). Each residual block mixes the K tokens with a 1D convolution, adds a
