@@ -78,7 +78,7 @@ def make_probe(cfg: DictConfig, modalities, val_windows):
 
 def train_config(train: dict, seed: int) -> TrainConfig:
     """The trainer's settings from the ``train`` config (``resume`` and ``curve`` are the recipe's)."""
-    return TrainConfig(**{k: v for k, v in train.items() if k not in ("resume", "curve")}, seed=seed)
+    return TrainConfig.from_section(train, seed)
 
 
 def check_checkpoint(cfg: DictConfig, ckpt: Path, run_cfg: dict, fingerprint: str, stages: tuple[str, ...],

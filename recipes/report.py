@@ -96,7 +96,7 @@ def expected(docs: Sequence[Mapping[str, Any]], sweeps: Sequence[Path],
 def _like_for_like(docs: Sequence[Mapping[str, Any]], baseline: str) -> str:
     """Table II over the (task, seed) pairs that every method finished, when that is a strict subset."""
     common = common_runs(list(docs))
-    if not common or len(common) == len(docs) or len({d["method"] for d in docs}) < 2:
+    if not common or len(common) == len(docs):
         return ""
     pairs = sorted({(d["task"], d["seed"]) for d in common}, key=str)
     listed = ", ".join(f"{t} (seed {s})" for t, s in pairs)

@@ -203,7 +203,7 @@ def test_paper_preset_trains_150_epochs_at_one_learning_rate():
     def train_cfg(overrides):
         with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
             train = OmegaConf.to_container(compose("colaflow_offline", overrides=overrides).train, resolve=True)
-        return TrainConfig(**{k: v for k, v in train.items() if k not in ("resume", "curve")})
+        return TrainConfig.from_section(train)
 
     default, paper = train_cfg([]), train_cfg(["+preset=paper"])
     n_windows = 960  # 150 epochs of 960 windows at batch 96 = 1 500 steps

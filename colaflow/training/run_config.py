@@ -81,7 +81,7 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     video = _int(cfg, "eval.video_episodes", 0)
     if video > n_eval:
         raise ConfigError(f"eval.video_episodes={video} exceeds eval.episodes={n_eval}; record at most every episode")
-    train = {k: v for k, v in dict(_get(cfg, "train")).items() if k not in ("resume", "curve")}
+    train = {k: v for k, v in dict(_get(cfg, "train")).items() if k not in TrainConfig.RECIPE_KEYS}
     for group in ("steps", "epochs"):
         for stage, n in (train.get(group) or {}).items():
             if n is not None and (isinstance(n, bool) or not isinstance(n, (int, float)) or n < 0):

@@ -72,6 +72,13 @@ class TrainConfig:
             if n is not None and n < 0:
                 raise ValueError(f"train budget for stage {stage!r} must be >= 0, got {n}")
 
+    RECIPE_KEYS = ("resume", "curve")  # keys of the ``train:`` section that the recipe reads, not the trainer
+
+    @classmethod
+    def from_section(cls, train: Mapping[str, Any], seed: int = 0) -> TrainConfig:
+        """The trainer's settings from the recipe's ``train:`` section (a plain dict)."""
+        return cls(**{k: v for k, v in train.items() if k not in cls.RECIPE_KEYS}, seed=seed)
+
     def stage_steps(self, stage: str, n_windows: int) -> int:
         if self.steps.get(stage) is not None:
             return int(self.steps[stage])
