@@ -24,7 +24,7 @@ import os
 import shlex
 import subprocess
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -123,9 +123,8 @@ def train(method: str, task: str, seed: int, out: Path, budget: list[str], episo
 
 
 def evaluate(exp: Experiment, name: str, method: str, seed: int, run_dir: Path, out: Path, episodes: int) -> Path:
-    """Evaluate a checkpoint with the experiment's env options; returns its results.json."""
-    if not exp.eval_env:
-        return run_dir / "results.json"  # the main job's own evaluation is this experiment's
+    """Evaluate a checkpoint with the experiment's env options (none: the task as trained) into the
+    experiment's own folder, so that experiments sharing a checkpoint each get their episodes."""
     dest = out / name / method / f"seed{seed}"
     if (dest / "results.json").exists():
         print(f"= {dest}/results.json exists; reusing it", flush=True)
@@ -155,14 +154,29 @@ def table(exp: Experiment, docs: dict[str, list[dict]]) -> str:
               "smoothness": "smoothness_mean"}
     lines = ["| method | " + " | ".join(heads[c] for c in exp.columns) + " | episodes x seeds | paper success (%) | "
              "paper smoothness |", "|---|" + "---:|" * (len(exp.columns) + 3)]
+    marked = False
     for method in exp.methods:
         ds = docs.get(method, [])
         cells = [_mean([d["aggregated"].get(metric[c]) for d in ds]) for c in exp.columns]
-        paper = exp.paper.get(method, {})
+        paper, mark = paper_figures(exp, method)
         n = f"{ds[0]['n_episodes']} x {len(ds)}" if ds else "not run"
-        lines.append(f"| {method} | " + " | ".join(cells) + f" | {n} | {paper.get('success', '—')} | "
-                     f"{paper.get('smoothness', '—')} |")
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {n} | {paper.get('success', '—')}{mark} | "
+                     f"{paper.get('smoothness', '—')}{mark if 'smoothness' in paper else ''} |")
+        marked = marked or bool(mark)
+    if marked:
+        lines += ["", "† the paper's figure for the method this variant changes (`variant_of` in its config)."]
     return "\n".join(lines)
+
+
+def paper_figures(exp: Experiment, method: str) -> tuple[dict[str, float], str]:
+    """The paper's figures for ``method``, else for the method it is a variant of (marked †)."""
+    if method in exp.paper:
+        return exp.paper[method], ""
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "recipes/configs/method" / f"{method}.yaml").read_text()) or {}
+    base = cfg.get("variant_of")
+    return (exp.paper[base], " †") if base in exp.paper else ({}, "")
 
 
 def write_section(doc: Path, name: str, text: str) -> None:
@@ -196,23 +210,29 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--budget", choices=sorted(BUDGETS), default="tiny")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per checkpoint (paper: 50)")
     p.add_argument("--extra", nargs="*", default=["threads=1"], help="more overrides for every training run")
+    p.add_argument("--methods", nargs="+", help="methods to compare instead of the experiment's (e.g. a "
+                   "no-wrist variant); the paper column then shows the paper's figure of the method it varies")
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "ablations")
     p.add_argument("--doc", type=Path, default=ROOT / "docs" / "ablations.md")
     args = p.parse_args(argv)
     if args.episodes < 1:
         raise SystemExit(f"--episodes {args.episodes}: an evaluation needs at least one episode")
     exp = EXPERIMENTS[args.experiment]
+    if args.methods:
+        exp = replace(exp, methods=tuple(args.methods))
     results: dict[str, list[Path]] = {}
     for method in exp.methods:
         for seed in args.seeds:
-            own_eval = args.episodes if not exp.eval_env else 1  # the experiment evaluates separately
-            run_dir = train(method, exp.task, seed, args.out, BUDGETS[args.budget], own_eval, args.extra)
+            # the training run's own evaluation is one episode: each experiment evaluates separately
+            run_dir = train(method, exp.task, seed, args.out, BUDGETS[args.budget], 1, args.extra)
             results.setdefault(method, []).append(evaluate(exp, args.experiment, method, seed, run_dir, args.out,
                                                            args.episodes))
     docs = {m: [load_results(r) for r in rs] for m, rs in results.items()}
     command = "python benchmarks/ablation_experiments.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     partial = args.budget != "paper" or len(args.seeds) < 3 or args.episodes < 50
     budget = " ".join(BUDGETS[args.budget]) or "the main job's CPU defaults"
+    if [x for x in args.extra if x != "threads=1"]:
+        budget += "; for every run also " + " ".join(args.extra)
     lines = [
         f"### {exp.title}" + (" (partial: not the paper's protocol)" if partial else ""),
         "",
