@@ -15,6 +15,7 @@ from pathlib import Path
 from colaflow.data.collect import collect_demos
 from colaflow.data.dataset import DatasetExistsError, DemoWriter, dataset_state, load_demo_meta
 from colaflow.errors import ConfigError
+from colaflow.io.locks import release_lock, take_lock
 from envs import EnvConfig, default_episode_len, make_env, make_expert, parse_task, success_mode
 
 
@@ -24,6 +25,8 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
     """Collect ``episodes`` successful expert episodes of ``task`` into ``out``; returns the dataset meta.
 
     The task name and episode count are checked before any folder is made (docs/reliability.md).
+    One collector per dataset: a second process asked for the same ``out`` (two runs of a sweep on
+    one task) waits for the first, then finds the dataset complete and reuses it.
     """
     try:
         parse_task(task)
@@ -32,6 +35,22 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
     if episodes < 1:
         raise ConfigError(f"episodes={episodes} must be >= 1")
     out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lock = out.parent / f".{out.name}.lock"  # beside the dataset: its folder holds the dataset only
+    fd = take_lock(lock, wait=False)
+    if isinstance(fd, str):
+        print(f"dataset {out} is being collected by another process (pid {fd}); waiting for it to finish",
+              flush=True)
+        fd = take_lock(lock, wait=True)
+    try:
+        return _collect(task, episodes, out, overwrite=overwrite, max_attempts=max_attempts, seed0=seed0,
+                        episode_len=episode_len, modalities=modalities, progress=progress)
+    finally:
+        release_lock(fd)
+
+
+def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attempts: int | None, seed0: int,
+             episode_len: int | None, modalities, progress: bool) -> dict:
     if dataset_state(out) == "complete" and not overwrite:
         meta = load_demo_meta(out)
         if meta["task"] != task or meta["n_episodes"] < episodes:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -96,7 +97,6 @@ def test_foreign_and_truncated_folders_are_refused(tmp_path, state_dataset):
     with pytest.raises(FileNotFoundError, match="collect_demos"):
         DemoDataset(tmp_path / "nothing")
     # truncated: meta says more frames than the data holds
-    import shutil
 
     trunc = tmp_path / "trunc"
     shutil.copytree(state_dataset, trunc)
@@ -135,6 +135,32 @@ def test_killed_collection_resumes_without_loss_or_duplicates(tmp_path, state_da
     assert resumed["n_episodes"] == 4
     assert resumed["episode_seeds"] == full["episode_seeds"]
     assert resumed["fingerprint"] == full["fingerprint"]
+
+
+def test_a_second_collector_of_one_dataset_waits_then_reuses_it(tmp_path, state_dataset):
+    """Two sweep runs on one task both find the dataset missing: the second waits for the first's
+    lock and then reuses the complete dataset instead of writing episodes into it. This test plays
+    the first collector (holds the lock, then puts a finished dataset in place and lets go)."""
+    from colaflow.io.locks import release_lock, take_lock
+
+    out = tmp_path / "shared"
+    lock = tmp_path / ".shared.lock"
+    fd = take_lock(lock, wait=False)
+    assert isinstance(fd, int)
+    second = _run_collect(out, 4)
+    try:
+        line = second.stdout.readline()  # its first line: it found the lock taken
+        assert f"is being collected by another process (pid {os.getpid()}); waiting" in line, line
+        assert second.poll() is None and not out.exists()  # waiting, nothing written
+        shutil.copytree(state_dataset, out)  # the first collector finishes ...
+    finally:
+        release_lock(fd)  # ... and lets go
+    log = second.communicate(timeout=300)[0]
+    assert second.returncode == 0, log
+    assert "is complete (4 episodes); nothing to do" in log and "collected" not in log
+    meta = load_demo_meta(out)
+    assert meta["n_episodes"] == 4 and meta["fingerprint"] == load_demo_meta(state_dataset)["fingerprint"]
+    assert lock.read_text() == ""  # released by the second too: no pid left behind
 
 
 def test_empty_dataset_or_split_is_a_clear_error(tiny_dataset):

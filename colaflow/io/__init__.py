@@ -1,1 +1,2 @@
-"""Files a trained method is read from and written to: checkpoint folders (weights + metadata)."""
+"""Files a trained method is read from and written to: checkpoint folders (weights + metadata), and
+the per-file locks that keep one writer per run folder or dataset."""

@@ -10,13 +10,12 @@ else's files and is refused before anything is written (docs/reliability.md).
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
 from pathlib import Path
 from types import TracebackType
 
 from colaflow.errors import RunFolderError
+from colaflow.io.locks import release_lock, take_lock
 
 MARKER = ".colaflow-run"
 LOCK = ".colaflow-run.lock"
@@ -58,19 +57,12 @@ class RunFolderLock:
     def acquire(self) -> RunFolderLock:
         check_not_foreign(self.folder)
         self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.folder / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.read(fd, 64).decode(errors="replace").strip() or "not yet recorded"
-            os.close(fd)
+        fd = take_lock(self.folder / LOCK, wait=False)
+        if isinstance(fd, str):
             raise RunFolderError(
-                f"out={self.folder} is in use by another run (pid {holder}); wait for it to finish, "
+                f"out={self.folder} is in use by another run (pid {fd}); wait for it to finish, "
                 "or choose another out= folder"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        os.fsync(fd)
+            )
         self._fd = fd
         marker = self.folder / MARKER
         if not marker.exists():
@@ -79,9 +71,7 @@ class RunFolderLock:
 
     def release(self) -> None:
         if self._fd is not None:
-            os.ftruncate(self._fd, 0)
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
+            release_lock(self._fd)
             self._fd = None
 
     def __enter__(self) -> RunFolderLock:
