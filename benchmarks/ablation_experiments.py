@@ -9,9 +9,9 @@ Each (method, task, training seed) is trained once by the main job (`recipes/col
 which also collects the demonstrations when absent) under `<out>/train/<method>/<task>/seed<s>`;
 the perturbation and encoder experiments share their pick-and-place checkpoints. Every experiment
 then evaluates the checkpoints with its own env options (`envs.EnvConfig`: the long-horizon run
-with the protective-stop monitor on, the perturbation run with the target perturbation on) into
-`<out>/<experiment>/<method>/seed<s>/results.json`. Resumable: a finished evaluation is reused, a
-training resumes from its checkpoint. The experiment's section of docs/ablations.md (between
+with the protective-stop monitor on, and again with it off into `<experiment>_unmonitored`, the
+perturbation run with the target perturbation on) into `<out>/<experiment>/<method>/seed<s>/results.json`.
+Resumable: a finished evaluation is reused, a training resumes from its checkpoint. The experiment's section of docs/ablations.md (between
 `<!-- <experiment>:begin -->` and `:end` markers) is rewritten with the measured table, the
 budget, the command and the paper's numbers; the long-horizon run also writes the figure of the
 executed actions of the three methods.
@@ -50,6 +50,9 @@ class Experiment:
     paper: dict[str, dict[str, float]]  # method -> {metric: value}
     paper_note: str
     columns: tuple[str, ...] = ("success", "latency", "smoothness")
+    # also evaluate without the protective-stop monitor (columns ending in "_off"): what the policy
+    # does when nothing stops it, beside what a real arm's safety controller would let it do
+    also_unmonitored: bool = False
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -62,7 +65,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                "colaflow": {"success": 80, "smoothness": 0.02}},
         paper_note="Paper Sec. IV-D, real Franka, multi-object pick-and-place; Flow Policy's oscillations "
                    "trigger protective stops (no count given).",
-        columns=("success", "objects", "stops", "failures", "latency", "smoothness"),
+        columns=("success", "objects", "stops", "failures", "success_off", "objects_off", "latency",
+                 "smoothness_off"),
+        also_unmonitored=True,
     ),
     "perturbation": Experiment(
         title="Target perturbation (30-60 % of the gripper's maximum opening)",
@@ -144,20 +149,25 @@ def _mean(values: list[float | None]) -> str:
     return f"{np.mean(v):.3g}" + (f" ± {np.std(v):.2g}" if len(v) > 1 else "")
 
 
-def table(exp: Experiment, docs: dict[str, list[dict]]) -> str:
-    """Markdown table: measured figures (mean ± std over training seeds) beside the paper's."""
+def table(exp: Experiment, docs: dict[str, list[dict]], docs_off: dict[str, list[dict]] | None = None) -> str:
+    """Markdown table: measured figures (mean ± std over training seeds) beside the paper's; columns
+    ending in ``_off`` come from the evaluation without the protective-stop monitor (``docs_off``)."""
     heads = {"success": "success (%)", "objects": "objects placed (of 3)", "stops": "protective stops",
              "failures": "other failures", "perturbed": "perturbed episodes", "latency": "latency median (ms)",
-             "smoothness": "smoothness"}
+             "smoothness": "smoothness", "success_off": "success, monitor off (%)",
+             "objects_off": "objects placed, monitor off", "smoothness_off": "smoothness, monitor off"}
     metric = {"success": "pc_success", "objects": "objects_placed_mean", "stops": "protective_stops",
               "failures": "failures_other", "perturbed": "perturbed_episodes", "latency": "latency_ms_median",
               "smoothness": "smoothness_mean"}
+    metric |= {f"{c}_off": metric[c] for c in ("success", "objects", "smoothness")}
     lines = ["| method | " + " | ".join(heads[c] for c in exp.columns) + " | episodes x seeds | paper success (%) | "
              "paper smoothness |", "|---|" + "---:|" * (len(exp.columns) + 3)]
     marked = False
     for method in exp.methods:
         ds = docs.get(method, [])
-        cells = [_mean([d["aggregated"].get(metric[c]) for d in ds]) for c in exp.columns]
+        ds_off = (docs_off or {}).get(method, [])
+        cells = [_mean([d["aggregated"].get(metric[c]) for d in (ds_off if c.endswith("_off") else ds)])
+                 for c in exp.columns]
         paper, mark = paper_figures(exp, method)
         n = f"{ds[0]['n_episodes']} x {len(ds)}" if ds else "not run"
         lines.append(f"| {method} | " + " | ".join(cells) + f" | {n} | {paper.get('success', '—')}{mark} | "
@@ -187,7 +197,7 @@ def write_section(doc: Path, name: str, text: str) -> None:
     doc.write_text(s)
 
 
-def action_figure(exp: Experiment, results: dict[str, list[Path]], path: Path) -> Path | None:
+def action_figure(exp: Experiment, results: dict[str, list[Path]], path: Path, note: str = "") -> Path | None:
     """The executed actions of the first evaluation episode of each method, overlaid per dimension."""
     from colaflow.eval.plots import plot_actions
 
@@ -200,7 +210,7 @@ def action_figure(exp: Experiment, results: dict[str, list[Path]], path: Path) -
         return None
     return plot_actions(runs, path, low=[-1.0] * 4, high=[1.0] * 4, dt=0.0125,
                         dim_names=("hand dx", "hand dy", "hand dz", "gripper"),
-                        title=f"{exp.title}: executed actions, first evaluation episode")
+                        title=f"{exp.title}: executed actions, first evaluation episode{note}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -221,13 +231,19 @@ def main(argv: list[str] | None = None) -> None:
     if args.methods:
         exp = replace(exp, methods=tuple(args.methods))
     results: dict[str, list[Path]] = {}
+    unmonitored: dict[str, list[Path]] = {}
     for method in exp.methods:
         for seed in args.seeds:
             # the training run's own evaluation is one episode: each experiment evaluates separately
             run_dir = train(method, exp.task, seed, args.out, BUDGETS[args.budget], 1, args.extra)
             results.setdefault(method, []).append(evaluate(exp, args.experiment, method, seed, run_dir, args.out,
                                                            args.episodes))
+            if exp.also_unmonitored:
+                off = replace(exp, eval_env={k: v for k, v in exp.eval_env.items() if k != "protective_stop"})
+                unmonitored.setdefault(method, []).append(
+                    evaluate(off, f"{args.experiment}_unmonitored", method, seed, run_dir, args.out, args.episodes))
     docs = {m: [load_results(r) for r in rs] for m, rs in results.items()}
+    docs_off = {m: [load_results(r) for r in rs] for m, rs in unmonitored.items()}
     command = "python benchmarks/ablation_experiments.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     partial = args.budget != "paper" or len(args.seeds) < 3 or args.episodes < 50
     budget = " ".join(BUDGETS[args.budget]) or "the main job's CPU defaults"
@@ -241,10 +257,11 @@ def main(argv: list[str] | None = None) -> None:
         f"evaluation episodes per checkpoint. {exp.paper_note}",
         f"Command: `{command.strip()}`",
         "",
-        table(exp, docs),
+        table(exp, docs, docs_off),
     ]
-    if args.experiment == "longhorizon":
-        fig = action_figure(exp, results, ROOT / "docs" / "img" / "ablation_longhorizon_actions.png")
+    if args.experiment == "longhorizon":  # the unmonitored episodes: a stopped one may be a single step
+        fig = action_figure(exp, unmonitored or results, ROOT / "docs" / "img" / "ablation_longhorizon_actions.png",
+                            note=" (protective stop off)" if unmonitored else "")
         if fig is not None:
             lines += ["", f"![executed actions](img/{fig.name})"]
     text = "\n".join(lines)
