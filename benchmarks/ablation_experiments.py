@@ -65,8 +65,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                "colaflow": {"success": 80, "smoothness": 0.02}},
         paper_note="Paper Sec. IV-D, real Franka, multi-object pick-and-place; Flow Policy's oscillations "
                    "trigger protective stops (no count given).",
-        columns=("success", "objects", "stops", "failures", "success_off", "objects_off", "latency",
-                 "smoothness_off"),
+        columns=("success", "objects", "stops", "failures", "success_off", "objects_off", "stops_moving_off",
+                 "latency", "smoothness_off"),
         also_unmonitored=True,
     ),
     "perturbation": Experiment(
@@ -155,11 +155,13 @@ def table(exp: Experiment, docs: dict[str, list[dict]], docs_off: dict[str, list
     heads = {"success": "success (%)", "objects": "objects placed (of 3)", "stops": "protective stops",
              "failures": "other failures", "perturbed": "perturbed episodes", "latency": "latency median (ms)",
              "smoothness": "smoothness", "success_off": "success, monitor off (%)",
-             "objects_off": "objects placed, monitor off", "smoothness_off": "smoothness, monitor off"}
+             "objects_off": "objects placed, monitor off", "smoothness_off": "smoothness, monitor off",
+             "stops_moving_off": "monitor off: episodes whose commands break a limit after the start"}
     metric = {"success": "pc_success", "objects": "objects_placed_mean", "stops": "protective_stops",
               "failures": "failures_other", "perturbed": "perturbed_episodes", "latency": "latency_ms_median",
               "smoothness": "smoothness_mean"}
     metric |= {f"{c}_off": metric[c] for c in ("success", "objects", "smoothness")}
+    metric["stops_moving_off"] = "stops_after_start"  # added by count_stops_after_start
     lines = ["| method | " + " | ".join(heads[c] for c in exp.columns) + " | episodes x seeds | paper success (%) | "
              "paper smoothness |", "|---|" + "---:|" * (len(exp.columns) + 3)]
     marked = False
@@ -187,6 +189,26 @@ def paper_figures(exp: Experiment, method: str) -> tuple[dict[str, float], str]:
     cfg = yaml.safe_load((ROOT / "recipes/configs/method" / f"{method}.yaml").read_text()) or {}
     base = cfg.get("variant_of")
     return (exp.paper[base], " †") if base in exp.paper else ({}, "")
+
+
+def count_stops_after_start(task: str, docs: dict[str, list[dict]], dirs: dict[str, list[Path]]) -> None:
+    """Add ``aggregated.stops_after_start`` to each unmonitored result: the episodes whose executed
+    commands break a protective-stop limit among themselves (``from_rest=False``: the start from
+    rest is not judged), i.e. the stops that oscillation, not a fast first command, would cause."""
+    import envs
+    from envs.protective_stop import ProtectiveStop, ProtectiveStopSpec, first_violation
+
+    env = envs.make_env(task, modalities=())
+    try:
+        monitor = ProtectiveStop.for_env(env.base_env._env, ProtectiveStopSpec())
+    finally:
+        env.close()
+    spec = ProtectiveStopSpec(from_rest=False)
+    for method, ds in docs.items():
+        for doc, path in zip(ds, dirs[method], strict=True):
+            runs = load_actions(path.parent).values()
+            doc["aggregated"]["stops_after_start"] = sum(
+                first_violation(a, monitor.scale, monitor.dt, spec) is not None for a in runs)
 
 
 def write_section(doc: Path, name: str, text: str) -> None:
@@ -244,6 +266,8 @@ def main(argv: list[str] | None = None) -> None:
                     evaluate(off, f"{args.experiment}_unmonitored", method, seed, run_dir, args.out, args.episodes))
     docs = {m: [load_results(r) for r in rs] for m, rs in results.items()}
     docs_off = {m: [load_results(r) for r in rs] for m, rs in unmonitored.items()}
+    if docs_off:
+        count_stops_after_start(exp.task, docs_off, unmonitored)
     command = "python benchmarks/ablation_experiments.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     partial = args.budget != "paper" or len(args.seeds) < 3 or args.episodes < 50
     budget = " ".join(BUDGETS[args.budget]) or "the main job's CPU defaults"

@@ -5,7 +5,9 @@ paper reports that Flow Policy's oscillations trigger such stops on its Franka (
 `ProtectiveStop` does the same for the delta-position action of the Sawyer scenes (MetaWorld,
 `longhorizon/pick-place-3`): the commanded hand velocity of a step is `clip(a[:3], -1, 1) *
 action_scale / dt`; acceleration and jerk are its first and second differences over `dt`
-(the arm is at rest before the first step). When the norm of any of the three exceeds its limit,
+(the arm is at rest before the first step; `from_rest=False` judges acceleration and jerk only
+from the second and third commands on, i.e. only the motion the commands imply among themselves,
+as behind a controller that ramps the arm up to its first command). When the norm of any of the three exceeds its limit,
 the step is marked `terminated` and `done` with `protective_stop` set, and the episode ends there.
 The default limits are the Franka Panda's documented Cartesian limits (translation: 1.7 m/s,
 13 m/s^2, 6500 m/s^3). Off unless asked for (`EnvConfig.protective_stop`). The evaluation counts
@@ -39,6 +41,7 @@ class ProtectiveStopSpec:
     max_velocity: float | None = FRANKA_MAX_VELOCITY
     max_acceleration: float | None = FRANKA_MAX_ACCELERATION
     max_jerk: float | None = FRANKA_MAX_JERK
+    from_rest: bool = True  # the arm is at rest before the first command (False: the start is not judged)
 
     def __post_init__(self) -> None:
         for name in ("max_velocity", "max_acceleration", "max_jerk"):
@@ -51,17 +54,34 @@ class ProtectiveStopSpec:
         return {k: float(v) for k, v in named.items() if v is not None}
 
 
-def commanded_kinematics(actions: np.ndarray, scale: float, dt: float) -> dict[str, np.ndarray]:
-    """Norms of commanded velocity, acceleration and jerk per step of `actions` [T, >=3], starting at rest."""
+def commanded_kinematics(actions: np.ndarray, scale: float, dt: float, from_rest: bool = True) -> dict[str, np.ndarray]:
+    """Norms of commanded velocity, acceleration and jerk per step of `actions` [T, >=3], starting at
+    rest; with ``from_rest=False`` the first acceleration and first two jerks are undefined (NaN)."""
     v = np.clip(np.asarray(actions, dtype=np.float64)[:, :3], -1.0, 1.0) * (scale / dt)
     v = np.concatenate([np.zeros((2, 3)), v])
     a = np.diff(v, axis=0) / dt
     j = np.diff(a, axis=0) / dt
-    return {
+    out = {
         "velocity": np.linalg.norm(v[2:], axis=1),
         "acceleration": np.linalg.norm(a[1:], axis=1),
         "jerk": np.linalg.norm(j, axis=1),
     }
+    if not from_rest:
+        out["acceleration"][:1] = np.nan
+        out["jerk"][:2] = np.nan
+    return out
+
+
+def first_violation(actions: np.ndarray, scale: float, dt: float, spec: ProtectiveStopSpec) -> dict[str, Any] | None:
+    """The stop the monitor would record for `actions` executed in order ({step, quantity, value,
+    limit}, 1-based step), or None: the offline twin of `ProtectiveStop` (same order of checks)."""
+    k = commanded_kinematics(actions, scale, dt, from_rest=spec.from_rest)
+    for t in range(len(actions)):
+        for name, limit in spec.limits().items():
+            value = float(k[name][t])
+            if value > limit:  # NaN (not judged) compares False
+                return {"step": t + 1, "quantity": name, "value": value, "limit": limit}
+    return None
 
 
 class ProtectiveStop(Transform):
@@ -105,6 +125,8 @@ class ProtectiveStop(Transform):
         stop = False
         if self._record is None:
             for name, limit in self.spec.limits().items():
+                if not self.spec.from_rest and self._steps < {"velocity": 1, "acceleration": 2, "jerk": 3}[name]:
+                    continue  # not implied by the commands alone yet
                 value = float(np.linalg.norm(values[name]))
                 if value > limit:
                     self._record = {"step": self._steps, "quantity": name, "value": value, "limit": limit}

@@ -9,7 +9,12 @@ from colaflow import keys
 from colaflow.eval import EvalConfig, evaluate
 from colaflow.eval.results import build_results
 from envs.multi_pick_place import ACTION_SCALE
-from envs.protective_stop import FRANKA_MAX_ACCELERATION, commanded_kinematics
+from envs.protective_stop import (
+    FRANKA_MAX_ACCELERATION,
+    ProtectiveStopSpec,
+    commanded_kinematics,
+    first_violation,
+)
 
 TASK = "longhorizon/pick-place-3"
 
@@ -89,3 +94,28 @@ def test_limits_are_configurable_and_checked():
         env_fn(protective_stop={"max_jerk": -1.0})
     with pytest.raises(ValueError, match="delta-position arm"):
         envs.make_env("adroit/door", modalities=(), protective_stop=True)
+
+
+def test_a_fast_start_is_stopped_from_rest_and_not_when_only_the_commands_are_judged():
+    # a constant 0.7 along z: 0.34 m/s reached in one step from rest (27 m/s^2), then no change at all
+    def fast_start(td):
+        return td.set(keys.ACTION, torch.tensor([0.0, 0.0, 0.7, -1.0]))
+
+    for options, steps in ((True, 1), ({"from_rest": False}, 20)):
+        env = env_fn(protective_stop=options, episode_len=20)
+        env.set_seed(0)
+        with torch.no_grad():
+            td = env.rollout(20, fast_start)
+        assert td.shape[0] == steps and bool(td["next", keys.PROTECTIVE_STOP].any()) == (steps == 1)
+    # without the rest assumption an oscillation is still stopped at its first reversal
+    result = evaluate(lambda: env_fn(protective_stop={"from_rest": False}), policy_factory=lambda env: Alternating(0.25),
+                      seeds=[0], config=EvalConfig(progress=False, latency_calls=2, latency_warmup=0, pcd_steps=1))
+    assert result.episodes[0].info["protective_stop"]["step"] == 2
+    # the offline twin records what the monitor records
+    dt = env.base_env._env.dt
+    const = np.tile([0.0, 0.0, 0.7, -1.0], (20, 1))
+    stop = first_violation(const, ACTION_SCALE, dt, ProtectiveStopSpec())
+    assert stop["step"] == 1 and stop["quantity"] == "acceleration" and stop["value"] == pytest.approx(26.88, abs=0.01)
+    assert first_violation(const, ACTION_SCALE, dt, ProtectiveStopSpec(from_rest=False)) is None
+    alternating = np.array([[0.25 * (-1) ** t, 0.0, 0.0, -1.0] for t in range(10)])
+    assert first_violation(alternating, ACTION_SCALE, dt, ProtectiveStopSpec(from_rest=False))["step"] == 2
