@@ -66,7 +66,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         paper_note="Paper Sec. IV-D, real Franka, multi-object pick-and-place; Flow Policy's oscillations "
                    "trigger protective stops (no count given).",
         columns=("success", "objects", "stops", "failures", "success_off", "objects_off", "stops_moving_off",
-                 "latency", "smoothness_off"),
+                 "breaks_off", "at_replan_off", "latency", "smoothness_off"),
         also_unmonitored=True,
     ),
     "perturbation": Experiment(
@@ -156,12 +156,14 @@ def table(exp: Experiment, docs: dict[str, list[dict]], docs_off: dict[str, list
              "failures": "other failures", "perturbed": "perturbed episodes", "latency": "latency median (ms)",
              "smoothness": "smoothness", "success_off": "success, monitor off (%)",
              "objects_off": "objects placed, monitor off", "smoothness_off": "smoothness, monitor off",
-             "stops_moving_off": "monitor off: episodes whose commands break a limit after the start"}
+             "stops_moving_off": "monitor off: episodes whose commands break a limit after the start",
+             "breaks_off": "monitor off: limit breaks per episode", "at_replan_off": "of them at a replanning step (%)"}
     metric = {"success": "pc_success", "objects": "objects_placed_mean", "stops": "protective_stops",
               "failures": "failures_other", "perturbed": "perturbed_episodes", "latency": "latency_ms_median",
               "smoothness": "smoothness_mean"}
     metric |= {f"{c}_off": metric[c] for c in ("success", "objects", "smoothness")}
-    metric["stops_moving_off"] = "stops_after_start"  # added by count_stops_after_start
+    metric |= {"stops_moving_off": "stops_after_start", "breaks_off": "limit_breaks_per_episode",
+               "at_replan_off": "limit_breaks_at_replan_pct"}  # added by count_stops_after_start
     lines = ["| method | " + " | ".join(heads[c] for c in exp.columns) + " | episodes x seeds | paper success (%) | "
              "paper smoothness |", "|---|" + "---:|" * (len(exp.columns) + 3)]
     marked = False
@@ -194,9 +196,12 @@ def paper_figures(exp: Experiment, method: str) -> tuple[dict[str, float], str]:
 def count_stops_after_start(task: str, docs: dict[str, list[dict]], dirs: dict[str, list[Path]]) -> None:
     """Add ``aggregated.stops_after_start`` to each unmonitored result: the episodes whose executed
     commands break a protective-stop limit among themselves (``from_rest=False``: the start from
-    rest is not judged), i.e. the stops that oscillation, not a fast first command, would cause."""
+    rest is not judged), i.e. the stops that oscillation, not a fast first command, would cause; and
+    the steps that break a limit per episode, with the share of them at the first action of a chunk
+    (a replanning step: the jump between two predicted chunks)."""
     import envs
-    from envs.protective_stop import ProtectiveStop, ProtectiveStopSpec, first_violation
+    from colaflow.io.checkpoint import read_meta
+    from envs.protective_stop import ProtectiveStop, ProtectiveStopSpec, commanded_kinematics, first_violation
 
     env = envs.make_env(task, modalities=())
     try:
@@ -206,9 +211,15 @@ def count_stops_after_start(task: str, docs: dict[str, list[dict]], dirs: dict[s
     spec = ProtectiveStopSpec(from_rest=False)
     for method, ds in docs.items():
         for doc, path in zip(ds, dirs[method], strict=True):
-            runs = load_actions(path.parent).values()
-            doc["aggregated"]["stops_after_start"] = sum(
-                first_violation(a, monitor.scale, monitor.dt, spec) is not None for a in runs)
+            runs = list(load_actions(path.parent).values())
+            agg = doc["aggregated"]
+            agg["stops_after_start"] = sum(first_violation(a, monitor.scale, monitor.dt, spec) is not None for a in runs)
+            every = int(read_meta(doc["checkpoint"])["shape_meta"]["n_action_steps"])
+            breaks = np.concatenate([np.flatnonzero(np.any(np.stack(
+                [commanded_kinematics(a, monitor.scale, monitor.dt, from_rest=False)[q] > lim
+                 for q, lim in spec.limits().items()]), axis=0)) for a in runs])
+            agg["limit_breaks_per_episode"] = len(breaks) / max(1, len(runs))
+            agg["limit_breaks_at_replan_pct"] = 100.0 * float(np.mean(breaks % every == 0)) if len(breaks) else None
 
 
 def write_section(doc: Path, name: str, text: str) -> None:
