@@ -99,11 +99,16 @@ BUDGETS: dict[str, list[str]] = {
 }
 
 
+def method_config(method: str) -> dict[str, Any]:
+    """A method's config as the main job composes it."""
+    from colaflow.policies.registry import compose_method_config
+
+    return compose_method_config(method, ROOT / "recipes" / "configs")
+
+
 def unet_cpu_widths(method: str) -> list[str]:
     """Flow Policy's UNet at the CPU widths (the paper's `down_dims` / 4), as docs/benchmarks.md."""
-    import yaml
-
-    cfg = yaml.safe_load((ROOT / "recipes/configs/method" / f"{method}.yaml").read_text())
+    cfg = method_config(method)
     if "down_dims" in cfg:
         return [f"method.down_dims=[{','.join(str(d // 4) for d in cfg['down_dims'])}]"]
     return []
@@ -186,10 +191,7 @@ def paper_figures(exp: Experiment, method: str) -> tuple[dict[str, float], str]:
     """The paper's figures for ``method``, else for the method it is a variant of (marked †)."""
     if method in exp.paper:
         return exp.paper[method], ""
-    import yaml
-
-    cfg = yaml.safe_load((ROOT / "recipes/configs/method" / f"{method}.yaml").read_text()) or {}
-    base = cfg.get("variant_of")
+    base = method_config(method).get("variant_of")
     return (exp.paper[base], " †") if base in exp.paper else ({}, "")
 
 
@@ -201,7 +203,7 @@ def count_stops_after_start(task: str, docs: dict[str, list[dict]], dirs: dict[s
     (a replanning step: the jump between two predicted chunks)."""
     import envs
     from colaflow.io.checkpoint import read_meta
-    from envs.protective_stop import ProtectiveStop, ProtectiveStopSpec, commanded_kinematics, first_violation
+    from envs.protective_stop import ProtectiveStop, ProtectiveStopSpec, breaking_steps
 
     env = envs.make_env(task, modalities=())
     try:
@@ -211,14 +213,13 @@ def count_stops_after_start(task: str, docs: dict[str, list[dict]], dirs: dict[s
     spec = ProtectiveStopSpec(from_rest=False)
     for method, ds in docs.items():
         for doc, path in zip(ds, dirs[method], strict=True):
-            runs = list(load_actions(path.parent).values())
+            per_episode = [breaking_steps(a, monitor.scale, monitor.dt, spec)
+                           for a in load_actions(path.parent).values()]
             agg = doc["aggregated"]
-            agg["stops_after_start"] = sum(first_violation(a, monitor.scale, monitor.dt, spec) is not None for a in runs)
+            agg["stops_after_start"] = sum(len(b) > 0 for b in per_episode)  # a stop is the first break
             every = int(read_meta(doc["checkpoint"])["shape_meta"]["n_action_steps"])
-            breaks = np.concatenate([np.flatnonzero(np.any(np.stack(
-                [commanded_kinematics(a, monitor.scale, monitor.dt, from_rest=False)[q] > lim
-                 for q, lim in spec.limits().items()]), axis=0)) for a in runs])
-            agg["limit_breaks_per_episode"] = len(breaks) / max(1, len(runs))
+            breaks = np.concatenate(per_episode)
+            agg["limit_breaks_per_episode"] = len(breaks) / max(1, len(per_episode))
             agg["limit_breaks_at_replan_pct"] = 100.0 * float(np.mean(breaks % every == 0)) if len(breaks) else None
 
 

@@ -32,6 +32,9 @@ from envs.perturbation import spec_from
 FRANKA_MAX_VELOCITY = 1.7  # m/s, Franka Panda Cartesian translation limits (libfranka docs)
 FRANKA_MAX_ACCELERATION = 13.0  # m/s^2
 FRANKA_MAX_JERK = 6500.0  # m/s^3
+# The first (1-based) step at which each quantity follows from the commands alone: with
+# ``from_rest=False`` nothing is judged before it (acceleration needs two commands, jerk three).
+FIRST_STEP_WITHOUT_REST = {"velocity": 1, "acceleration": 2, "jerk": 3}
 
 
 @dataclass(frozen=True)
@@ -67,8 +70,8 @@ def commanded_kinematics(actions: np.ndarray, scale: float, dt: float, from_rest
         "jerk": np.linalg.norm(j, axis=1),
     }
     if not from_rest:
-        out["acceleration"][:1] = np.nan
-        out["jerk"][:2] = np.nan
+        for name, first in FIRST_STEP_WITHOUT_REST.items():
+            out[name][: first - 1] = np.nan
     return out
 
 
@@ -82,6 +85,15 @@ def first_violation(actions: np.ndarray, scale: float, dt: float, spec: Protecti
             if value > limit:  # NaN (not judged) compares False
                 return {"step": t + 1, "quantity": name, "value": value, "limit": limit}
     return None
+
+
+def breaking_steps(actions: np.ndarray, scale: float, dt: float, spec: ProtectiveStopSpec) -> np.ndarray:
+    """The (0-based) steps of `actions` whose commanded motion breaks any limit of `spec`."""
+    k = commanded_kinematics(actions, scale, dt, from_rest=spec.from_rest)
+    broken = np.zeros(len(actions), dtype=bool)
+    for name, limit in spec.limits().items():
+        broken |= k[name] > limit  # NaN (not judged) compares False
+    return np.flatnonzero(broken)
 
 
 class ProtectiveStop(Transform):
@@ -125,7 +137,7 @@ class ProtectiveStop(Transform):
         stop = False
         if self._record is None:
             for name, limit in self.spec.limits().items():
-                if not self.spec.from_rest and self._steps < {"velocity": 1, "acceleration": 2, "jerk": 3}[name]:
+                if not self.spec.from_rest and self._steps < FIRST_STEP_WITHOUT_REST[name]:
                     continue  # not implied by the commands alone yet
                 value = float(np.linalg.norm(values[name]))
                 if value > limit:

@@ -12,6 +12,7 @@ from envs.multi_pick_place import ACTION_SCALE
 from envs.protective_stop import (
     FRANKA_MAX_ACCELERATION,
     ProtectiveStopSpec,
+    breaking_steps,
     commanded_kinematics,
     first_violation,
 )
@@ -119,3 +120,7 @@ def test_a_fast_start_is_stopped_from_rest_and_not_when_only_the_commands_are_ju
     assert first_violation(const, ACTION_SCALE, dt, ProtectiveStopSpec(from_rest=False)) is None
     alternating = np.array([[0.25 * (-1) ** t, 0.0, 0.0, -1.0] for t in range(10)])
     assert first_violation(alternating, ACTION_SCALE, dt, ProtectiveStopSpec(from_rest=False))["step"] == 2
+    # every step that breaks a limit: the fast start from rest only; every reversal of the oscillation
+    assert breaking_steps(const, ACTION_SCALE, dt, ProtectiveStopSpec()).tolist() == [0]
+    assert breaking_steps(const, ACTION_SCALE, dt, ProtectiveStopSpec(from_rest=False)).tolist() == []
+    assert breaking_steps(alternating, ACTION_SCALE, dt, ProtectiveStopSpec(from_rest=False)).tolist() == list(range(1, 10))
