@@ -41,10 +41,11 @@ HOW = {
     "hammer": "hammer grasps the handle, turns the face towards the nail and strikes along the nail's axis "
               "until it is flush",
     "relocate": "relocate grasps the ball from above and moves the palm until the ball sits on the target",
-    "pen": "pen is a sampling-based predictive controller (`PenExpert`): the hand rests until the last 50 "
+    "pen": "pen is a sampling-based predictive controller (`PenExpert`): the hand rests until the last 80 "
            "steps, then candidate sequences of one to three held postures are simulated to the final step "
-           "on a scratch copy of the simulator state and the one whose final state is best aligned, nearest "
-           "the goal ball and slowest is executed, replanned every 5 steps with the incumbent kept",
+           "on a scratch copy of the simulator state, in rounds that perturb the best one so far ever more "
+           "narrowly, and the one whose final state is best aligned, nearest the goal ball (drift weighted "
+           "well above misalignment) and slowest is executed, replanned every 5 steps with the incumbent kept",
 }
 
 

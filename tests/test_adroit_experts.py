@@ -55,9 +55,9 @@ def test_expert_is_deterministic_and_restarts_on_reset() -> None:
 
 
 def test_pen_expert_plans_on_a_copy_and_succeeds_at_the_final_step() -> None:
-    # A 60-step episode (the expert reads the limit from the env's spec): 10 resting steps, then the
-    # planned window. Seed 1 is one that the planner solves; its prediction must be what happens.
-    env = gym.make(GYM_IDS["pen"], max_episode_steps=60)
+    # A 90-step episode (the expert reads the limit from the env's spec): 10 resting steps, then the
+    # 80-step planned window. Seed 1 is one that the planner solves; its prediction must be what happens.
+    env = gym.make(GYM_IDS["pen"], max_episode_steps=90)
     policy = make_adroit_expert("pen", env)
     obs, _ = env.reset(seed=1)
     flags, done, t = [], False, 0
@@ -70,7 +70,7 @@ def test_pen_expert_plans_on_a_copy_and_succeeds_at_the_final_step() -> None:
         obs, _, terminated, truncated, info = env.step(action)
         flags.append(bool(info["success"]))
         done, t = terminated or truncated, t + 1
-    assert len(flags) == 60 and not any(flags[:10]), "the pen should not be solved while the hand rests"
+    assert len(flags) == 90 and not any(flags[:10]), "the pen should not be solved while the hand rests"
     assert policy.predicted[1], "the planner should have found a plan predicted to succeed"
     assert flags[-1], "pen seed 1: predicted success, but not successful at the final step"
     env.close()

@@ -395,20 +395,26 @@ class PenExpert(_Expert):
     The env judges success at its final step only (pen axis within ~18 degrees of the target's, pen
     within 7.5 cm of the goal ball). The pen rests stably on the open palm, while receding-horizon
     control from the first step (short horizons, cost on alignment and drift) tended to roll it off the
-    hand, so the hand holds still until ``WINDOW`` steps before the episode's end, then shoots: candidate sequences of one to three held finger/wrist postures (random ones, and
-    perturbations of the incumbent plan) are simulated to the final step on a scratch ``MjData``
-    started from the exact current state (``mj_getState``/``mj_setState``, same model, so a
-    prediction is what the env will do), and the one whose final state scores best (misalignment,
-    drift from the goal ball, pen speed) is executed. Every ``REPLAN`` steps the shrunk remainder is
-    planned again with the incumbent among the candidates, so the predicted final cost never rises;
-    once the incumbent is predicted to succeed, planning stops. The episode's length is the gym
-    env's ``spec.max_episode_steps`` (the step counter restarts at every reset). Deterministic given
-    the state: the sampler is reseeded at every reset."""
+    hand, so the hand holds still until ``WINDOW`` steps before the episode's end, then shoots:
+    candidate sequences of one to three held finger/wrist postures are simulated to the final step on a
+    scratch ``MjData`` started from the exact current state (``mj_getState``/``mj_setState``, same model,
+    so a prediction is what the env will do), and the one whose final state scores best (misalignment,
+    drift from the goal ball, pen speed) is executed. A plan is searched in rounds: the first round
+    draws postures uniformly, each later one keeps the incumbent and perturbs it with a narrower
+    spread (``SIGMAS``), so the search refines what it found instead of restarting. Every ``REPLAN``
+    steps the shrunk remainder is planned again the same way with the incumbent kept, so the predicted
+    final cost never rises; once the incumbent is predicted to succeed, planning stops. Drift is
+    weighted well above misalignment (``W_DIST``): a pen turned into alignment but rolled off the palm
+    is a failure, and the weight keeps the search on turns that hold the pen near the ball. The
+    episode's length is the gym env's ``spec.max_episode_steps`` (the step counter restarts at every
+    reset). Deterministic given the state: the sampler is reseeded at every reset."""
 
     NEEDS = ("object_top", "object_bottom", "target_top", "target_bottom", "eps_ball", "Object")
-    WINDOW, REPLAN = 50, 5  # final steps that are planned; replanning period within them
-    FIRST, LATER = 160, 32  # candidates at the first plan and at each replan
-    SIGMA = 0.3  # perturbation of the incumbent's postures (normalised action units)
+    WINDOW, REPLAN = 80, 5  # final steps that are planned; replanning period within them
+    FIRST, LATER = 100, 32  # candidates per round at the first plan and at each replan
+    ROUNDS_FIRST, ROUNDS_LATER = 4, 2  # search rounds at the first plan and at each replan
+    SIGMAS = (0.3, 0.2, 0.1, 0.05)  # spread of the incumbent's perturbations, per round (action units)
+    W_DIST = 5.0  # cost per metre of drift beyond 5 cm from the goal ball (misalignment: per unit cos)
     COS, DIST = 0.95, 0.075  # the env's success thresholds
 
     def __init__(self, gym_env) -> None:
@@ -437,7 +443,8 @@ class PenExpert(_Expert):
         cos = float(pen @ goal / (np.linalg.norm(pen) * np.linalg.norm(goal)))
         dist = float(np.linalg.norm(d.xpos[self.pen] - ball))
         v, w = d.qvel[-6:-3], d.qvel[-3:]
-        cost = max(0.0, self.COS + 0.03 - cos) + 2.0 * max(0.0, dist - 0.05) + 0.002 * (w @ w) + 0.05 * (v @ v)
+        cost = (max(0.0, self.COS + 0.03 - cos) + self.W_DIST * max(0.0, dist - 0.05)
+                + 0.002 * (w @ w) + 0.05 * (v @ v))
         return cost, cos > self.COS and dist < self.DIST
 
     def simulate(self, seq: np.ndarray) -> tuple[float, bool]:
@@ -449,9 +456,10 @@ class PenExpert(_Expert):
             mujoco.mj_step(r.m, sd, nstep=self.frame_skip)
         return self.final_cost(sd)
 
-    def candidates(self, steps: int, n: int) -> list[np.ndarray]:
-        """``n`` sequences of ``steps`` actions made of one to three held postures: half perturb the
-        incumbent plan (each segment by its own offset), half are drawn uniformly."""
+    def candidates(self, steps: int, n: int, sigma: float) -> list[np.ndarray]:
+        """``n`` sequences of ``steps`` actions made of one to three held postures: with an incumbent
+        plan, half perturb it (each segment by its own offset of spread ``sigma``); the rest are drawn
+        uniformly."""
         rs, nu, out = self.sampler, self.rig.m.nu, []
         for i in range(n):
             cuts = np.sort(rs.integers(1, steps, rs.integers(0, 3))) if steps > 1 else np.zeros(0, int)
@@ -459,13 +467,24 @@ class PenExpert(_Expert):
             if self.plan is not None and i % 2 == 0:
                 seq = self.plan[:steps].copy()
                 for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-                    seq[a:b] += rs.normal(0.0, self.SIGMA, nu)
+                    seq[a:b] += rs.normal(0.0, sigma, nu)
             else:
                 seq = np.empty((steps, nu))
                 for a, b in zip(bounds[:-1], bounds[1:], strict=True):
                     seq[a:b] = rs.uniform(-1.0, 1.0, nu)
             out.append(np.clip(seq, -1.0, 1.0))
         return out
+
+    def search(self, steps: int, first: bool) -> None:
+        """Rounds of sampling from the saved state; the best sequence so far stays the incumbent."""
+        rounds, n = (self.ROUNDS_FIRST, self.FIRST) if first else (self.ROUNDS_LATER, self.LATER)
+        for k in range(rounds):
+            cands = ([] if self.plan is None else [self.plan[:steps]]) + self.candidates(steps, n, self.SIGMAS[k])
+            scores = [self.simulate(s) for s in cands]
+            best = min(range(len(cands)), key=lambda i: scores[i][0])
+            self.plan, self.predicted = cands[best], scores[best]
+            if self.predicted[1]:
+                return
 
     def act(self) -> np.ndarray:
         r, left = self.rig, self.horizon - self.t_phase
@@ -475,11 +494,7 @@ class PenExpert(_Expert):
             return self.memo["rest"].astype(np.float32)
         if self.plan is None or ((self.WINDOW - left) % self.REPLAN == 0 and not self.predicted[1]):
             mujoco.mj_getState(r.m, r.d, self.state, self.state_spec)
-            first = self.plan is None
-            cands = ([] if first else [self.plan[:left]]) + self.candidates(left, self.FIRST if first else self.LATER)
-            scores = [self.simulate(s) for s in cands]
-            best = min(range(len(cands)), key=lambda i: scores[i][0])
-            self.plan, self.predicted = cands[best], scores[best]
+            self.search(left, first=self.plan is None)
         action, self.plan = self.plan[0], self.plan[1:]
         return action.astype(np.float32)
 
