@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from conftest import load_script
 from torch import nn
 
 from colaflow.modules.consistency_flow import ConsistencyFlow
@@ -213,3 +214,13 @@ def test_paper_preset_trains_150_epochs_at_one_learning_rate():
         assert (paper.stage_lr.get(stage) or paper.lr) == 1e-4
     assert (default.stage_lr.get("flow"), default.stage_lr.get("latent")) == (5e-4, 1e-3)
     assert (paper.ema_power, paper.ema_decay, paper.lr_schedule) == (None, 0.95, "constant")
+
+
+def test_object_points_counts_the_cloud_near_the_object(tiny_dataset) -> None:
+    tool = load_script("benchmarks/object_points.py")
+    r = tool.object_points(tiny_dataset, [0.0, 0.08, 10.0])
+    assert r["task"] == "metaworld/door-open-v3" and r["episodes"] == 3 and r["points"] == 512
+    assert r["within"][0.0] == 0.0 and r["within"][10.0] == 512.0  # nothing at distance 0, all within 10 m
+    assert 0.0 < r["within"][0.08] < 512.0  # the door handle (observation[4:7]) is seen, by part of the cloud
+    assert len(r["object_std_cm"]) == 3
+    assert "| metaworld/door-open-v3 | 3 | 512 |" in tool.table([r], [0.0, 0.08, 10.0])
