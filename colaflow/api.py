@@ -11,7 +11,7 @@ from colaflow.policies.executor import ChunkExecutor
 
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
-                device: str | None = None):
+                device: str | None = None, noise_scale: float | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
 
     ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
@@ -25,10 +25,20 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     without ``env``, of the spec recorded in the checkpoint's ``meta.json`` (``action_spec``; older
     checkpoints: of their task's env), so every action it returns is inside the spec
     (docs/reliability.md).
+
+    ``noise_scale`` (latent-flow methods) replaces the checkpoint's scale of the base noise at inference
+    (0: the deterministic chunk of the noise's mean; docs/flow_diagnosis.md).
     """
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
     method, cfg, meta = load_checkpoint(checkpoint_dir)
+    if noise_scale is not None:
+        if not hasattr(method.config, "noise_scale"):
+            raise ValueError(f"method {meta['method']!r} has no noise_scale option (only the latent-flow methods "
+                             "scale their base noise); leave noise_scale unset")
+        if not noise_scale >= 0:
+            raise ValueError(f"noise_scale must be >= 0 (it scales the base noise), got {noise_scale}")
+        method.config.noise_scale = float(noise_scale)
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     dev = resolve_device(device)
     if dev.type != "cpu":

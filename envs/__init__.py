@@ -63,6 +63,19 @@ def make_env(
     return env
 
 
+def point_cloud_crop(task: str) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The world-frame workspace box ``(crop_min, crop_max)`` that `task`'s point cloud is cropped to
+    (the suite's default box, or the task's own where its table is raised; an ``EnvConfig`` may override it)."""
+    suite, name = parse_task(task)
+    if suite == "adroit":
+        from envs import adroit_env as a
+
+        return a.TASK_CROPS.get(name, a.DEFAULT_CROP)
+    from envs import metaworld_env as m
+
+    return m.TASK_CROPS.get(name, m.DEFAULT_CROP)
+
+
 def make_expert(task: str, env: TransformedEnv):
     """Scripted (MetaWorld) or heuristic (Adroit) expert for `env`, writing `action` (see `envs.experts`)."""
     from envs.experts import make_expert as _make_expert
@@ -70,4 +83,5 @@ def make_expert(task: str, env: TransformedEnv):
     return _make_expert(task, env)
 
 
-__all__ = ["EnvConfig", "default_episode_len", "list_tasks", "make_env", "make_expert", "parse_task", "success_mode"]
+__all__ = ["EnvConfig", "default_episode_len", "list_tasks", "make_env", "make_expert", "parse_task", "point_cloud_crop",
+           "success_mode"]

@@ -12,11 +12,29 @@ import dataclasses
 import time
 from pathlib import Path
 
+import torch
+
+from colaflow import keys
 from colaflow.data.collect import collect_demos
-from colaflow.data.dataset import DatasetExistsError, DemoWriter, dataset_state, load_demo_meta
+from colaflow.data.dataset import (
+    DatasetError,
+    DatasetExistsError,
+    DemoDataset,
+    DemoWriter,
+    dataset_state,
+    load_demo_meta,
+)
 from colaflow.errors import ConfigError
 from colaflow.io.locks import release_lock, take_lock
-from envs import EnvConfig, default_episode_len, make_env, make_expert, parse_task, success_mode
+from envs import (
+    EnvConfig,
+    default_episode_len,
+    make_env,
+    make_expert,
+    parse_task,
+    point_cloud_crop,
+    success_mode,
+)
 
 
 def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
@@ -68,9 +86,11 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
     cfg = EnvConfig().replace(**overrides)
     if cfg.episode_len is None:
         cfg = cfg.replace(episode_len=default_episode_len(task))
-    writer = DemoWriter(out, task=task, target_episodes=episodes, overwrite=overwrite,
-                        info={"env": dataclasses.asdict(cfg), "seed0": seed0,
-                              "expert": type(expert).__name__, "success_mode": success_mode(task)})
+    info = {"env": dataclasses.asdict(cfg), "seed0": seed0, "expert": type(expert).__name__,
+            "success_mode": success_mode(task)}
+    if keys.POINT_CLOUD in cfg.modalities:
+        info["point_cloud_crop"] = [list(b) for b in point_cloud_crop(task)]
+    writer = DemoWriter(out, task=task, target_episodes=episodes, overwrite=overwrite, info=info)
     t0 = time.perf_counter()
     try:
         stats = collect_demos(env, expert, writer, seed0=seed0, max_steps=cfg.episode_len,
@@ -83,3 +103,28 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
     print(f"collected {stats['accepted']} successful episodes of {task} in {stats['attempts']} attempts "
           f"({meta['n_frames']} frames, {time.perf_counter() - t0:.0f} s) -> {out}")
     return meta
+
+
+def check_demos_crop(root: str | Path, meta: dict, task: str) -> None:
+    """Refuse a dataset whose point clouds were cropped to another workspace box than `task`'s env crops
+    to now (the policy would be evaluated on clouds unlike its training clouds). A dataset that predates
+    the recorded box is checked on its clouds: every point of its first frames must lie inside the box."""
+    if keys.POINT_CLOUD not in meta.get("keys", []):
+        return
+    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in point_cloud_crop(task))
+    fix = "recollect it (data.overwrite=true, or a new data.dir) so that training sees the clouds the env gives"
+    recorded = meta.get("point_cloud_crop")
+    if recorded is not None:
+        if not (torch.allclose(torch.tensor(recorded[0]), lo) and torch.allclose(torch.tensor(recorded[1]), hi)):
+            raise DatasetError(f"data.dir={root} was cropped to the box {recorded}, but {task}'s point cloud is now "
+                               f"cropped to {[lo.tolist(), hi.tolist()]}; {fix}")
+        return
+    frames = DemoDataset(root).frames
+    episode = frames[keys.EPISODE]
+    first = torch.cat([torch.zeros(1, dtype=torch.long), torch.nonzero(episode[1:] != episode[:-1])[:, 0] + 1])
+    cloud = frames[keys.POINT_CLOUD][first].float()
+    outside = ((cloud < lo - 1e-4) | (cloud > hi + 1e-4)).any(-1).float().mean()
+    if outside > 0:
+        raise DatasetError(f"data.dir={root} predates the recorded crop box and {100 * float(outside):.0f} % of its "
+                           f"first frames' points lie outside {task}'s box {[lo.tolist(), hi.tolist()]} (the env "
+                           f"crops its table away since); {fix}")

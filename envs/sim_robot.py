@@ -25,14 +25,16 @@ Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 def camera_setup(task: str) -> tuple[str, str, Box]:
     """``(global camera, wrist camera, crop box)`` of a task: the envs' own defaults."""
-    suite, name = parse_task(task)
+    from envs import point_cloud_crop
+
+    suite, _ = parse_task(task)
     if suite == "metaworld":
         from envs import metaworld_env as m
 
-        return m.PC_CAMERA, m.WRIST_CAMERA, m.TASK_CROPS.get(name, m.DEFAULT_CROP)
+        return m.PC_CAMERA, m.WRIST_CAMERA, point_cloud_crop(task)
     from envs import adroit_env as a
 
-    return a.GLOBAL_CAMERA, a.WRIST_CAMERA, a.TASK_CROPS.get(name, a.DEFAULT_CROP)
+    return a.GLOBAL_CAMERA, a.WRIST_CAMERA, point_cloud_crop(task)
 
 
 class SimRobot(Robot):

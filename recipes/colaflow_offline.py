@@ -34,7 +34,7 @@ from colaflow.training.run_config import validate_run_config
 from colaflow.training.run_folder import MARKER, RunFolderLock
 from colaflow.training.setup import build_run
 from colaflow.training.trainer import TrainConfig, fit
-from envs.collect import collect
+from envs.collect import check_demos_crop, collect
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
@@ -44,7 +44,9 @@ def ensure_demos(cfg: DictConfig) -> Path:
     if dataset_state(root) != "complete" or cfg.data.overwrite:
         collect(cfg.task, cfg.data.episodes, root, overwrite=cfg.data.overwrite, max_attempts=cfg.data.max_attempts,
                 seed0=cfg.data.seed0, episode_len=cfg.env.episode_len)
-    check_dataset_for_run(root, load_demo_meta(root), task=cfg.task, episodes=cfg.data.episodes)
+    meta = load_demo_meta(root)
+    check_dataset_for_run(root, meta, task=cfg.task, episodes=cfg.data.episodes)
+    check_demos_crop(root, meta, cfg.task)
     return root
 
 

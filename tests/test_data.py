@@ -173,3 +173,21 @@ def test_empty_dataset_or_split_is_a_clear_error(tiny_dataset):
         split_episodes(0, 0.1)
     with pytest.raises(KeyError, match="wrist_camera_typo"):
         WindowIndex(frames, ["wrist_camera_typo"], 2, 16)
+
+
+def test_a_dataset_cropped_to_another_box_is_refused(tiny_dataset):
+    from envs import point_cloud_crop
+    from envs.collect import check_demos_crop
+
+    meta = load_demo_meta(tiny_dataset)
+    assert meta["point_cloud_crop"] == [list(b) for b in point_cloud_crop("metaworld/door-open-v3")]
+    check_demos_crop(tiny_dataset, meta, "metaworld/door-open-v3")  # the box it was collected with
+    moved = {**meta, "point_cloud_crop": [[-0.6, 0.25, 0.05], [0.6, 0.965, 0.8]]}
+    with pytest.raises(DatasetError, match=r"was cropped to the box .*recollect it"):
+        check_demos_crop(tiny_dataset, moved, "metaworld/door-open-v3")
+    # a dataset from before the box was recorded is judged by its clouds: door-open's table-level points
+    # lie below the raised floor of hand-insert's box
+    legacy = {k: v for k, v in meta.items() if k != "point_cloud_crop"}
+    check_demos_crop(tiny_dataset, legacy, "metaworld/door-open-v3")
+    with pytest.raises(DatasetError, match=r"predates the recorded crop box and \d+ % .*outside"):
+        check_demos_crop(tiny_dataset, legacy, "metaworld/hand-insert-v3")

@@ -89,6 +89,30 @@ def test_specs_all_tasks(task):
         env.close()
 
 
+def test_raised_tables_are_cropped_away_and_leave_points_on_the_object():
+    import mujoco
+
+    from envs.metaworld_env import DEFAULT_CROP, RAISED_TABLES, TABLE_MARGIN, make_gym_env, table_top_z
+
+    for name in ("hand-insert-v3", "door-open-v3"):
+        gym_env = make_gym_env(name, None, EnvConfig().replace(episode_len=200))
+        inner = gym_env.unwrapped
+        mujoco.mj_forward(inner.model, inner.data)
+        top = table_top_z(inner.model, inner.data)
+        assert top == pytest.approx(RAISED_TABLES.get(name, 0.0), abs=1e-3), name
+        assert envs.point_cloud_crop(f"metaworld/{name}")[0][2] == pytest.approx(max(DEFAULT_CROP[0][2], top + TABLE_MARGIN))
+        gym_env.close()
+    env = envs.make_env("metaworld/hand-insert-v3", seed=0, config=EnvConfig(modalities=(keys.POINT_CLOUD,)))
+    try:
+        td = env.reset()
+    finally:
+        env.close()
+    cloud, obj = td[keys.POINT_CLOUD][-1], td[keys.STATE][4:7]
+    on_table = ((cloud[:, 2] - 0.05).abs() < 0.006).float().mean()
+    assert on_table < 0.1, f"{100 * float(on_table):.0f} % of the points still lie on the raised table top"
+    assert ((cloud - obj).norm(dim=-1) < 0.04).sum() >= 8  # on the object (4.4 of 512 with the table kept)
+
+
 @pytest.fixture(scope="module")
 def pick_place():
     env = envs.make_env("metaworld/pick-place-v3", config=EnvConfig.state_only())

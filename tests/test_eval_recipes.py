@@ -146,3 +146,14 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     assert doc["pcd_latency"]["transforms"] == ["DepthToPointCloud"]
     for e in doc["per_episode"]:
         assert e["steps"] == 16 and len(e["chunk_latency_ms"]) == 2  # replans every 8 steps
+    # the same checkpoint with deterministic sampling: labelled apart from its own sampling, the option recorded
+    det = evaluate_checkpoint(
+        ckpt,
+        EvalConfig(episodes=2, latency_calls=3, pcd_steps=3, progress=False, plots=False),
+        out_dir=tmp_path / "noise0",
+        env_overrides={"episode_len": 16},
+        verbose=False,
+        noise_scale=0.0,
+    )
+    assert det["method"] == "colaflow_nowrist+noise0" and det["config"]["method"]["noise_scale"] == 0.0
+    assert (tmp_path / "noise0" / "results.json").exists()

@@ -10,6 +10,7 @@ import torch
 from conftest import load_script
 from torch import nn
 
+from colaflow import keys
 from colaflow.modules.consistency_flow import ConsistencyFlow
 from colaflow.modules.film import FiLM
 from colaflow.modules.pointcloud_encoder import PointCloudEncoder
@@ -224,3 +225,20 @@ def test_object_points_counts_the_cloud_near_the_object(tiny_dataset) -> None:
     assert 0.0 < r["within"][0.08] < 512.0  # the door handle (observation[4:7]) is seen, by part of the cloud
     assert len(r["object_std_cm"]) == 3
     assert "| metaworld/door-open-v3 | 3 | 512 |" in tool.table([r], [0.0, 0.08, 10.0])
+
+
+def test_feature_probe_recovers_a_linear_readout_and_not_noise(tiny_dataset, tiny_checkpoint) -> None:
+    tool = load_script("benchmarks/feature_probe.py")
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(300, 6, generator=g)
+    groups = torch.arange(300) // 10
+    y = x[:, :3] @ torch.tensor([[1.0, 0.0, 0.5], [0.0, 2.0, 0.0], [0.3, 0.0, 1.0]])
+    assert tool.ridge_heldout_rmse(x, y, groups, folds=5, lam=1e-6).max() < 1e-3  # a linear map is read back
+    noise = torch.randn(300, 6, generator=g)
+    rmse = tool.ridge_heldout_rmse(noise, y, groups, folds=5)
+    assert (rmse > 0.9 * y.std(0)).all()  # features that do not carry y leave the spread
+    # on a real checkpoint: windows of the first frames, one row per feature set, errors in cm
+    obs, obj, episode = tool.early_windows(tool.DemoDataset(tiny_dataset), 2, 4)
+    assert obs[keys.POINT_CLOUD].shape[:2] == (len(obj), 2) and len(torch.unique(episode)) == 3
+    r = tool.probe(tiny_checkpoint, frames=4, folds=3, data=str(tiny_dataset))
+    assert set(r["rmse_cm"]) == {"local + center", "local", "center", "agent state"} and r["windows"] == 12

@@ -53,3 +53,26 @@ def test_sample_steps_reaches_the_flow_sampler(tiny_checkpoint):
     policy = colaflow.load_policy(tiny_checkpoint, sample_steps=3)
     samplers = [m for m in policy.chunk_policy.module if isinstance(m, ConsistencyFlowSample)]
     assert len(samplers) == 1 and samplers[0].steps == 3
+
+
+def test_noise_scale_zero_makes_the_chunk_a_function_of_the_observation(tiny_checkpoint):
+    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
+    env = envs.make_env(**kwargs, episode_len=4)
+    env.set_seed(0)
+    obs = env.reset()
+    env.close()
+
+    def chunks(**options):
+        out = []
+        for seed in (1, 2):
+            policy = colaflow.load_policy(tiny_checkpoint, seed=seed, **options)
+            with torch.no_grad():
+                out.append(policy.chunk_policy(obs.unsqueeze(0).copy()).get(keys.ACTION_CHUNK))
+        return out
+
+    a, b = chunks()
+    assert not torch.allclose(a, b)  # the paper's sampler: another noise seed, another chunk
+    a, b = chunks(noise_scale=0.0)
+    assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="noise_scale must be >= 0"):
+        colaflow.load_policy(tiny_checkpoint, noise_scale=-1.0)

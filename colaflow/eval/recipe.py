@@ -35,10 +35,10 @@ def global_camera(task: str) -> str | None:
     return getattr(importlib.import_module(where[0]), where[1], None) if where else None
 
 
-def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None) -> Any:
+def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, noise_scale: float | None = None) -> Any:
     from colaflow.api import load_policy
 
-    return load_policy(checkpoint, env=env, device=device)
+    return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale)
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -164,11 +164,14 @@ def evaluate_checkpoint(
     env_overrides: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
     device: str | None = None,
+    noise_scale: float | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
     to ``out_dir`` (default: ``eval/`` beside the checkpoint). The policy computes on ``device``
-    (auto, cpu, cuda; default CPU) in every worker."""
+    (auto, cpu, cuda; default CPU) in every worker; ``noise_scale`` replaces a latent-flow checkpoint's
+    scale of the base noise (recorded in the results' ``config.method``; the method is then labelled
+    ``<method>+noise<scale>``, so a report keeps it apart from the checkpoint's own sampling)."""
     from colaflow.api import policy_env_kwargs
     from colaflow.io.checkpoint import read_config, read_meta
 
@@ -181,11 +184,14 @@ def evaluate_checkpoint(
     if train_env.get("episode_len") is not None:  # None: the task's default
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
+    if noise_scale is not None:
+        _checkpoint_policy(ckpt, None, noise_scale=noise_scale)  # a method without the option fails here, once
+        cfg = {**cfg, "method": {**cfg.get("method", {}), "noise_scale": float(noise_scale)}}
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,
-        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device),
-        method=str(meta["method"]),
+        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, noise_scale=noise_scale),
+        method=str(meta["method"]) + ("" if noise_scale is None else f"+noise{noise_scale:g}"),
         seed=cfg.get("seed"),
         checkpoint=ckpt,
         out_dir=out_dir if out_dir is not None else Path(ckpt).resolve().parent / "eval",

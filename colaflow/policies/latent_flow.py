@@ -72,6 +72,7 @@ class LatentFlowConfig:
     delta: float = 0.01
     alpha: float = 1e-5
     sample_steps: int = 1
+    noise_scale: float = 1.0  # base noise N(0, noise_scale^2 I) at inference; 0: the noise's mean (deterministic)
     latent_min_std: float = 1e-3  # floor of the fitted latent std
     seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
     # switches of the flow diagnosis (docs/flow_diagnosis.md); these defaults are the paper's design,
@@ -91,6 +92,8 @@ class LatentFlowConfig:
             raise ValueError(f"{name}: objective must be one of {ConsistencyFlow.OBJECTIVES}, got {self.objective!r}")
         if self.sampler not in ConsistencyFlow.SAMPLERS:
             raise ValueError(f"{name}: sampler must be one of {ConsistencyFlow.SAMPLERS}, got {self.sampler!r}")
+        if not self.noise_scale >= 0:
+            raise ValueError(f"{name}: noise_scale must be >= 0 (it scales the base noise), got {self.noise_scale}")
         if self.latent_scale not in ("per_dim", "global"):
             raise ValueError(f"{name}: latent_scale must be 'per_dim' or 'global', got {self.latent_scale!r}")
 
@@ -219,7 +222,8 @@ class LatentFlowMethod(PolicyMethod):
         """
         c = self.config
         sampler = ConsistencyFlowSample(self.flow, self.latent_shape, COND_KEYS, self.standardizer,
-                                        steps=steps or c.sample_steps, seed=c.seed if seed is None else seed)
+                                        steps=steps or c.sample_steps, seed=c.seed if seed is None else seed,
+                                        noise_scale=c.noise_scale)
         stages = [
             *self._obs_stages(),
             sampler,

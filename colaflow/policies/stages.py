@@ -225,14 +225,19 @@ class ConsistencyFlowSample(TensorDictModuleBase):
         flow: the ``ConsistencyFlow``; latent_shape: ``(K, Dz)``.
         cond_keys: ordered ``{condition name of the velocity net: TensorDict key}``.
         steps: number of flow evaluations (1 = the paper's one-step sampler).
+        noise_scale: the base noise is ``noise_scale * N(0, I)``; 1 samples the learned distribution (the
+            paper), 0 maps the noise's mean, a deterministic chunk per observation (docs/flow_diagnosis.md).
     """
 
     def __init__(self, flow: ConsistencyFlow, latent_shape: Sequence[int], cond_keys: Mapping[str, str],
                  standardizer: LatentStandardizer | None = None, steps: int = 1, seed: int | None = None,
-                 out_key: str = keys.LATENT):
+                 out_key: str = keys.LATENT, noise_scale: float = 1.0):
         super().__init__()
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}")
+        if not noise_scale >= 0:
+            raise ValueError(f"noise_scale must be >= 0 (it scales the base noise), got {noise_scale}")
+        self.noise_scale = float(noise_scale)
         self.flow, self.standardizer = flow, standardizer
         self.latent_shape = tuple(int(s) for s in latent_shape)
         self.cond_keys = dict(cond_keys)
@@ -271,7 +276,7 @@ class ConsistencyFlowSample(TensorDictModuleBase):
         b = ref.shape[0]
         gen = self._gen(ref.device)
         noise_device = gen.device if gen is not None else ref.device
-        z0 = torch.randn((b, *self.latent_shape), generator=gen, device=noise_device).to(ref)
+        z0 = torch.randn((b, *self.latent_shape), generator=gen, device=noise_device).to(ref) * self.noise_scale
         z = self.flow.sample(z0, cond, steps=self.steps)
         if self.standardizer is not None:
             z = self.standardizer.unscale(z)

@@ -13,6 +13,7 @@ seed0: 0                   # episode i plays seed seed0 + i (demonstrations use 
 threads: 1                 # torch intra-op threads, fixed for rollouts and latency; recorded
 logger: csv                # csv | tensorboard | wandb (offline) | none; aggregated metrics under <out_dir>/logs
 device: auto               # auto | cpu | cuda: where the policy computes (auto: CUDA if torch sees a GPU)
+noise_scale: null          # latent-flow methods: base-noise scale at inference (0: deterministic); null: the checkpoint's
 out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
 
 env:                       # envs.EnvConfig overrides; null keeps the checkpoint's / the default
