@@ -30,15 +30,15 @@ PC_CAMERA_FOVY = 60.0
 WRIST_CAMERA = "gripperPOV"
 FINGER_SITES = ("rightEndEffector", "leftEndEffector")
 
-# World-frame workspace box (metres): above the table top (z = 0, dropped; raised tables: TASK_CROPS), holding the gripper's
-# reach (hand x in [-0.525, 0.525], y in [0.35, 1.025]) and every task's objects and goals (the
+# World-frame workspace box (metres): above the table top (z = 0, dropped; raised tables: TASK_CROPS),
+# holding the gripper's reach (hand x in [-0.525, 0.525], y in [0.35, 1.025]) and every task's objects and goals (the
 # shelf reaches z ~ 0.67); y stops short of the table's static back rim (y in [0.97, 1.0], 0.12 m
 # high), which would otherwise take ~30% of the sampled points. Tested in tests/test_envs.py.
 DEFAULT_CROP = ((-0.6, 0.25, 0.003), (0.6, 0.965, 0.8))
 TABLE_MARGIN = 0.003  # the crop's floor sits this far above the table top
 # Three tasks stand on a raised table (their top face, found by `table_top_z`: 0.05 m for
 # sawyer_table_with_hole.xml, 0.054 m for pick-out-of-hole's plate); with the default floor the table
-# itself kept ~77 % of the 512 points and left the object a handful (docs/pointcloud.md).
+# itself kept 47-79 % of the 512 points and left the object a handful (docs/pointcloud.md).
 RAISED_TABLES = {"hand-insert-v3": 0.05, "sweep-into-v3": 0.05, "pick-out-of-hole-v3": 0.054}
 TASK_CROPS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
     name: ((*DEFAULT_CROP[0][:2], top + TABLE_MARGIN), DEFAULT_CROP[1]) for name, top in RAISED_TABLES.items()
