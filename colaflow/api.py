@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from colaflow.device import OnDevice, resolve_device
-from colaflow.io.checkpoint import check_compatible, load_checkpoint, read_meta
+from colaflow.io.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
 from colaflow.policies.action_clip import ActionClip, with_action_clip
 from colaflow.policies.executor import ChunkExecutor
 
@@ -32,6 +32,8 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
     method, cfg, meta = load_checkpoint(checkpoint_dir)
+    if env is not None:
+        check_cloud_crop(checkpoint_dir, meta, method, env)
     if noise_scale is not None:
         if not hasattr(method.config, "noise_scale"):
             raise ValueError(f"method {meta['method']!r} has no noise_scale option (only the latent-flow methods "
@@ -54,6 +56,33 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     if clip.bounded:
         chunk = with_action_clip(chunk, clip)
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=sm.n_action_steps)
+
+
+def check_cloud_crop(checkpoint_dir: str | Path, meta: dict, method, env) -> None:
+    """Refuse an env whose point cloud is cropped to another box than the checkpoint's training clouds
+    (``meta["point_cloud_crop"]``; a checkpoint from before it was recorded: its cloud statistics must lie
+    inside the env's box, to 1 cm), since the policy would read clouds it never saw."""
+    import torch
+
+    from colaflow import keys
+    from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud
+
+    crops = [(t.crop_min, t.crop_max) for t in getattr(env, "transform", []) if isinstance(t, DepthToPointCloud)]
+    if not crops or crops[0][0] is None:
+        return
+    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in crops[0])
+    fix = "evaluate it on an env with its training box (env crop_min/crop_max), or retrain on recollected data"
+    recorded = meta.get("point_cloud_crop")
+    if recorded is not None:
+        if not (torch.allclose(torch.tensor(recorded[0]), lo) and torch.allclose(torch.tensor(recorded[1]), hi)):
+            raise CheckpointError(f"{checkpoint_dir} was trained on clouds cropped to {recorded}, but the env crops "
+                                  f"to {[lo.tolist(), hi.tolist()]}; {fix}")
+    elif keys.POINT_CLOUD in method.normalizer.keys:
+        seen_lo, seen_hi = (s.reshape(-1)[-3:].float() for s in method.normalizer.stats(keys.POINT_CLOUD))
+        if (seen_lo < lo - 0.01).any() or (seen_hi > hi + 0.01).any():
+            raise CheckpointError(f"{checkpoint_dir} was trained on clouds spanning {[seen_lo.tolist(), seen_hi.tolist()]}, "
+                                  f"outside the env's crop box {[lo.tolist(), hi.tolist()]} (the box changed since, "
+                                  f"e.g. a raised table is now cropped away); {fix}")
 
 
 def _task_action_spec(task: str):

@@ -76,3 +76,25 @@ def test_noise_scale_zero_makes_the_chunk_a_function_of_the_observation(tiny_che
     assert torch.equal(a, b)
     with pytest.raises(ValueError, match="noise_scale must be >= 0"):
         colaflow.load_policy(tiny_checkpoint, noise_scale=-1.0)
+
+
+def test_an_env_cropping_its_cloud_otherwise_than_training_is_refused(tiny_checkpoint, tmp_path):
+    import json
+    import shutil
+
+    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
+    meta = json.loads((tiny_checkpoint / "meta.json").read_text())
+    lo, hi = meta["point_cloud_crop"]  # recorded from the dataset at training
+    raised = envs.make_env(**kwargs, crop_min=(lo[0], lo[1], 0.2), crop_max=tuple(hi))
+    with pytest.raises(CheckpointError, match="trained on clouds cropped to"):
+        colaflow.load_policy(tiny_checkpoint, env=raised)
+    # a checkpoint from before the box was recorded is judged by its cloud statistics
+    old = tmp_path / "old"
+    shutil.copytree(tiny_checkpoint, old)
+    (old / "meta.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "point_cloud_crop"}))
+    with pytest.raises(CheckpointError, match="trained on clouds spanning"):
+        colaflow.load_policy(old, env=raised)
+    raised.close()
+    same = envs.make_env(**kwargs)
+    colaflow.load_policy(old, env=same)  # the box it was trained in
+    same.close()

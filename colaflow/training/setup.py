@@ -61,4 +61,6 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
     val = WindowIndex(frames, obs_keys, n_obs_steps, shape_meta.horizon, episodes=val_eps) if val_eps else None
     meta = {"dataset": str(root), "dataset_fingerprint": dataset.meta["fingerprint"],
             "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys)}
+    if "point_cloud_crop" in dataset.meta:  # the box the training clouds were cropped to (checked at load_policy)
+        meta["point_cloud_crop"] = dataset.meta["point_cloud_crop"]
     return TrainingRun(method, train, val, meta)
