@@ -65,19 +65,18 @@ def check_cloud_crop(checkpoint_dir: str | Path, meta: dict, method, env) -> Non
     import torch
 
     from colaflow import keys
-    from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud
+    from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud, same_box
 
     crops = [(t.crop_min, t.crop_max) for t in getattr(env, "transform", []) if isinstance(t, DepthToPointCloud)]
     if not crops or crops[0][0] is None:
         return
-    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in crops[0])
     fix = "evaluate it on an env with its training box (env crop_min/crop_max), or retrain on recollected data"
     recorded = meta.get("point_cloud_crop")
-    if recorded is not None:
-        if not (torch.allclose(torch.tensor(recorded[0]), lo) and torch.allclose(torch.tensor(recorded[1]), hi)):
-            raise CheckpointError(f"{checkpoint_dir} was trained on clouds cropped to {recorded}, but the env crops "
-                                  f"to {[lo.tolist(), hi.tolist()]}; {fix}")
-    elif keys.POINT_CLOUD in method.normalizer.keys:
+    if recorded is not None and not same_box(recorded, crops[0]):
+        raise CheckpointError(f"{checkpoint_dir} was trained on clouds cropped to {recorded}, but the env crops "
+                              f"to {[list(b) for b in crops[0]]}; {fix}")
+    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in crops[0])
+    if recorded is None and keys.POINT_CLOUD in method.normalizer.keys:
         seen_lo, seen_hi = (s.reshape(-1)[-3:].float() for s in method.normalizer.stats(keys.POINT_CLOUD))
         if (seen_lo < lo - 0.01).any() or (seen_hi > hi + 0.01).any():
             raise CheckpointError(f"{checkpoint_dir} was trained on clouds spanning {[seen_lo.tolist(), seen_hi.tolist()]}, "

@@ -26,6 +26,7 @@ from colaflow.data.dataset import (
 )
 from colaflow.errors import ConfigError
 from colaflow.io.locks import release_lock, take_lock
+from colaflow.transforms.depth_to_pointcloud import same_box
 from envs import (
     EnvConfig,
     default_episode_len,
@@ -111,14 +112,15 @@ def check_demos_crop(root: str | Path, meta: dict, task: str) -> None:
     the recorded box is checked on its clouds: every point of its first frames must lie inside the box."""
     if keys.POINT_CLOUD not in meta.get("keys", []):
         return
-    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in point_cloud_crop(task))
+    box = point_cloud_crop(task)
     fix = "recollect it (data.overwrite=true, or a new data.dir) so that training sees the clouds the env gives"
     recorded = meta.get("point_cloud_crop")
     if recorded is not None:
-        if not (torch.allclose(torch.tensor(recorded[0]), lo) and torch.allclose(torch.tensor(recorded[1]), hi)):
+        if not same_box(recorded, box):
             raise DatasetError(f"data.dir={root} was cropped to the box {recorded}, but {task}'s point cloud is now "
-                               f"cropped to {[lo.tolist(), hi.tolist()]}; {fix}")
+                               f"cropped to {[list(b) for b in box]}; {fix}")
         return
+    lo, hi = (torch.tensor(b, dtype=torch.float32) for b in box)
     frames = DemoDataset(root).frames
     episode = frames[keys.EPISODE]
     first = torch.cat([torch.zeros(1, dtype=torch.long), torch.nonzero(episode[1:] != episode[:-1])[:, 0] + 1])

@@ -50,6 +50,11 @@ def unproject_depth(depth: ArrayLike, params: CameraParams) -> np.ndarray:
     return cam.reshape(-1, 3) @ rot.T + pos
 
 
+def same_box(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]], atol: float = 1e-6) -> bool:
+    """Whether two crop boxes ``(lo, hi)`` are the same to ``atol`` (a recorded box against an env's)."""
+    return bool(np.allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=atol))
+
+
 def crop_points(points: ArrayLike, lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
     """Points inside the axis-aligned box ``lo <= p <= hi`` (bounds included), [M, 3]."""
     points = _np(points)
