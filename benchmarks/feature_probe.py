@@ -23,6 +23,7 @@ from tensordict import TensorDict
 
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
+from colaflow.data.windows import episode_starts
 from colaflow.io.checkpoint import load_checkpoint
 
 OBJECT = slice(4, 7)  # first object's xyz in MetaWorld's 39-d state
@@ -33,7 +34,7 @@ def early_windows(ds: DemoDataset, n_obs_steps: int, frames: int) -> tuple[Tenso
     the object's position at each window's last frame and the window's episode id."""
     data = ds.frames
     episode = data[keys.EPISODE]
-    starts = torch.cat([torch.zeros(1, dtype=torch.long), torch.nonzero(episode[1:] != episode[:-1])[:, 0] + 1])
+    starts = episode_starts(episode)
     ends = torch.cat([starts[1:], torch.tensor([len(episode)])])
     idx, hist = [], []
     for s, e in zip(starts.tolist(), ends.tolist(), strict=True):

@@ -20,6 +20,7 @@ import torch
 
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
+from colaflow.data.windows import episode_starts
 
 OBJECT = slice(4, 7)  # first object's xyz in MetaWorld's 39-d state
 
@@ -35,7 +36,7 @@ def object_points(root: str | Path, radii: Sequence[float]) -> dict:
     if keys.POINT_CLOUD not in frames.keys():
         raise SystemExit(f"{root}: the dataset has no {keys.POINT_CLOUD!r}; collect it with the point-cloud modality")
     episode = frames[keys.EPISODE]
-    first = torch.cat([torch.zeros(1, dtype=torch.long), torch.nonzero(episode[1:] != episode[:-1])[:, 0] + 1])
+    first = episode_starts(episode)
     cloud = frames[keys.POINT_CLOUD][first]  # [E, N, 3]
     obj = frames[keys.STATE][first][:, OBJECT]  # [E, 3]
     dist = torch.linalg.norm(cloud - obj[:, None], dim=-1)  # [E, N]

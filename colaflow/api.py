@@ -38,9 +38,7 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         if not hasattr(method.config, "noise_scale"):
             raise ValueError(f"method {meta['method']!r} has no noise_scale option (only the latent-flow methods "
                              "scale their base noise); leave noise_scale unset")
-        if not noise_scale >= 0:
-            raise ValueError(f"noise_scale must be >= 0 (it scales the base noise), got {noise_scale}")
-        method.config.noise_scale = float(noise_scale)
+        method.config.noise_scale = float(noise_scale)  # ConsistencyFlowSample refuses a negative one
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     dev = resolve_device(device)
     if dev.type != "cpu":
@@ -72,11 +70,13 @@ def check_cloud_crop(checkpoint_dir: str | Path, meta: dict, method, env) -> Non
         return
     fix = "evaluate it on an env with its training box (env crop_min/crop_max), or retrain on recollected data"
     recorded = meta.get("point_cloud_crop")
-    if recorded is not None and not same_box(recorded, crops[0]):
-        raise CheckpointError(f"{checkpoint_dir} was trained on clouds cropped to {recorded}, but the env crops "
-                              f"to {[list(b) for b in crops[0]]}; {fix}")
+    if recorded is not None:
+        if not same_box(recorded, crops[0]):
+            raise CheckpointError(f"{checkpoint_dir} was trained on clouds cropped to {recorded}, but the env crops "
+                                  f"to {[list(b) for b in crops[0]]}; {fix}")
+        return
     lo, hi = (torch.tensor(b, dtype=torch.float32) for b in crops[0])
-    if recorded is None and keys.POINT_CLOUD in method.normalizer.keys:
+    if keys.POINT_CLOUD in method.normalizer.keys:
         seen_lo, seen_hi = (s.reshape(-1)[-3:].float() for s in method.normalizer.stats(keys.POINT_CLOUD))
         if (seen_lo < lo - 0.01).any() or (seen_hi > hi + 0.01).any():
             raise CheckpointError(f"{checkpoint_dir} was trained on clouds spanning {[seen_lo.tolist(), seen_hi.tolist()]}, "

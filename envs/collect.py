@@ -24,6 +24,7 @@ from colaflow.data.dataset import (
     dataset_state,
     load_demo_meta,
 )
+from colaflow.data.windows import episode_starts
 from colaflow.errors import ConfigError
 from colaflow.io.locks import release_lock, take_lock
 from colaflow.transforms.depth_to_pointcloud import same_box
@@ -123,7 +124,7 @@ def check_demos_crop(root: str | Path, meta: dict, task: str) -> None:
     lo, hi = (torch.tensor(b, dtype=torch.float32) for b in box)
     frames = DemoDataset(root).frames
     episode = frames[keys.EPISODE]
-    first = torch.cat([torch.zeros(1, dtype=torch.long), torch.nonzero(episode[1:] != episode[:-1])[:, 0] + 1])
+    first = episode_starts(episode)
     cloud = frames[keys.POINT_CLOUD][first].float()
     outside = ((cloud < lo - 1e-4) | (cloud > hi + 1e-4)).any(-1).float().mean()
     if outside > 0:

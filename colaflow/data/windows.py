@@ -108,6 +108,11 @@ def apply_frame_transforms(frames: TensorDictBase, transforms, chunk: int = 256)
     return frames, new_keys
 
 
+def episode_starts(episode: torch.Tensor) -> torch.Tensor:
+    """Frame index where each episode begins, for a frame-ordered ``episode`` id column [N]."""
+    return torch.cat([torch.zeros(1, dtype=torch.long), torch.nonzero(episode[1:] != episode[:-1])[:, 0] + 1])
+
+
 def split_episodes(n_episodes: int, val_fraction: float, seed: int = 0) -> tuple[list[int], list[int]]:
     """Deterministic train/validation split of episode ids (at least one validation episode if >1)."""
     if n_episodes < 1:
