@@ -76,6 +76,18 @@ def point_cloud_crop(task: str) -> tuple[tuple[float, float, float], tuple[float
     return m.TASK_CROPS.get(name, m.DEFAULT_CROP)
 
 
+def agent_pos_xyz(task: str) -> list[int] | None:
+    """Where ``agent_pos`` holds world-frame xyz positions (start index of each triple) on a task whose
+    actions are end-effector deltas, so that shifting the scene and the agent together leaves the
+    expert's action unchanged (``colaflow.data.augment.SceneShift``); None where actions are joint targets.
+
+    MetaWorld and the long-horizon task: the Sawyer's hand and two finger sites, ``[0, 3, 6]``. Adroit:
+    None (``agent_pos`` is joint angles and the actions are absolute joint targets).
+    """
+    suite, _ = parse_task(task)
+    return None if suite == "adroit" else [0, 3, 6]
+
+
 def make_expert(task: str, env: TransformedEnv):
     """Scripted (MetaWorld) or heuristic (Adroit) expert for `env`, writing `action` (see `envs.experts`)."""
     from envs.experts import make_expert as _make_expert
@@ -83,5 +95,5 @@ def make_expert(task: str, env: TransformedEnv):
     return _make_expert(task, env)
 
 
-__all__ = ["EnvConfig", "default_episode_len", "list_tasks", "make_env", "make_expert", "parse_task", "point_cloud_crop",
+__all__ = ["EnvConfig", "agent_pos_xyz", "default_episode_len", "list_tasks", "make_env", "make_expert", "parse_task", "point_cloud_crop",
            "success_mode"]

@@ -24,6 +24,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from colaflow import keys
 from colaflow.data.dataset import check_dataset_for_run, dataset_state, load_demo_meta
 from colaflow.device import place, resolve_device
 from colaflow.errors import RunFolderError, report_user_errors
@@ -76,6 +77,27 @@ def make_probe(cfg: DictConfig, modalities, val_windows):
                                modalities=tuple(modalities))
     return CurveProbe(env_fn, [int(c.seed0) + i for i in range(int(c.episodes))], envs.success_mode(cfg.task),
                       val_windows, int(c.every_steps), float(c.every_s))
+
+
+def make_augment(cfg: DictConfig, obs_keys):
+    """The training-batch augmentation of ``train.augment`` (None when off), with one line saying why
+    where the task or the method rules it out."""
+    shift = float(cfg.train.get("augment", {}).get("scene_shift", 0.0) or 0.0)
+    if shift <= 0:
+        return None
+    import envs
+    from colaflow.data.augment import SceneShift
+
+    xyz = envs.agent_pos_xyz(cfg.task)
+    if xyz is None:
+        print(f"train.augment.scene_shift={shift}: off for {cfg.task}, whose actions are joint targets "
+              "(a shifted scene would need other actions)")
+        return None
+    if keys.PIXELS in obs_keys:
+        print(f"train.augment.scene_shift={shift}: off for {cfg.method.id}, which reads the global camera image "
+              "(an image cannot be shifted with the scene)")
+        return None
+    return SceneShift(shift, xyz)
 
 
 def train_config(train: dict, seed: int) -> TrainConfig:
@@ -144,7 +166,7 @@ def _run(cfg: DictConfig, device, eval_cfg: EvalConfig) -> dict:
     t_train = time.perf_counter()
     try:
         summary = fit(tr.method, tr.train, tcfg, ckpt, run_cfg, tr.meta, val_windows=tr.val, logger=logger,
-                      probe=probe)
+                      probe=probe, augment=make_augment(cfg, tr.method.obs_keys))
     except BaseException:
         close_logger(logger)
         raise

@@ -81,6 +81,10 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     video = _int(cfg, "eval.video_episodes", 0)
     if video > n_eval:
         raise ConfigError(f"eval.video_episodes={video} exceeds eval.episodes={n_eval}; record at most every episode")
+    shift = (dict(_get(cfg, "train")).get("augment") or {}).get("scene_shift", 0.0)
+    if isinstance(shift, bool) or not isinstance(shift, (int, float)) or not 0 <= shift < 0.5:
+        raise ConfigError(f"train.augment.scene_shift={shift!r} must be a number of metres in [0, 0.5) "
+                          "(0: off; the largest x/y shift of a training scene)")
     train = {k: v for k, v in dict(_get(cfg, "train")).items() if k not in TrainConfig.RECIPE_KEYS}
     for group in ("steps", "epochs"):
         for stage, n in (train.get(group) or {}).items():

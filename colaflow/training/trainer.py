@@ -13,12 +13,13 @@ import contextlib
 import math
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from colaflow.data.windows import WindowIndex
@@ -72,7 +73,7 @@ class TrainConfig:
             if n is not None and n < 0:
                 raise ValueError(f"train budget for stage {stage!r} must be >= 0, got {n}")
 
-    RECIPE_KEYS = ("resume", "curve")  # keys of the ``train:`` section that the recipe reads, not the trainer
+    RECIPE_KEYS = ("resume", "curve", "augment")  # keys of the ``train:`` section that the recipe reads, not the trainer
 
     @classmethod
     def from_section(cls, train: Mapping[str, Any], seed: int = 0) -> TrainConfig:
@@ -166,11 +167,14 @@ def fit(
     progress: bool = True,
     stop_after: int | None = None,
     probe=None,
+    augment: Callable[[TensorDictBase, torch.Generator], TensorDictBase] | None = None,
 ) -> dict[str, float]:
     """Train every stage of ``method``; resume from ``ckpt_dir`` if it holds a train state.
 
     ``probe`` (a ``colaflow.eval.curves.CurveProbe``) is called on the EMA weights during the last stage
-    when it is due, and once at the end of it. ``cfg.budget_s`` ends training (any stage) once that many
+    when it is due, and once at the end of it. ``augment`` (e.g. ``colaflow.data.augment.SceneShift``)
+    transforms each training batch, drawing from the sampler's generator (so a resumed run draws the same
+    offsets); validation and probes see the data as it is. ``cfg.budget_s`` ends training (any stage) once that many
     seconds of optimisation have been spent; the steps actually run are recorded in the summary.
     Returns summary metrics (final losses, samples/s per stage, steps run, validation metrics).
     """
@@ -227,6 +231,8 @@ def fit(
             t_step, c_step = clock(), time.process_time()
             idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
             batch = train_windows.get(idx)
+            if augment is not None:
+                batch = augment(batch, gen)
             with _autocast(method, cfg.amp):
                 losses = method.compute_loss(stage, batch)
             loss = sum(losses.values())

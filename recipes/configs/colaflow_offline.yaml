@@ -55,6 +55,8 @@ train:
     every_steps: 0
     every_s: 0
     seed0: 10000           # probe seeds, disjoint from the final evaluation's (eval.seed0)
+  augment:
+    scene_shift: 0.0       # metres: shift cloud + agent together in x/y per training sample (end-effector-delta tasks only; docs/flow_diagnosis.md)
   checkpoint_every: 500
   log_every: 50
   resume: true
