@@ -108,3 +108,85 @@ def test_held_out_metrics_are_reported(tiny_dataset, tmp_path):
     assert 0.0 < summary["latent/val_recon_mse"] < 1.0  # normalised actions in [-1, 1]
     assert summary["flow/val_chunk_mse"] > 0.0
     assert summary["latent/samples_per_s"] > 0
+
+
+def _frame_windows(dataset: Path, method):
+    from colaflow.data.windows import apply_frame_transforms
+
+    f, extra = apply_frame_transforms(DemoDataset(dataset).frames, method.frame_transforms())
+    return WindowIndex(f, list(method.obs_keys) + extra, 2, 16)
+
+
+def test_scene_shift_moves_cloud_and_agent_together(tiny_dataset):
+    from colaflow.data.augment import SceneShift
+
+    method = _setup(tiny_dataset)[0]
+    batch = _frame_windows(tiny_dataset, method).get(torch.arange(0, 40, 5))
+    before = batch.clone()
+    out = SceneShift(0.05, [0, 3, 6])(batch, torch.Generator().manual_seed(3))
+    again = SceneShift(0.05, [0, 3, 6])(batch, torch.Generator().manual_seed(3))
+    assert (batch == before).all()  # the dataset's tensors are not written
+    assert (out == again).all()  # the generator decides the offsets
+    d_cloud = out[keys.POINT_CLOUD] - batch[keys.POINT_CLOUD]  # [B, To, N, 3]
+    offset = d_cloud[:, 0, 0]  # one offset per sample
+    torch.testing.assert_close(d_cloud, offset[:, None, None].expand_as(d_cloud))
+    d_centers = out[keys.PCD_CENTERS] - batch[keys.PCD_CENTERS]
+    torch.testing.assert_close(d_centers, offset[:, None, None].expand_as(d_centers))
+    d_pos = (out[keys.AGENT_POS] - batch[keys.AGENT_POS]).reshape(8, 2, 3, 3)  # hand + two finger sites
+    torch.testing.assert_close(d_pos, offset[:, None, None].expand_as(d_pos))
+    assert offset[:, 2].abs().max() == 0 and offset[:, :2].abs().max() <= 0.05
+    assert offset[:, :2].abs().max() > 0.01 and offset[:, 0].unique().numel() == 8  # a fresh shift per sample
+    for key in (keys.PCD_GROUPS, keys.ACTION_CHUNK):  # offsets and actions are what the shift leaves alone
+        assert torch.equal(out[key], batch[key])
+    with pytest.raises(ValueError, match="agent_pos has 9 dims"):
+        SceneShift(0.05, [0, 7])(batch, torch.Generator())
+
+
+def test_resumed_run_with_scene_shift_equals_uninterrupted_run(tiny_dataset, tmp_path):
+    from colaflow.data.augment import SceneShift
+
+    cfg = TrainConfig(steps={"latent": 3, "flow": 6}, batch_size=8, checkpoint_every=3, seed=0)
+    shift = SceneShift(0.05, [0, 3, 6])
+    method, _, run_cfg = _setup(tiny_dataset)
+    fit(method, _frame_windows(tiny_dataset, method), cfg, tmp_path / "a", run_cfg, {}, progress=False, augment=shift)
+    method, _, run_cfg = _setup(tiny_dataset)
+    with pytest.raises(TrainingInterrupted):
+        fit(method, _frame_windows(tiny_dataset, method), cfg, tmp_path / "b", run_cfg, {}, progress=False,
+            stop_after=7, augment=shift)
+    method, _, run_cfg = _setup(tiny_dataset)
+    fit(method, _frame_windows(tiny_dataset, method), cfg, tmp_path / "b", run_cfg, {}, progress=False, augment=shift)
+    wa, wb = _weights(tmp_path / "a"), _weights(tmp_path / "b")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    method, _, run_cfg = _setup(tiny_dataset)  # the shift changes what the flow learns
+    fit(method, _frame_windows(tiny_dataset, method), cfg, tmp_path / "c", run_cfg, {}, progress=False)
+    wc = _weights(tmp_path / "c")
+    assert any(not torch.equal(wa[k], wc[k]) for k in wa if k.startswith("flow."))
+
+
+def test_recipe_applies_scene_shift_only_where_the_actions_allow_it(capsys):
+    from conftest import load_script
+    from omegaconf import OmegaConf
+
+    from colaflow.data.augment import SceneShift
+    from colaflow.errors import ConfigError
+    from colaflow.training.run_config import validate_run_config
+
+    make_augment = load_script("recipes/colaflow_offline.py").make_augment
+
+    def cfg(task, shift, method="colaflow_nowrist"):
+        return OmegaConf.create({"task": task, "method": {"id": method}, "train": {"augment": {"scene_shift": shift}}})
+
+    pcd_keys = [keys.POINT_CLOUD, keys.AGENT_POS]
+    assert make_augment(cfg("metaworld/hammer-v3", 0.0), pcd_keys) is None
+    shift = make_augment(cfg("metaworld/hammer-v3", 0.04), pcd_keys)
+    assert isinstance(shift, SceneShift) and shift.max_shift == 0.04 and shift.agent_pos_xyz == [0, 3, 6]
+    assert make_augment(cfg("adroit/door", 0.04), pcd_keys) is None
+    assert "off for adroit/door, whose actions are joint targets" in capsys.readouterr().out
+    assert make_augment(cfg("metaworld/hammer-v3", 0.04, "dp"), [keys.PIXELS, keys.AGENT_POS]) is None
+    assert "off for dp, which reads the global camera image" in capsys.readouterr().out
+    root = OmegaConf.to_container(OmegaConf.load(Path(__file__).resolve().parents[1] / "recipes/configs/colaflow_offline.yaml"))
+    root.pop("defaults"), root.pop("hydra")
+    root.update(method={"id": "colaflow_nowrist", "variant_of": "colaflow"}, out="outputs/x")
+    root["train"]["augment"]["scene_shift"] = -0.1
+    with pytest.raises(ConfigError, match=r"train.augment.scene_shift=-0.1 must be a number of metres in \[0, 0.5\)"):
+        validate_run_config(root)
