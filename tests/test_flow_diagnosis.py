@@ -242,3 +242,17 @@ def test_feature_probe_recovers_a_linear_readout_and_not_noise(tiny_dataset, tin
     assert obs[keys.POINT_CLOUD].shape[:2] == (len(obj), 2) and len(torch.unique(episode)) == 3
     r = tool.probe(tiny_checkpoint, frames=4, folds=3, data=str(tiny_dataset))
     assert set(r["rmse_cm"]) == {"local + center", "local", "center", "agent state"} and r["windows"] == 12
+
+
+def test_failure_modes_split_missed_grasps_from_lost_objects_and_outer_placements():
+    summarize = load_script("benchmarks/failure_modes.py").summarize
+    rows = [  # two successes near the middle, a missed grasp and a dropped object at the edges
+        {"success": True, "lift_cm": 27.0, "closest_cm": 0.5, "object_start": [0.00, 0.55]},
+        {"success": True, "lift_cm": 26.0, "closest_cm": 0.7, "object_start": [0.01, 0.56]},
+        {"success": False, "lift_cm": 0.3, "closest_cm": 3.0, "object_start": [0.10, 0.55]},
+        {"success": False, "lift_cm": 9.0, "closest_cm": 1.0, "object_start": [-0.10, 0.56]},
+    ]
+    s = summarize(rows, lift_cm=2.0)
+    assert (s["failed_not_lifted"], s["failed_lifted"]) == (1, 1)
+    assert (s["success"], s["success_inner_half"], s["success_outer_half"]) == (0.5, 1.0, 0.0)
+    assert s["closest_cm_success"] == 0.6 and s["closest_cm_failure"] == 2.0
