@@ -213,7 +213,7 @@ def test_paper_preset_trains_150_epochs_at_one_learning_rate():
     for stage in ("latent", "flow", "main"):
         assert paper.stage_steps(stage, n_windows) == 1500
         assert (paper.stage_lr.get(stage) or paper.lr) == 1e-4
-    assert (default.stage_lr.get("flow"), default.stage_lr.get("latent")) == (5e-4, 1e-3)
+    assert (default.stage_lr.get("flow"), default.stage_lr.get("latent")) == (1e-3, 1e-3)
     assert (paper.ema_power, paper.ema_decay, paper.lr_schedule) == (None, 0.95, "constant")
 
 

@@ -1,11 +1,11 @@
 """Training-batch augmentation: a random rigid shift of the whole scene (docs/flow_diagnosis.md, "Scene shift").
 
-With 30 demonstrations a policy sees 27 object placements; on hammer and shelf-place CoLA-Flow's
-failures sit at the placements furthest from the middle, where the arm stops short of the object. Where
-the actions are end-effector deltas (MetaWorld's Sawyer), moving the cloud and the agent's world-frame
-positions by the same horizontal offset gives another valid demonstration with the same actions, so
-each training sample is shown at a fresh placement. Joint-target actions (Adroit) have no such symmetry:
-`envs.agent_pos_xyz` says which tasks have it, and the recipe applies the shift only there.
+With 30 demonstrations a policy sees 27 object placements. Where the actions are end-effector deltas
+(MetaWorld's Sawyer), moving the cloud and the agent's world-frame positions by the same horizontal
+offset gives another valid demonstration with the same actions, so each training sample can be shown
+at a fresh placement. Joint-target actions (Adroit) have no such symmetry: `envs.agent_pos_xyz` says
+which tasks have it, and the recipe applies the shift only there. Off by default: measured, it did not
+add to the default (docs/flow_diagnosis.md).
 """
 
 from __future__ import annotations

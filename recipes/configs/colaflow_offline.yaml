@@ -46,7 +46,7 @@ train:
   lr_schedule: cosine      # cosine with warm-up (reference recipes) | constant (paper)
   warmup_steps: 100
   stage_lr:                # per-stage learning rate; unset stages use lr (docs/flow_diagnosis.md)
-    flow: 5.0e-4           # the latent flow's stage (CoLA-Flow, VQ-Flow): 5x lr learned 3-6x faster
+    flow: 1.0e-3           # the latent flow's stage (CoLA-Flow, VQ-Flow): 1e-4 -> 5e-4 learned 3-6x faster; 1e-3: hammer 69 -> 89 % (3 seeds)
     latent: 1.0e-3         # the action VAE (also RDP's): Adroit's latent replay 0 % -> 67 %, assembly 83 -> 100 %
   budget_s: null           # training-time budget over all stages (equal-time comparisons; probes excluded)
   budget_clock: wall       # wall | cpu (process CPU seconds: fair on a machine other jobs share, threads=1)
