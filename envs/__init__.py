@@ -85,7 +85,11 @@ def agent_pos_xyz(task: str) -> list[int] | None:
     None (``agent_pos`` is joint angles and the actions are absolute joint targets).
     """
     suite, _ = parse_task(task)
-    return None if suite == "adroit" else [0, 3, 6]
+    if suite == "adroit":
+        return None
+    from envs.metaworld_env import AGENT_POS_XYZ  # the layout `sawyer_scene`'s agent_pos reader writes
+
+    return list(AGENT_POS_XYZ)
 
 
 def make_expert(task: str, env: TransformedEnv):
