@@ -95,9 +95,12 @@ def _task_action_spec(task: str):
 
 
 def policy_env_kwargs(checkpoint_dir: str | Path) -> dict:
-    """``envs.make_env`` keyword arguments that match a checkpoint (task and observation history)."""
+    """``envs.make_env`` keyword arguments that match a checkpoint (task, observation history, the
+    modalities it reads and the number of points in its clouds)."""
     meta = read_meta(checkpoint_dir)
     kwargs = {"task": meta["task"], "n_obs_steps": meta["shape_meta"]["n_obs_steps"]}
     if "modalities" in meta:
         kwargs["modalities"] = tuple(meta["modalities"])
+    if "n_points" in meta["shape_meta"] and "point_cloud" in kwargs.get("modalities", ("point_cloud",)):
+        kwargs["n_points"] = int(meta["shape_meta"]["n_points"])
     return kwargs

@@ -41,12 +41,14 @@ from envs import (
 
 def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
             seed0: int = 100000, episode_len: int | None = None,
-            modalities=("point_cloud", "wrist_image", "pixels"), progress: bool = True) -> dict:
+            modalities=("point_cloud", "wrist_image", "pixels"), n_points: int | None = None,
+            progress: bool = True) -> dict:
     """Collect ``episodes`` successful expert episodes of ``task`` into ``out``; returns the dataset meta.
 
     The task name and episode count are checked before any folder is made (docs/reliability.md).
     One collector per dataset: a second process asked for the same ``out`` (two runs of a sweep on
-    one task) waits for the first, then finds the dataset complete and reuses it.
+    one task) waits for the first, then finds the dataset complete and reuses it. ``n_points``: points
+    per cloud (None: ``EnvConfig``'s 512).
     """
     try:
         parse_task(task)
@@ -64,13 +66,13 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
         fd = take_lock(lock, wait=True)
     try:
         return _collect(task, episodes, out, overwrite=overwrite, max_attempts=max_attempts, seed0=seed0,
-                        episode_len=episode_len, modalities=modalities, progress=progress)
+                        episode_len=episode_len, modalities=modalities, n_points=n_points, progress=progress)
     finally:
         release_lock(fd)
 
 
 def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attempts: int | None, seed0: int,
-             episode_len: int | None, modalities, progress: bool) -> dict:
+             episode_len: int | None, modalities, n_points: int | None, progress: bool) -> dict:
     if dataset_state(out) == "complete" and not overwrite:
         meta = load_demo_meta(out)
         if meta["task"] != task or meta["n_episodes"] < episodes:
@@ -78,11 +80,17 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
                 f"{out} holds a complete dataset of {meta['task']} with {meta['n_episodes']} episodes; "
                 "pass overwrite=true to replace it or choose another out="
             )
+        have = meta.get("env", {}).get("n_points")
+        if n_points is not None and keys.POINT_CLOUD in meta.get("keys", []) and have != int(n_points):
+            raise DatasetExistsError(f"{out} holds a complete dataset with clouds of {have} points, not {n_points}; "
+                                     "pass overwrite=true to replace it or choose another out=")
         print(f"dataset {out} is complete ({meta['n_episodes']} episodes); nothing to do")
         return meta
     overrides = {"modalities": tuple(modalities)}
     if episode_len is not None:
         overrides["episode_len"] = episode_len
+    if n_points is not None:
+        overrides["n_points"] = int(n_points)
     env = make_env(task, n_obs_steps=1, **overrides)
     expert = make_expert(task, env)
     cfg = EnvConfig().replace(**overrides)
@@ -105,6 +113,18 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
     print(f"collected {stats['accepted']} successful episodes of {task} in {stats['attempts']} attempts "
           f"({meta['n_frames']} frames, {time.perf_counter() - t0:.0f} s) -> {out}")
     return meta
+
+
+def check_demos_points(root: str | Path, meta: dict, n_points: int | None) -> None:
+    """Refuse a dataset whose clouds hold another number of points than ``n_points`` asks for (None:
+    ``EnvConfig``'s default), since the policy would be evaluated on clouds unlike its training clouds."""
+    if keys.POINT_CLOUD not in meta.get("keys", []):
+        return
+    want = EnvConfig().n_points if n_points is None else int(n_points)
+    have = meta.get("env", {}).get("n_points", EnvConfig().n_points)
+    if have != want:
+        raise DatasetError(f"data.dir={root} holds clouds of {have} points, but env.n_points={want}; recollect it "
+                           f"(data.overwrite=true, or a new data.dir), or set env.n_points={have}")
 
 
 def check_demos_crop(root: str | Path, meta: dict, task: str) -> None:

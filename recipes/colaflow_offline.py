@@ -35,7 +35,7 @@ from colaflow.training.run_config import validate_run_config
 from colaflow.training.run_folder import MARKER, RunFolderLock
 from colaflow.training.setup import build_run
 from colaflow.training.trainer import TrainConfig, fit
-from envs.collect import check_demos_crop, collect
+from envs.collect import check_demos_crop, check_demos_points, collect
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
@@ -44,10 +44,11 @@ def ensure_demos(cfg: DictConfig) -> Path:
     root = Path(cfg.data.dir)
     if dataset_state(root) != "complete" or cfg.data.overwrite:
         collect(cfg.task, cfg.data.episodes, root, overwrite=cfg.data.overwrite, max_attempts=cfg.data.max_attempts,
-                seed0=cfg.data.seed0, episode_len=cfg.env.episode_len)
+                seed0=cfg.data.seed0, episode_len=cfg.env.episode_len, n_points=cfg.env.n_points)
     meta = load_demo_meta(root)
     check_dataset_for_run(root, meta, task=cfg.task, episodes=cfg.data.episodes)
     check_demos_crop(root, meta, cfg.task)
+    check_demos_points(root, meta, cfg.env.n_points)
     return root
 
 
@@ -74,7 +75,7 @@ def make_probe(cfg: DictConfig, modalities, val_windows):
     from colaflow.eval.curves import CurveProbe
 
     env_fn = functools.partial(envs.make_env, cfg.task, n_obs_steps=cfg.env.n_obs_steps,
-                               modalities=tuple(modalities))
+                               modalities=tuple(modalities), n_points=cfg.env.n_points)
     return CurveProbe(env_fn, [int(c.seed0) + i for i in range(int(c.episodes))], envs.success_mode(cfg.task),
                       val_windows, int(c.every_steps), float(c.every_s))
 

@@ -175,6 +175,36 @@ def test_empty_dataset_or_split_is_a_clear_error(tiny_dataset):
         WindowIndex(frames, ["wrist_camera_typo"], 2, 16)
 
 
+def test_the_cloud_size_travels_from_collection_to_checkpoint_and_eval_env(tmp_path):
+    """``env.n_points``: demos collected at 128 points train a policy whose env kwargs ask for 128 again,
+    and a run or a collection asking for another size is refused before anything is replaced."""
+    from conftest import TASK, train_tiny
+
+    from colaflow import policy_env_kwargs
+    from colaflow.data.dataset import DatasetExistsError
+    from envs import make_env
+    from envs.collect import check_demos_points, collect
+
+    root = tmp_path / "door128"
+    meta = collect(TASK, 1, root, seed0=100000, modalities=("point_cloud",), n_points=128, progress=False)
+    assert meta["env"]["n_points"] == 128
+    assert DemoDataset(root).frames[keys.POINT_CLOUD].shape[-2:] == (128, 3)
+    check_demos_points(root, meta, 128)
+    with pytest.raises(DatasetError, match=r"clouds of 128 points, but env.n_points=512; recollect it"):
+        check_demos_points(root, meta, None)  # EnvConfig's default
+    with pytest.raises(DatasetExistsError, match=r"clouds of 128 points, not 512"):
+        collect(TASK, 1, root, seed0=100000, modalities=("point_cloud",), n_points=512, progress=False)
+    assert load_demo_meta(root)["n_frames"] == meta["n_frames"]  # the refused collection touched nothing
+
+    kwargs = policy_env_kwargs(train_tiny(root, tmp_path / "run" / "checkpoint"))
+    assert kwargs["n_points"] == 128
+    env = make_env(**kwargs)
+    try:
+        assert env.reset()[keys.POINT_CLOUD].shape[-2:] == (128, 3)
+    finally:
+        env.close()
+
+
 def test_a_dataset_cropped_to_another_box_is_refused(tiny_dataset):
     from envs import point_cloud_crop
     from envs.collect import check_demos_crop

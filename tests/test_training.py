@@ -190,3 +190,8 @@ def test_recipe_applies_scene_shift_only_where_the_actions_allow_it(capsys):
     root["train"]["augment"]["scene_shift"] = -0.1
     with pytest.raises(ConfigError, match=r"train.augment.scene_shift=-0.1 must be a number of metres in \[0, 0.5\)"):
         validate_run_config(root)
+    root["train"]["augment"]["scene_shift"] = 0.0
+    validate_run_config(root)
+    root["env"]["n_points"] = 0
+    with pytest.raises(ConfigError, match=r"env.n_points=0 must be an integer >= 1 \(points per cloud"):
+        validate_run_config(root)

@@ -7,6 +7,7 @@ max_attempts: null    # default: 3 * episodes + 10
 seed0: 100000         # demo seeds seed0, seed0+1, ...; evaluation seeds start at 0, so they never overlap
 episode_len: null     # default: the env's own (EnvConfig.episode_len)
 modalities: [point_cloud, wrist_image, pixels]
+n_points: 512         # cloud points after farthest point sampling (a training run's env.n_points must match)
 progress: true
 logger: none          # csv | tensorboard | wandb (offline): counts under <out>_logs
 
