@@ -1,11 +1,12 @@
 """Learning-curve figures and a table of a folder of runs (a sweep, or ablation runs).
 
-    python benchmarks/learning_curves.py ROOT [--out DIR] [--label dir|method]
+    python benchmarks/learning_curves.py ROOT [ROOT ...] [--out DIR] [--label dir|method]
 
-Every ``results.json`` under ROOT with a ``learning_curve`` is grouped by task; within a task, runs with
-the same label (``method``: the method id; ``dir``: the first folder under ROOT, e.g. an ablation name)
-are the training seeds of one curve. Writes ``curves_<task>.png`` per task and ``curves.md`` (success at
-every probe point and at the final 50-episode evaluation) into ``--out`` (default ROOT).
+Every ``results.json`` under the ROOTs with a ``learning_curve`` is grouped by task; within a task, runs
+with the same label (``method``: the method id; ``dir``: the first folder under its ROOT, e.g. an ablation
+name) are the training seeds of one curve, so methods from several sweep folders share one figure. Writes
+``curves_<task>.png`` per task and ``curves.md`` (success at every probe point and at the final
+50-episode evaluation) into ``--out`` (default: the first ROOT).
 """
 
 from __future__ import annotations
@@ -18,26 +19,27 @@ from pathlib import Path
 from colaflow.eval.curve_plots import plot_learning_curves
 
 
-def collect(root: Path, label: str) -> dict[str, dict[str, list[dict]]]:
-    """``{task: {label: [results docs]}}`` of every finished run under ``root``."""
+def collect(roots: list[Path], label: str) -> dict[str, dict[str, list[dict]]]:
+    """``{task: {label: [results docs]}}`` of every finished run under the ``roots``."""
     out: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
-    for f in sorted(root.rglob("results.json")):
-        doc = json.loads(f.read_text())
-        name = f.relative_to(root).parts[0] if label == "dir" else doc.get("method", "?")
-        out[doc.get("task", "?")][name].append(doc)
+    for root in roots:
+        for f in sorted(root.rglob("results.json")):
+            doc = json.loads(f.read_text())
+            name = f.relative_to(root).parts[0] if label == "dir" else doc.get("method", "?")
+            out[doc.get("task", "?")][name].append(doc)
     return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("root", type=Path)
+    p.add_argument("roots", type=Path, nargs="+")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--label", choices=("dir", "method"), default="method")
     args = p.parse_args()
-    out = args.out or args.root
-    runs = collect(args.root, args.label)
+    out = args.out or args.roots[0]
+    runs = collect(args.roots, args.label)
     if not runs:
-        raise SystemExit(f"no results.json under {args.root}")
+        raise SystemExit(f"no results.json under {', '.join(map(str, args.roots))}")
     lines = ["| task | run | seeds | probe success (step: rate) | final success | train s |", "|---|---|---|---|---|---|"]
     for task, by_label in sorted(runs.items()):
         curves = {k: [d.get("learning_curve") or [] for d in docs] for k, docs in by_label.items()}
@@ -51,6 +53,7 @@ def main() -> None:
             final = ", ".join(f"{d['aggregated']['success_rate']:.2f}" for d in docs)
             secs = ", ".join(f"{d.get('train_s', float('nan')):.0f}" for d in docs)
             lines.append(f"| {task} | {name} | {len(docs)} | {probe or '-'} | {final} | {secs} |")
+    out.mkdir(parents=True, exist_ok=True)
     (out / "curves.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -256,3 +256,30 @@ def test_failure_modes_split_missed_grasps_from_lost_objects_and_outer_placement
     assert (s["failed_not_lifted"], s["failed_lifted"]) == (1, 1)
     assert (s["success"], s["success_inner_half"], s["success_outer_half"]) == (0.5, 1.0, 0.0)
     assert s["closest_cm_success"] == 0.6 and s["closest_cm_failure"] == 2.0
+
+
+def test_learning_curves_merge_methods_from_several_sweep_folders(tmp_path, monkeypatch, capsys):
+    """Two sweep folders (e.g. a re-run method beside the baselines' sweep) give one figure per task with
+    a line per method, and a table row per method with its seeds' probe points and final success."""
+    import json
+    import sys
+
+    script = load_script("benchmarks/learning_curves.py")
+
+    def write(root, method, seed, final, curve):
+        run = root / method / "metaworld" / "hammer-v3" / f"seed{seed}"
+        run.mkdir(parents=True)
+        doc = {"method": method, "task": "metaworld/hammer-v3", "aggregated": {"success_rate": final}, "train_s": 500.0,
+               "learning_curve": [{"step": s, "train_s": t, "success_rate": r, "val_chunk_mse": 0.1} for s, t, r in curve]}
+        (run / "results.json").write_text(json.dumps(doc))
+
+    write(tmp_path / "a", "colaflow_nowrist", 0, 0.88, [(700, 280.0, 0.9), (1500, 538.0, 0.9)])
+    write(tmp_path / "a", "colaflow_nowrist", 1, 0.94, [(703, 280.0, 0.8), (1500, 498.0, 0.9)])
+    write(tmp_path / "b", "dp3", 0, 0.60, [(160, 280.0, 0.3), (330, 560.0, 0.6)])
+    monkeypatch.setattr(sys, "argv", ["learning_curves.py", str(tmp_path / "a"), str(tmp_path / "b"),
+                                      "--out", str(tmp_path / "fig")])
+    script.main()
+    table = (tmp_path / "fig" / "curves.md").read_text()
+    assert "| metaworld/hammer-v3 | colaflow_nowrist | 2 | 700:0.90 1500:0.90; 703:0.80 1500:0.90 | 0.88, 0.94 | 500, 500 |" in table
+    assert "| metaworld/hammer-v3 | dp3 | 1 | 160:0.30 330:0.60 | 0.60 | 500 |" in table
+    assert (tmp_path / "fig" / "curves_metaworld_hammer-v3.png").stat().st_size > 10_000
