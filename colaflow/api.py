@@ -11,7 +11,7 @@ from colaflow.policies.executor import ChunkExecutor
 
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
-                device: str | None = None, noise_scale: float | None = None):
+                device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
 
     ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
@@ -28,6 +28,9 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
 
     ``noise_scale`` (latent-flow methods) replaces the checkpoint's scale of the base noise at inference
     (0: the deterministic chunk of the noise's mean; docs/flow_diagnosis.md).
+
+    ``replan_every`` replaces the checkpoint's ``n_action_steps`` (actions of each chunk executed before
+    the next chunk is predicted; 1 to the chunk's horizon).
     """
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
@@ -45,15 +48,18 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         method.to(dev)
         chunk = OnDevice(chunk, dev)
     sm = method.shape_meta
+    steps = sm.n_action_steps if replan_every is None else int(replan_every)
+    if not 1 <= steps <= sm.horizon:
+        raise ValueError(f"replan_every={replan_every} must be between 1 and the chunk's {sm.horizon} actions")
     if env is not None:
-        clip = ActionClip.from_spec(env.action_spec, count_steps=sm.n_action_steps)
+        clip = ActionClip.from_spec(env.action_spec, count_steps=steps)
     elif "action_spec" in meta:
-        clip = ActionClip.from_bounds(meta["action_spec"], count_steps=sm.n_action_steps)
+        clip = ActionClip.from_bounds(meta["action_spec"], count_steps=steps)
     else:  # a checkpoint written before the bounds were recorded: read them from its task's env
-        clip = ActionClip.from_spec(_task_action_spec(meta["task"]), count_steps=sm.n_action_steps)
+        clip = ActionClip.from_spec(_task_action_spec(meta["task"]), count_steps=steps)
     if clip.bounded:
         chunk = with_action_clip(chunk, clip)
-    return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=sm.n_action_steps)
+    return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=steps)
 
 
 def check_cloud_crop(checkpoint_dir: str | Path, meta: dict, method, env) -> None:

@@ -157,3 +157,18 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     )
     assert det["method"] == "colaflow_nowrist+noise0" and det["config"]["method"]["noise_scale"] == 0.0
     assert (tmp_path / "noise0" / "results.json").exists()
+    # executing 4 actions per chunk: twice the chunk calls, labelled and recorded
+    short = evaluate_checkpoint(
+        ckpt,
+        EvalConfig(episodes=1, latency_calls=3, pcd_steps=3, progress=False, plots=False),
+        out_dir=tmp_path / "replan4",
+        env_overrides={"episode_len": 16},
+        verbose=False,
+        replan_every=4,
+    )
+    assert short["method"] == "colaflow_nowrist+replan4" and short["config"]["env"]["n_action_steps"] == 4
+    assert len(short["per_episode"][0]["chunk_latency_ms"]) == 4
+    with pytest.raises(ValueError, match="replan_every=17 must be between 1 and the chunk's 16 actions"):
+        evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), out_dir=tmp_path / "replan17",
+                            verbose=False, replan_every=17)
+    assert not (tmp_path / "replan17").exists()

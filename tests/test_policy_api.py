@@ -98,3 +98,23 @@ def test_an_env_cropping_its_cloud_otherwise_than_training_is_refused(tiny_check
     same = envs.make_env(**kwargs)
     colaflow.load_policy(old, env=same)  # the box it was trained in
     same.close()
+
+
+def test_a_checkpoint_executes_the_actions_per_chunk_it_was_trained_with(tiny_dataset, tmp_path):
+    """``env.n_action_steps`` reaches the checkpoint (``build_run``) and the policy replans at that interval;
+    ``replan_every`` overrides it at load time."""
+    from conftest import TASK, TINY_COLAFLOW
+
+    from colaflow.training.setup import build_run
+    from colaflow.training.trainer import TrainConfig, fit
+
+    torch.manual_seed(0)
+    run = build_run(TINY_COLAFLOW, tiny_dataset, n_obs_steps=2, n_action_steps=4)
+    ckpt = tmp_path / "checkpoint"
+    fit(run.method, run.train, TrainConfig(steps={s: 1 for s in run.method.stages}, batch_size=4), ckpt,
+        {"task": TASK, "method": TINY_COLAFLOW, "seed": 0, "env": {"n_obs_steps": 2, "n_action_steps": 4}}, run.meta,
+        progress=False)
+    assert colaflow.load_policy(ckpt).replan_interval == 4
+    assert colaflow.load_policy(ckpt, replan_every=16).replan_interval == 16
+    with pytest.raises(ValueError, match="replan_every=0 must be between 1 and the chunk's 16 actions"):
+        colaflow.load_policy(ckpt, replan_every=0)

@@ -195,3 +195,7 @@ def test_recipe_applies_scene_shift_only_where_the_actions_allow_it(capsys):
     root["env"]["n_points"] = 0
     with pytest.raises(ConfigError, match=r"env.n_points=0 must be an integer >= 1 \(points per cloud"):
         validate_run_config(root)
+    root["env"]["n_points"] = 512
+    root["env"]["n_action_steps"] = 17
+    with pytest.raises(ConfigError, match=r"env.n_action_steps=17 must be at most the chunk's 16 actions"):
+        validate_run_config(root)

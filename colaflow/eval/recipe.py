@@ -35,10 +35,11 @@ def global_camera(task: str) -> str | None:
     return getattr(importlib.import_module(where[0]), where[1], None) if where else None
 
 
-def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, noise_scale: float | None = None) -> Any:
+def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, noise_scale: float | None = None,
+                       replan_every: int | None = None) -> Any:
     from colaflow.api import load_policy
 
-    return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale)
+    return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale, replan_every=replan_every)
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -165,13 +166,16 @@ def evaluate_checkpoint(
     extra: Mapping[str, Any] | None = None,
     device: str | None = None,
     noise_scale: float | None = None,
+    replan_every: int | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
     to ``out_dir`` (default: ``eval/`` beside the checkpoint). The policy computes on ``device``
     (auto, cpu, cuda; default CPU) in every worker; ``noise_scale`` replaces a latent-flow checkpoint's
     scale of the base noise (recorded in the results' ``config.method``; the method is then labelled
-    ``<method>+noise<scale>``, so a report keeps it apart from the checkpoint's own sampling)."""
+    ``<method>+noise<scale>``, so a report keeps it apart from the checkpoint's own sampling);
+    ``replan_every`` replaces its ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``,
+    the method labelled ``<method>+replan<n>``)."""
     from colaflow.api import policy_env_kwargs
     from colaflow.io.checkpoint import read_config, read_meta
 
@@ -187,11 +191,17 @@ def evaluate_checkpoint(
     if noise_scale is not None:
         _checkpoint_policy(ckpt, None, noise_scale=noise_scale)  # a method without the option fails here, once
         cfg = {**cfg, "method": {**cfg.get("method", {}), "noise_scale": float(noise_scale)}}
+    label = str(meta["method"]) + ("" if noise_scale is None else f"+noise{noise_scale:g}")
+    if replan_every is not None:
+        _checkpoint_policy(ckpt, None, replan_every=replan_every)  # an interval outside the chunk fails here, once
+        cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
+        label += f"+replan{int(replan_every)}"
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,
-        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, noise_scale=noise_scale),
-        method=str(meta["method"]) + ("" if noise_scale is None else f"+noise{noise_scale:g}"),
+        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, noise_scale=noise_scale,
+                                         replan_every=replan_every),
+        method=label,
         seed=cfg.get("seed"),
         checkpoint=ckpt,
         out_dir=out_dir if out_dir is not None else Path(ckpt).resolve().parent / "eval",

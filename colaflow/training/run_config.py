@@ -69,6 +69,9 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     _int(cfg, "env.n_obs_steps", 1)
     _int(cfg, "env.episode_len", 1, optional=True, hint=", or null for the task's default")
     _int(cfg, "env.n_points", 1, optional=True, hint=" (points per cloud; 512 is the default)")
+    steps = _int(cfg, "env.n_action_steps", 1, optional=True, hint=" (actions executed per 16-step chunk)")
+    if steps is not None and steps > 16:
+        raise ConfigError(f"env.n_action_steps={steps} must be at most the chunk's 16 actions")
     episodes = _int(cfg, "data.episodes", 1, hint=" (demonstrations to collect and train on)")
     _int(cfg, "data.seed0", 0)
     _int(cfg, "data.max_attempts", episodes, optional=True, hint=" (at least data.episodes), or null for the default")

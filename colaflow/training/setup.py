@@ -32,8 +32,11 @@ class TrainingRun:
 
 
 def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: int, val_fraction: float = 0.0,
-              seed: int = 0) -> TrainingRun:
+              seed: int = 0, n_action_steps: int = 8) -> TrainingRun:
     """The method of ``method_cfg`` and its train/validation windows on the dataset at ``root``.
+
+    ``n_action_steps`` (actions of each 16-step chunk executed before replanning; the paper's 8) does not
+    change training: it is recorded in the checkpoint, where ``colaflow.load_policy`` reads it.
 
     The normaliser holds min/max of ``agent_pos``, ``action`` and (when present) ``point_cloud``
     over all frames; the method's ``frame_transforms`` run once over the frames; episodes are
@@ -47,6 +50,7 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
         agent_pos_dim=frames.get(keys.AGENT_POS).shape[-1],
         n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
         n_obs_steps=n_obs_steps,
+        n_action_steps=n_action_steps,
     )
     if method_cfg.get("normalize_point_cloud") and keys.POINT_CLOUD not in frames.keys():
         check_dataset_keys(root, dataset.meta, [keys.POINT_CLOUD])  # the cloud's bounds come from the dataset
