@@ -146,26 +146,19 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     assert doc["pcd_latency"]["transforms"] == ["DepthToPointCloud"]
     for e in doc["per_episode"]:
         assert e["steps"] == 16 and len(e["chunk_latency_ms"]) == 2  # replans every 8 steps
-    # the same checkpoint with deterministic sampling: labelled apart from its own sampling, the option recorded
-    det = evaluate_checkpoint(
-        ckpt,
-        EvalConfig(episodes=2, latency_calls=3, pcd_steps=3, progress=False, plots=False),
-        out_dir=tmp_path / "noise0",
-        env_overrides={"episode_len": 16},
-        verbose=False,
-        noise_scale=0.0,
-    )
+
+    def variant(name: str, episodes: int, **option) -> dict:
+        """The same checkpoint evaluated with one evaluation option, into its own folder."""
+        cfg = EvalConfig(episodes=episodes, latency_calls=3, pcd_steps=3, progress=False, plots=False)
+        return evaluate_checkpoint(ckpt, cfg, out_dir=tmp_path / name, env_overrides={"episode_len": 16},
+                                   verbose=False, **option)
+
+    # deterministic sampling: labelled apart from its own sampling, the option recorded
+    det = variant("noise0", 2, noise_scale=0.0)
     assert det["method"] == "colaflow_nowrist+noise0" and det["config"]["method"]["noise_scale"] == 0.0
     assert (tmp_path / "noise0" / "results.json").exists()
     # executing 4 actions per chunk: twice the chunk calls, labelled and recorded
-    short = evaluate_checkpoint(
-        ckpt,
-        EvalConfig(episodes=1, latency_calls=3, pcd_steps=3, progress=False, plots=False),
-        out_dir=tmp_path / "replan4",
-        env_overrides={"episode_len": 16},
-        verbose=False,
-        replan_every=4,
-    )
+    short = variant("replan4", 1, replan_every=4)
     assert short["method"] == "colaflow_nowrist+replan4" and short["config"]["env"]["n_action_steps"] == 4
     assert len(short["per_episode"][0]["chunk_latency_ms"]) == 4
     with pytest.raises(ValueError, match="replan_every=17 must be between 1 and the chunk's 16 actions"):
