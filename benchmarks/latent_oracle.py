@@ -1,6 +1,6 @@
 """The ceiling a latent space allows: replay the expert's demonstrations through the VAE, closed loop.
 
-    python benchmarks/latent_oracle.py CHECKPOINT [--episodes 30] [--out FILE.json]
+    python benchmarks/latent_oracle.py CHECKPOINT [--episodes 30] [--data DIR] [--out FILE.json]
 
 For each demonstration of the checkpoint's dataset the env is reset with that demonstration's seed and
 played with the policy's protocol (replan every ``n_action_steps``): at step ``t`` the demonstrated chunk
@@ -8,6 +8,9 @@ played with the policy's protocol (replan every ``n_action_steps``): at step ``t
 first ``n_action_steps`` actions are executed. A second replay executes the raw demonstrated actions (the
 control: it must reproduce the expert's success, or the env is not replayable). The gap between the two
 is what the latent space alone costs; a flow that generated perfect latents could not beat the first.
+The output also holds the reconstruction error of the replayed chunks per action dimension (normalised
+units, the flow's and the VAE's scale): which dimensions the latent blurs. ``--data`` reads the
+demonstrations from another folder than the checkpoint's ``data.dir`` (a moved dataset).
 Only methods with a state-free decoder (no wrist camera) and the ``encoder``/``decoder`` attributes of
 the latent-flow methods are supported.
 """
@@ -35,6 +38,27 @@ def reconstruct(method, chunk: torch.Tensor) -> torch.Tensor:
     return method.normalizer.unnormalize(keys.ACTION, method.decoder(mean, None))[0]
 
 
+@torch.no_grad()
+def chunk_errors(method, actions: list[np.ndarray], horizon: int = 16, replan: int = 8) -> dict[str, list[float]]:
+    """Per action dimension, the mean squared and the largest absolute reconstruction error (normalised
+    units) over the chunks a latent replay encodes: ``a[t : t + horizon]`` at ``t = 0, replan, ...``."""
+    sq, peak, count = None, None, 0
+    for a in actions:
+        acts = torch.as_tensor(a, dtype=torch.float32)
+        for t in range(0, len(acts), replan):
+            chunk = acts[t : t + horizon]
+            if len(chunk) < horizon:
+                chunk = torch.cat([chunk, chunk[-1:].expand(horizon - len(chunk), -1)])
+            norm = method.normalizer.normalize(keys.ACTION, chunk[None])
+            err = method.decoder(method.encoder(norm)[0], None) - norm  # [1, H, A]
+            err = err.reshape(-1, err.shape[-1])
+            sq = err.pow(2).sum(0) if sq is None else sq + err.pow(2).sum(0)
+            top = err.abs().amax(0)
+            peak = top if peak is None else torch.maximum(peak, top)
+            count += len(err)
+    return {"mse": (sq / count).tolist(), "max_abs": peak.tolist()}
+
+
 def replay(env, actions: np.ndarray, seed: int, success_mode: str, method=None, horizon: int = 16,
            replan: int = 8) -> bool:
     """Play ``actions`` (raw, or through ``method``'s VAE chunk by chunk) from the reset of ``seed``."""
@@ -58,35 +82,42 @@ def replay(env, actions: np.ndarray, seed: int, success_mode: str, method=None, 
     return any(flags) if success_mode == "any" else flags[-1]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
     p.add_argument("--episodes", type=int, default=30, help="demonstrations to replay (from the first)")
+    p.add_argument("--data", type=Path, default=None, help="the demonstrations (default: the checkpoint's data.dir)")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     method, cfg, meta = load_checkpoint(args.checkpoint)
     if getattr(method, "wrist_encoder", None) is not None or not hasattr(method, "decoder"):
         raise SystemExit(f"method {meta['method']!r}: the oracle needs a latent VAE without wrist camera")
     method.eval()
-    ds = DemoDataset(cfg["data"]["dir"])
+    data = args.data if args.data is not None else cfg.get("data", {}).get("dir")
+    if data is None:
+        raise SystemExit(f"{args.checkpoint}: the checkpoint records no data.dir; pass the demonstrations with --data DIR")
+    ds = DemoDataset(data)
     task = ds.meta["task"]
     env = envs.make_env(task, n_obs_steps=1, modalities=())
     mode = envs.success_mode(task)
     ep = ds.frames.get(keys.EPISODE)
     act = ds.frames.get(keys.ACTION)
     seeds = ds.meta["episode_seeds"]
-    raw, latent = [], []
+    raw, latent, demos = [], [], []
     sm = method.shape_meta
     for e in range(min(args.episodes, ds.meta["n_episodes"])):
         a = act[ep == e].numpy()
+        demos.append(a)
         raw.append(replay(env, a, seeds[e], mode))
         latent.append(replay(env, a, seeds[e], mode, method, sm.horizon, sm.n_action_steps))
     env.close()
     out = {"checkpoint": str(args.checkpoint), "task": task, "episodes": len(raw),
-           "raw_replay_success": float(np.mean(raw)), "latent_replay_success": float(np.mean(latent))}
+           "raw_replay_success": float(np.mean(raw)), "latent_replay_success": float(np.mean(latent)),
+           "recon_per_dim": chunk_errors(method, demos, sm.horizon, sm.n_action_steps)}
     print(json.dumps(out, indent=1))
     if args.out is not None:
         args.out.write_text(json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":

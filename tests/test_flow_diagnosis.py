@@ -283,3 +283,31 @@ def test_learning_curves_merge_methods_from_several_sweep_folders(tmp_path, monk
     assert "| metaworld/hammer-v3 | colaflow_nowrist | 2 | 700:0.90 1500:0.90; 703:0.80 1500:0.90 | 0.88, 0.94 | 500, 500 |" in table
     assert "| metaworld/hammer-v3 | dp3 | 1 | 160:0.30 330:0.60 | 0.60 | 500 |" in table
     assert (tmp_path / "fig" / "curves_metaworld_hammer-v3.png").stat().st_size > 10_000
+
+
+def test_latent_oracle_replays_the_demonstrations_and_reports_the_blur_per_action_dimension(
+        tiny_dataset, tiny_checkpoint, tmp_path):
+    """The raw replay reproduces the expert's success (the env is replayable from a demonstration's seed);
+    the per-dimension errors are those of the chunks the latent replay encodes."""
+    import json
+
+    tool = load_script("benchmarks/latent_oracle.py")
+    out = tool.main([str(tiny_checkpoint), "--episodes", "2", "--data", str(tiny_dataset), "--out",
+                     str(tmp_path / "oracle.json")])
+    assert out["episodes"] == 2 and out["raw_replay_success"] == 1.0
+    assert out["latent_replay_success"] in (0.0, 0.5, 1.0)
+    assert json.loads((tmp_path / "oracle.json").read_text()) == out
+    # one chunk by hand: its error bounds the reported peak, and the dims are the action's 4
+    method, _, _ = tool.load_checkpoint(tiny_checkpoint)
+    method.eval()
+    ds = tool.DemoDataset(tiny_dataset)
+    first = ds.frames.get(keys.ACTION)[ds.frames.get(keys.EPISODE) == 0][:16]
+    norm = method.normalizer.normalize(keys.ACTION, first[None])
+    with torch.no_grad():
+        err = (method.decoder(method.encoder(norm)[0], None) - norm).abs().amax(dim=(0, 1))
+    per_dim = out["recon_per_dim"]
+    assert len(per_dim["mse"]) == len(per_dim["max_abs"]) == 4
+    assert all(p >= e - 1e-6 for p, e in zip(per_dim["max_abs"], err.tolist(), strict=True))
+    assert all(0 < m <= p * p + 1e-9 for m, p in zip(per_dim["mse"], per_dim["max_abs"], strict=True))
+    with pytest.raises(SystemExit, match="pass the demonstrations with --data DIR"):
+        tool.main([str(tiny_checkpoint)])  # the tiny run records no data.dir
