@@ -27,6 +27,7 @@ import torch
 import envs
 from colaflow import keys
 from colaflow.data.dataset import DemoDataset
+from colaflow.errors import report_user_errors
 from colaflow.io.checkpoint import load_checkpoint
 
 
@@ -82,6 +83,7 @@ def replay(env, actions: np.ndarray, seed: int, success_mode: str, method=None, 
     return any(flags) if success_mode == "any" else flags[-1]
 
 
+@report_user_errors
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")

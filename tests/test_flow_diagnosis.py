@@ -286,7 +286,7 @@ def test_learning_curves_merge_methods_from_several_sweep_folders(tmp_path, monk
 
 
 def test_latent_oracle_replays_the_demonstrations_and_reports_the_blur_per_action_dimension(
-        tiny_dataset, tiny_checkpoint, tmp_path):
+        tiny_dataset, tiny_checkpoint, tmp_path, capsys):
     """The raw replay reproduces the expert's success (the env is replayable from a demonstration's seed);
     the per-dimension errors are those of the chunks the latent replay encodes."""
     import json
@@ -311,3 +311,6 @@ def test_latent_oracle_replays_the_demonstrations_and_reports_the_blur_per_actio
     assert all(0 < m <= p * p + 1e-9 for m, p in zip(per_dim["mse"], per_dim["max_abs"], strict=True))
     with pytest.raises(SystemExit, match="pass the demonstrations with --data DIR"):
         tool.main([str(tiny_checkpoint)])  # the tiny run records no data.dir
+    with pytest.raises(SystemExit) as missing:
+        tool.main([str(tiny_checkpoint), "--data", str(tmp_path / "moved")])
+    assert missing.value.code == 2 and capsys.readouterr().err.startswith(f"error: no dataset at {tmp_path / 'moved'}")
