@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -31,33 +32,39 @@ from colaflow.errors import report_user_errors
 from colaflow.io.checkpoint import load_checkpoint
 
 
+def replayed_chunks(actions: np.ndarray, horizon: int = 16, replan: int = 8) -> Iterator[tuple[int, torch.Tensor]]:
+    """``(t, a[t : t + horizon])`` at ``t = 0, replan, ...``: the chunks a replay executes from. The last
+    chunk is padded with its final action, as the training windows do."""
+    acts = torch.as_tensor(actions, dtype=torch.float32)
+    for t in range(0, len(acts), replan):
+        chunk = acts[t : t + horizon]
+        if len(chunk) < horizon:
+            chunk = torch.cat([chunk, chunk[-1:].expand(horizon - len(chunk), -1)])
+        yield t, chunk
+
+
 @torch.no_grad()
+def reconstruct_normalized(method, norm: torch.Tensor) -> torch.Tensor:
+    """The VAE's reconstruction (posterior mean) of normalised chunks ``[B, H, A]``."""
+    return method.decoder(method.encoder(norm)[0], None)
+
+
 def reconstruct(method, chunk: torch.Tensor) -> torch.Tensor:
     """Unnormalised VAE reconstruction (posterior mean) of one chunk ``[H, A]``."""
     norm = method.normalizer.normalize(keys.ACTION, chunk[None])
-    mean = method.encoder(norm)[0]
-    return method.normalizer.unnormalize(keys.ACTION, method.decoder(mean, None))[0]
+    return method.normalizer.unnormalize(keys.ACTION, reconstruct_normalized(method, norm))[0]
 
 
-@torch.no_grad()
 def chunk_errors(method, actions: list[np.ndarray], horizon: int = 16, replan: int = 8) -> dict[str, list[float]]:
     """Per action dimension, the mean squared and the largest absolute reconstruction error (normalised
-    units) over the chunks a latent replay encodes: ``a[t : t + horizon]`` at ``t = 0, replan, ...``."""
-    sq, peak, count = None, None, 0
+    units) over the chunks a latent replay encodes (``replayed_chunks`` of every demonstration)."""
+    errs = []
     for a in actions:
-        acts = torch.as_tensor(a, dtype=torch.float32)
-        for t in range(0, len(acts), replan):
-            chunk = acts[t : t + horizon]
-            if len(chunk) < horizon:
-                chunk = torch.cat([chunk, chunk[-1:].expand(horizon - len(chunk), -1)])
+        for _, chunk in replayed_chunks(a, horizon, replan):
             norm = method.normalizer.normalize(keys.ACTION, chunk[None])
-            err = method.decoder(method.encoder(norm)[0], None) - norm  # [1, H, A]
-            err = err.reshape(-1, err.shape[-1])
-            sq = err.pow(2).sum(0) if sq is None else sq + err.pow(2).sum(0)
-            top = err.abs().amax(0)
-            peak = top if peak is None else torch.maximum(peak, top)
-            count += len(err)
-    return {"mse": (sq / count).tolist(), "max_abs": peak.tolist()}
+            errs.append((reconstruct_normalized(method, norm) - norm)[0])  # [H, A]
+    err = torch.cat(errs)
+    return {"mse": err.pow(2).mean(0).tolist(), "max_abs": err.abs().amax(0).tolist()}
 
 
 def replay(env, actions: np.ndarray, seed: int, success_mode: str, method=None, horizon: int = 16,
@@ -66,12 +73,8 @@ def replay(env, actions: np.ndarray, seed: int, success_mode: str, method=None, 
     env.set_seed(seed)
     td = env.reset()
     flags = []
-    acts = torch.as_tensor(actions, dtype=torch.float32)
-    t, n = 0, len(acts)
-    while t < n:
-        chunk = acts[t : t + horizon]
-        if len(chunk) < horizon:  # pad the last chunk with its final action, as the training windows do
-            chunk = torch.cat([chunk, chunk[-1:].expand(horizon - len(chunk), -1)])
+    n = len(actions)
+    for t, chunk in replayed_chunks(actions, horizon, replan):
         run = reconstruct(method, chunk) if method is not None else chunk
         for a in run[: min(replan, n - t)]:
             td.set(keys.ACTION, a)
@@ -79,7 +82,6 @@ def replay(env, actions: np.ndarray, seed: int, success_mode: str, method=None, 
             nxt = td.get("next")
             flags.append(bool(nxt.get(keys.SUCCESS).any()))
             td = nxt
-            t += 1
     return any(flags) if success_mode == "any" else flags[-1]
 
 

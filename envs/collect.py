@@ -80,8 +80,8 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
                 f"{out} holds a complete dataset of {meta['task']} with {meta['n_episodes']} episodes; "
                 "pass overwrite=true to replace it or choose another out="
             )
-        have = meta.get("env", {}).get("n_points")
-        if n_points is not None and keys.POINT_CLOUD in meta.get("keys", []) and have != int(n_points):
+        have = demo_cloud_points(meta)
+        if n_points is not None and have is not None and have != int(n_points):
             raise DatasetExistsError(f"{out} holds a complete dataset with clouds of {have} points, not {n_points}; "
                                      "pass overwrite=true to replace it or choose another out=")
         print(f"dataset {out} is complete ({meta['n_episodes']} episodes); nothing to do")
@@ -115,14 +115,20 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
     return meta
 
 
+def demo_cloud_points(meta: dict) -> int | None:
+    """Points per cloud of a dataset (``meta``), None when it holds no clouds; a dataset whose meta
+    predates the setting was collected at ``EnvConfig``'s default."""
+    if keys.POINT_CLOUD not in meta.get("keys", []):
+        return None
+    return int(meta.get("env", {}).get("n_points", EnvConfig().n_points))
+
+
 def check_demos_points(root: str | Path, meta: dict, n_points: int | None) -> None:
     """Refuse a dataset whose clouds hold another number of points than ``n_points`` asks for (None:
     ``EnvConfig``'s default), since the policy would be evaluated on clouds unlike its training clouds."""
-    if keys.POINT_CLOUD not in meta.get("keys", []):
-        return
+    have = demo_cloud_points(meta)
     want = EnvConfig().n_points if n_points is None else int(n_points)
-    have = meta.get("env", {}).get("n_points", EnvConfig().n_points)
-    if have != want:
+    if have is not None and have != want:
         raise DatasetError(f"data.dir={root} holds clouds of {have} points, but env.n_points={want}; recollect it "
                            f"(data.overwrite=true, or a new data.dir), or set env.n_points={have}")
 

@@ -183,13 +183,16 @@ def test_the_cloud_size_travels_from_collection_to_checkpoint_and_eval_env(tmp_p
     from colaflow import policy_env_kwargs
     from colaflow.data.dataset import DatasetExistsError
     from envs import make_env
-    from envs.collect import check_demos_points, collect
+    from envs.collect import check_demos_points, collect, demo_cloud_points
 
     root = tmp_path / "door128"
     meta = collect(TASK, 1, root, seed0=100000, modalities=("point_cloud",), n_points=128, progress=False)
     assert meta["env"]["n_points"] == 128
     assert DemoDataset(root).frames[keys.POINT_CLOUD].shape[-2:] == (128, 3)
     check_demos_points(root, meta, 128)
+    # a dataset without clouds has no size; one whose meta predates the setting was collected at 512
+    assert demo_cloud_points({"keys": ["action"]}) is None
+    assert demo_cloud_points({"keys": [keys.POINT_CLOUD], "env": {}}) == 512
     with pytest.raises(DatasetError, match=r"clouds of 128 points, but env.n_points=512; recollect it"):
         check_demos_points(root, meta, None)  # EnvConfig's default
     with pytest.raises(DatasetExistsError, match=r"clouds of 128 points, not 512"):
