@@ -41,6 +41,35 @@ def test_straight_velocity_has_zero_loss_and_a_wrong_one_does_not(objective):
     assert float(wrong[main]) > 1e-5  # consistency: ~delta^2 |x1 - x0|^2, the weak signal of issue 8
 
 
+def test_beta_times_follow_pi0s_density_and_uniform_ones_stay_uniform():
+    flow = ConsistencyFlow(_Oracle(), tau_dist="beta")
+    tau = flow.sample_tau(200_000, torch.zeros(()), torch.Generator().manual_seed(0))
+    assert 0.0 <= float(tau.min()) and float(tau.max()) < 1.0 - flow.eps + 1e-7
+    # density 1.5 sqrt(1 - tau) (tau scaled by 1 - eps): P(tau < 0.25) = 1 - 0.75^1.5 = 0.350, mean 0.4
+    assert abs(float((tau < 0.25 * (1 - flow.eps)).float().mean()) - (1 - 0.75 ** 1.5)) < 0.005
+    assert abs(float(tau.mean()) - 0.4 * (1 - flow.eps)) < 0.005
+    uniform = ConsistencyFlow(_Oracle()).sample_tau(200_000, torch.zeros(()), torch.Generator().manual_seed(0))
+    assert abs(float((uniform < 0.25).float().mean()) - 0.25) < 0.005
+
+
+def test_noise_draws_pair_every_target_with_its_own_condition():
+    """Each target is repeated with its condition: the exact velocity stays exact, a wrong one is averaged."""
+
+    class Straight(nn.Module):  # velocity x1 - x0 recovered from x_tau and the condition x1 (scale_input off)
+        def forward(self, x, tau, cond):
+            return (cond - x) / (1.0 - tau).reshape(-1, 1, 1)
+
+    x1 = torch.randn(16, 4, 3)
+    flow = ConsistencyFlow(Straight(), objective="flow_matching", scale_input=False, noise_draws=4)
+    assert float(flow.loss(x1, x1, generator=torch.Generator().manual_seed(1))["loss_fm"]) < 1e-8
+    wrong = flow.loss(x1, x1.flip(0), generator=torch.Generator().manual_seed(1))  # another sample's condition
+    assert float(wrong["loss_fm"]) > 0.5
+    with pytest.raises(ValueError, match="noise_draws"):
+        ConsistencyFlow(Straight(), noise_draws=0)
+    with pytest.raises(ValueError, match="tau_dist"):
+        ConsistencyFlow(Straight(), tau_dist="lognormal")
+
+
 def test_euler_sampler_integrates_a_time_dependent_velocity():
     class TimeVel(nn.Module):
         def forward(self, x, tau, cond):

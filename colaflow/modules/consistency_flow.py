@@ -12,6 +12,12 @@ objective chosen by ``objective`` (docs/architecture.md, "Flow objective"):
 - ``"consistency_fm"``: ``"consistency"`` plus the flow-matching term (``fm_weight``), which anchors every
   time to the data instead of only the last ``delta`` of the path.
 
+Two options shape which training samples the objective sees (docs/flow_diagnosis.md, "Time sampling and
+noise draws"): ``tau_dist`` draws the training times uniformly (the paper) or from pi0's shifted Beta(1.5, 1),
+which puts more of them near the noise end ``tau = 0`` where the one-step sampler starts; ``noise_draws``
+pairs each target and condition with that many independent ``(x0, tau)`` draws (MAR's diffusion batch
+multiplier), which is cheap when the conditioner, run once per sample, costs more than the velocity net.
+
 Every objective trains the same flow function, so sampling is the same: one evaluation
 ``z = f(0, z0)`` by default; with ``steps > 1`` either Euler steps (``sampler="euler"``) or the
 multistep consistency sampler (``sampler="consistency"``).
@@ -41,6 +47,15 @@ def _expand(tau: Tensor, x: Tensor) -> Tensor:
     return tau.reshape(tau.shape[0], *([1] * (x.dim() - 1)))
 
 
+def _repeat(cond, n: int):
+    """``cond`` (a tensor or a dict of tensors, batch first) with each row repeated ``n`` times in place."""
+    if n == 1:
+        return cond
+    if isinstance(cond, Tensor):
+        return cond.repeat_interleave(n, 0)
+    return {k: v.repeat_interleave(n, 0) for k, v in cond.items()}
+
+
 def _interp(tau: Tensor, x0: Tensor, x1: Tensor) -> Tensor:
     """The straight path ``x_tau = tau * x1 + (1 - tau) * x0``."""
     t = _expand(tau, x1)
@@ -59,15 +74,24 @@ class ConsistencyFlow(nn.Module):
         objective: one of ``OBJECTIVES`` (module docstring).
         fm_weight: weight of the flow-matching term of ``"consistency_fm"``.
         sampler: ``"euler"`` or ``"consistency"``: how ``steps > 1`` are taken (one step is the same for both).
+        tau_dist: training times, ``"uniform"`` on ``[0, 1 - eps)`` or ``"beta"`` (pi0's
+            ``tau = (1 - eps) (1 - u)``, ``u ~ Beta(1.5, 1)``: density ``1.5 sqrt(1 - tau)``, highest at the noise end).
+        noise_draws: independent ``(x0, tau)`` draws per target (each target and condition repeated).
     """
 
     OBJECTIVES = ("consistency", "consistency_2seg", "flow_matching", "consistency_fm")
     SAMPLERS = ("euler", "consistency")
+    TAU_DISTS = ("uniform", "beta")
 
     def __init__(self, velocity: nn.Module, delta: float = 0.01, alpha: float = 1e-5, eps: float = 1e-3,
                  scale_input: bool = True, objective: str = "consistency", fm_weight: float = 1.0,
-                 sampler: str = "consistency"):
+                 sampler: str = "consistency", tau_dist: str = "uniform", noise_draws: int = 1):
         super().__init__()
+        if tau_dist not in self.TAU_DISTS:
+            raise ValueError(f"tau_dist must be one of {self.TAU_DISTS}, got {tau_dist!r}")
+        if int(noise_draws) != noise_draws or noise_draws < 1:
+            raise ValueError(f"noise_draws must be a whole number >= 1 (noise draws per target), got {noise_draws}")
+        self.tau_dist, self.noise_draws = tau_dist, int(noise_draws)
         if objective not in self.OBJECTIVES:
             raise ValueError(f"objective must be one of {self.OBJECTIVES}, got {objective!r}")
         if sampler not in self.SAMPLERS:
@@ -95,11 +119,20 @@ class ConsistencyFlow(nn.Module):
         v = self.velocity_at(tau, x, cond)
         return x + _expand(1.0 - tau, x) * v, v
 
+    def sample_tau(self, b: int, like: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """``b`` training times in ``[0, 1 - eps)`` drawn from ``tau_dist`` (dtype and device of ``like``)."""
+        u = torch.rand(b, device=like.device, dtype=like.dtype, generator=generator)
+        if self.tau_dist == "beta":  # inverse CDF of Beta(1.5, 1) is u^(2/3); tau = 1 - that (the noise end)
+            u = 1.0 - u.pow(2.0 / 3.0)
+        return u * (1.0 - self.eps)
+
     def loss(self, x1: Tensor, cond, generator: torch.Generator | None = None) -> dict[str, Tensor]:
         """The training loss on data ``x1`` (e.g. unit-scaled latents) under ``objective``; named terms."""
+        if self.noise_draws > 1:
+            x1, cond = x1.repeat_interleave(self.noise_draws, 0), _repeat(cond, self.noise_draws)
         b = x1.shape[0]
         x0 = torch.randn(x1.shape, device=x1.device, dtype=x1.dtype, generator=generator)
-        tau = torch.rand(b, device=x1.device, dtype=x1.dtype, generator=generator) * (1.0 - self.eps)
+        tau = self.sample_tau(b, x1, generator)
         dims = tuple(range(1, x1.dim()))
         if self.objective == "flow_matching":
             v = self.velocity_at(tau, _interp(tau, x0, x1), cond)

@@ -85,6 +85,8 @@ class LatentFlowConfig:
     cond_input: bool = False  # also project the conditions into the velocity net's token inputs
     local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
     latent_scale: str = "per_dim"  # flow targets: per_dim (unit variance per dim) | global (one std)
+    tau_dist: str = "uniform"  # training times: uniform (paper) | beta (pi0's, denser at the noise end)
+    noise_draws: int = 1  # (x0, tau) draws per target and condition (MAR's diffusion batch multiplier)
 
     def validate_flow(self, name: str) -> None:
         """Raise ``ValueError`` for an unknown objective, sampler or latent scale (``name``: the method)."""
@@ -94,6 +96,10 @@ class LatentFlowConfig:
             raise ValueError(f"{name}: sampler must be one of {ConsistencyFlow.SAMPLERS}, got {self.sampler!r}")
         if not self.noise_scale >= 0:
             raise ValueError(f"{name}: noise_scale must be >= 0 (it scales the base noise), got {self.noise_scale}")
+        if self.tau_dist not in ConsistencyFlow.TAU_DISTS:
+            raise ValueError(f"{name}: tau_dist must be one of {ConsistencyFlow.TAU_DISTS}, got {self.tau_dist!r}")
+        if int(self.noise_draws) != self.noise_draws or self.noise_draws < 1:
+            raise ValueError(f"{name}: noise_draws must be a whole number >= 1, got {self.noise_draws}")
         if self.latent_scale not in ("per_dim", "global"):
             raise ValueError(f"{name}: latent_scale must be 'per_dim' or 'global', got {self.latent_scale!r}")
 
@@ -148,7 +154,8 @@ def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = No
     velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
                                  c.time_dim, c.film_hidden, c.film_zero_init, c.cond_input)
     return pcd_encoder, ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha, objective=c.objective,
-                                        fm_weight=c.fm_weight, sampler=c.sampler)
+                                        fm_weight=c.fm_weight, sampler=c.sampler, tau_dist=c.tau_dist,
+                                        noise_draws=c.noise_draws)
 
 
 class LatentFlowMethod(PolicyMethod):
