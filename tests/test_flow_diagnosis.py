@@ -3,6 +3,7 @@ wall-clock budget, learning-curve probe): known answers and real training on sma
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -128,6 +129,48 @@ def test_cloud_normalisation_equals_encoding_the_normalised_cloud():
     got = scaled(groups, centers)
     assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(got, want, strict=True))
     assert ((centers - (lo + hi) / 2) * s).abs().max() <= 1.0 + 1e-6
+
+
+def test_hand_relative_centers_see_the_scene_from_the_gripper():
+    """With hand_index the center branch reads [c, c - hand]: silence the world half and the feature is
+    unchanged when the scene and hand move together, and changes when only the hand moves."""
+    lo, hi = torch.tensor([-0.5, 0.2, 0.0]), torch.tensor([0.5, 1.0, 0.4])
+    torch.manual_seed(0)
+    enc = PointCloudEncoder(2, 16, 8, 8, cloud_range=(lo, hi), hand_index=3)
+    with torch.no_grad():
+        enc.center.mlp[0].weight[:, :3] = 0.0  # keep only the hand-relative coordinates
+    groups, centers = torch.randn(3, 2, 4, 5, 3) * 0.02, lo + torch.rand(3, 2, 4, 3) * (hi - lo)
+    agent = torch.rand(3, 2, 9)
+    shift = torch.tensor([0.05, -0.03, 0.01])
+    moved = agent.clone()
+    moved[..., 3:6] += shift
+    _, f_c = enc(groups, centers, agent)
+    _, f_same = enc(groups, centers + shift, moved)  # scene and hand shifted together
+    _, f_hand = enc(groups, centers, moved)  # only the hand moved
+    assert torch.allclose(f_c, f_same, atol=1e-5)
+    assert not torch.allclose(f_c, f_hand, atol=1e-3)
+    with pytest.raises(ValueError, match="hand_index=3 needs agent_pos"):
+        enc(groups, centers)
+
+
+def test_hand_relative_centers_train_on_metaworld_and_are_inert_without_a_hand(tiny_dataset, tmp_path):
+    from conftest import TINY_COLAFLOW, train_tiny
+
+    from colaflow.io.checkpoint import load_checkpoint
+    from colaflow.policies.latent_flow import hand_index
+    from colaflow.training.setup import build_run
+
+    cfg = {**TINY_COLAFLOW, "hand_relative_centers": True}
+    run = build_run(cfg, tiny_dataset, n_obs_steps=2)
+    assert run.method.shape_meta.hand_xyz == 0  # MetaWorld's agent_pos starts with the hand's xyz
+    assert run.method.pcd_encoder.hand_index == 0 and run.method.pcd_encoder.center.mlp[0].in_features == 6
+    method, _, _ = load_checkpoint(train_tiny(tiny_dataset, tmp_path / "ckpt", cfg))
+    assert method.pcd_encoder.hand_index == 0  # rebuilt from the checkpoint's shape meta
+    obs = run.train.get(torch.arange(3)).exclude(keys.PCD_GROUPS, keys.PCD_CENTERS)  # raw observations
+    chunk = method.predict_chunk(obs)
+    assert chunk.shape == (3, 16, method.shape_meta.action_dim) and torch.isfinite(chunk).all()
+    joint_space = dataclasses.replace(run.method.shape_meta, hand_xyz=None)  # Adroit: agent_pos is joint angles
+    assert hand_index(run.method.config, joint_space) is None
 
 
 def test_ema_warmup_decay_follows_the_reference_schedule():

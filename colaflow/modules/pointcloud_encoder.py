@@ -7,7 +7,9 @@ Input: the output of ``FPSGroup`` for each observation frame, ``pcd_groups`` [..
   offsets, max+mean pooled inside the group, then max+mean pooled over the G groups. Offsets make it translation
   invariant; kernel-size-1 convolutions and pooling make it independent of neighbour order.
 - Center branch ``f_c``: a light point-wise MLP over the G center coordinates, max-pooled to a
-  compact global context vector.
+  compact global context vector. With ``hand_index`` (where the end effector's world xyz sits in
+  ``agent_pos``) each center also carries its offset from the hand, ``[c, c - hand]``: where the scene
+  is relative to the gripper, which is what an end-effector-delta action depends on (docs/flow_diagnosis.md).
 
 With ``cloud_range=(lo, hi)`` (the dataset's per-axis bounds of the cloud) the centers are mapped to
 [-1, 1] and the offsets scaled by the same per-axis factor before encoding, as DP3 and Flow Policy
@@ -65,11 +67,11 @@ class LocalGroupEncoder(nn.Module):
 
 
 class CenterEncoder(nn.Module):
-    """``centers [M, G, 3] -> [M, out_dim]``: point-wise MLP over center xyz, max-pooled over G."""
+    """``centers [M, G, in_dim] -> [M, out_dim]``: point-wise MLP over each center's coordinates, max-pooled over G."""
 
-    def __init__(self, out_dim: int = 64, hidden: int = 64):
+    def __init__(self, out_dim: int = 64, hidden: int = 64, in_dim: int = 3):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
         self.norm = nn.LayerNorm(out_dim)
 
     def forward(self, centers: Tensor) -> Tensor:
@@ -77,7 +79,9 @@ class CenterEncoder(nn.Module):
 
 
 class PointCloudEncoder(nn.Module):
-    """``forward(groups [..., To, G, k, 3], centers [..., To, G, 3]) -> (f_l [..., local_dim], f_c [..., center_dim])``.
+    """``forward(groups [..., To, G, k, 3], centers [..., To, G, 3], agent_pos [..., To, S] = None) -> (f_l, f_c)``.
+
+    ``f_l`` is ``[..., local_dim]``, ``f_c`` ``[..., center_dim]``; ``agent_pos`` is read only with ``hand_index``.
 
     Args:
         n_obs_steps: number of history frames To (features of all frames are concatenated, then projected).
@@ -86,18 +90,22 @@ class PointCloudEncoder(nn.Module):
         center_hidden: hidden width of the center MLP.
         cloud_range: optional per-axis ``(lo [3], hi [3])`` bounds; maps the cloud to [-1, 1] per axis.
         center_aware: the local branch adds each group's center embedding before pooling over groups.
+        hand_index: start of the end effector's world xyz in ``agent_pos`` (the cloud's frame); the center
+            branch then reads ``[c, c - hand]`` per center. None: world coordinates only.
     """
 
     def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
                  n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None,
-                 center_aware: bool = False):
+                 center_aware: bool = False, hand_index: int | None = None):
         super().__init__()
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
-        self.n_obs_steps = n_obs_steps
+        if hand_index is not None and hand_index < 0:
+            raise ValueError(f"hand_index must be >= 0 (a position in agent_pos) or None, got {hand_index}")
+        self.n_obs_steps, self.hand_index = n_obs_steps, hand_index
         self.local_dim, self.center_dim = local_dim, center_dim
         self.local = LocalGroupEncoder(local_dim, channels, n_blocks, center_aware)
-        self.center = CenterEncoder(center_dim, center_hidden)
+        self.center = CenterEncoder(center_dim, center_hidden, 3 if hand_index is None else 6)
         self.local_proj = nn.Linear(n_obs_steps * local_dim, local_dim) if n_obs_steps > 1 else nn.Identity()
         self.center_proj = nn.Linear(n_obs_steps * center_dim, center_dim) if n_obs_steps > 1 else nn.Identity()
         self.normalize = cloud_range is not None
@@ -106,7 +114,7 @@ class PointCloudEncoder(nn.Module):
             self.register_buffer("cloud_mid", (lo + hi) / 2)
             self.register_buffer("cloud_scale", 2.0 / (hi - lo).clamp(min=1e-6))
 
-    def forward(self, groups: Tensor, centers: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, groups: Tensor, centers: Tensor, agent_pos: Tensor | None = None) -> tuple[Tensor, Tensor]:
         if groups.dim() < 4 or groups.shape[-1] != 3 or centers.shape[-1] != 3:
             raise ValueError(
                 f"expected groups [..., To, G, k, 3] and centers [..., To, G, 3], got {tuple(groups.shape)}, "
@@ -119,10 +127,20 @@ class PointCloudEncoder(nn.Module):
                 f"expected {self.n_obs_steps} frames of G groups: groups {tuple(groups.shape)}, "
                 f"centers {tuple(centers.shape)}"
             )
+        hand = None
+        if self.hand_index is not None:
+            if agent_pos is None or agent_pos.shape[-2:-1] != (to,) or agent_pos.shape[-1] < self.hand_index + 3:
+                got = None if agent_pos is None else tuple(agent_pos.shape)
+                raise ValueError(f"hand_index={self.hand_index} needs agent_pos [..., {to}, >= {self.hand_index + 3}] "
+                                 f"holding the hand's xyz, got {got}")
+            hand = agent_pos[..., self.hand_index : self.hand_index + 3].to(centers.dtype)
         if self.normalize:
             groups, centers = groups * self.cloud_scale, (centers - self.cloud_mid) * self.cloud_scale
+            hand = None if hand is None else (hand - self.cloud_mid) * self.cloud_scale
         f_l = self.local(groups.reshape(-1, g, k, 3), centers.reshape(-1, g, 3))  # [M*To, local_dim]
-        f_c = self.center(centers.reshape(-1, g, 3))
+        if hand is not None:
+            centers = torch.cat([centers, centers - hand[..., None, :]], dim=-1)
+        f_c = self.center(centers.reshape(-1, g, centers.shape[-1]))
         f_l = self.local_proj(f_l.reshape(*lead, to * self.local_dim))
         f_c = self.center_proj(f_c.reshape(*lead, to * self.center_dim))
         return f_l, f_c

@@ -41,6 +41,7 @@ class ShapeMeta:
     n_obs_steps: int = 2
     horizon: int = 16  # predicted chunk length
     n_action_steps: int = 8  # executed before replanning
+    hand_xyz: int | None = None  # start of the end effector's world xyz in agent_pos (None: joint angles, Adroit)
 
 
 def config_from_dict(cls: type[C], cfg: Mapping[str, Any]) -> C:

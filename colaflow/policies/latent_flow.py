@@ -84,6 +84,7 @@ class LatentFlowConfig:
     film_zero_init: bool = True  # FiLM heads start as the identity
     cond_input: bool = False  # also project the conditions into the velocity net's token inputs
     local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
+    hand_relative_centers: bool = False  # centers also as offsets from the hand (tasks whose agent_pos has it)
     latent_scale: str = "per_dim"  # flow targets: per_dim (unit variance per dim) | global (one std)
     tau_dist: str = "uniform"  # training times: uniform (paper) | beta (pi0's, denser at the noise end)
     noise_draws: int = 1  # (x0, tau) draws per target and condition (MAR's diffusion batch multiplier)
@@ -130,6 +131,15 @@ def build_wrist_encoder(c) -> nn.Module | None:
     return ResNet18Encoder(c.wrist_weights, c.wrist_group_norm, c.wrist_feature_dim)
 
 
+def hand_index(c, sm: ShapeMeta) -> int | None:
+    """Where the center branch finds the hand in ``agent_pos``: ``sm.hand_xyz`` with ``hand_relative_centers``.
+
+    None when the switch is off or the agent state holds no hand position (Adroit's joint angles), so
+    one configuration serves both suites.
+    """
+    return sm.hand_xyz if c.hand_relative_centers else None
+
+
 def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = None) -> tuple[nn.Module, ConsistencyFlow]:
     """Point-cloud conditioner and the consistency flow over the K latent tokens.
 
@@ -145,7 +155,8 @@ def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = No
         cloud_range = normalizer.stats(keys.POINT_CLOUD)
     if c.pcd_encoder == "geometry":
         pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels, c.pcd_blocks,
-                                        cloud_range=cloud_range, center_aware=c.local_center_aware)
+                                        cloud_range=cloud_range, center_aware=c.local_center_aware,
+                                        hand_index=hand_index(c, sm))
         center_dim = c.center_dim
     else:
         pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)
@@ -214,7 +225,8 @@ class LatentFlowMethod(PolicyMethod):
         ]
         if c.pcd_encoder == "geometry":
             st += [FPSGroup(c.n_groups, c.group_size)] if group else []
-            st.append(PointCloudEncode(self.pcd_encoder))
+            hand = (keys.AGENT_POS,) if hand_index(c, self.shape_meta) is not None else ()
+            st.append(PointCloudEncode(self.pcd_encoder, in_keys=(keys.PCD_GROUPS, keys.PCD_CENTERS, *hand)))
         else:
             st.append(PointCloudEncode(self.pcd_encoder, in_keys=[keys.POINT_CLOUD]))
         if wrist:
@@ -314,4 +326,4 @@ class LatentFlowMethod(PolicyMethod):
 
 
 __all__ = ["COND_KEYS", "DP3Conditioner", "LatentFlowConfig", "LatentFlowMethod", "build_latent_flow",
-           "build_wrist_encoder"]
+           "build_wrist_encoder", "hand_index"]

@@ -31,6 +31,16 @@ class TrainingRun:
     meta: dict[str, Any]
 
 
+def hand_xyz_of(task: str | None) -> int | None:
+    """Start of the end effector's world xyz in the task's ``agent_pos`` (``envs.agent_pos_xyz``), or None."""
+    if not task:
+        return None
+    import envs
+
+    xyz = envs.agent_pos_xyz(task)
+    return int(xyz[0]) if xyz else None
+
+
 def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: int, val_fraction: float = 0.0,
               seed: int = 0, n_action_steps: int = 8) -> TrainingRun:
     """The method of ``method_cfg`` and its train/validation windows on the dataset at ``root``.
@@ -51,6 +61,7 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
         n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
         n_obs_steps=n_obs_steps,
         n_action_steps=n_action_steps,
+        hand_xyz=hand_xyz_of(dataset.meta.get("task")),
     )
     if method_cfg.get("normalize_point_cloud") and keys.POINT_CLOUD not in frames.keys():
         check_dataset_keys(root, dataset.meta, [keys.POINT_CLOUD])  # the cloud's bounds come from the dataset
