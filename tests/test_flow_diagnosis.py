@@ -153,6 +153,24 @@ def test_hand_relative_centers_see_the_scene_from_the_gripper():
         enc(groups, centers)
 
 
+def test_local_branch_on_the_last_frame_ignores_older_shapes_but_not_older_centers():
+    torch.manual_seed(0)
+    enc = PointCloudEncoder(2, 16, 8, 8, local_frames="last")
+    groups, centers = torch.randn(3, 2, 4, 5, 3), torch.randn(3, 2, 4, 3)
+    f_l, f_c = enc(groups, centers)
+    older = groups.clone()
+    older[:, 0] = torch.randn(3, 4, 5, 3)  # another shape in the older frame only
+    assert torch.equal(enc(older, centers)[0], f_l)
+    newer = groups.clone()
+    newer[:, 1] = torch.randn(3, 4, 5, 3)
+    assert not torch.allclose(enc(newer, centers)[0], f_l)
+    moved = centers.clone()
+    moved[:, 0] += 0.5  # the older frame's centers still reach the center branch
+    assert not torch.allclose(enc(groups, moved)[1], f_c)
+    with pytest.raises(ValueError, match="local_frames"):
+        PointCloudEncoder(2, local_frames="first")
+
+
 def test_hand_relative_centers_train_on_metaworld_and_are_inert_without_a_hand(tiny_dataset, tmp_path):
     from conftest import TINY_COLAFLOW, train_tiny
 

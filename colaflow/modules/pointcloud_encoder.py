@@ -16,7 +16,10 @@ With ``cloud_range=(lo, hi)`` (the dataset's per-axis bounds of the cloud) the c
 normalise their clouds; without it the world-frame metres go in as they are (the original encoder).
 
 Each of the To frames is encoded with shared weights; the per-frame features are concatenated and
-projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim].
+projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim]. With ``local_frames="last"`` the
+local branch, which holds nearly all of the encoder's compute, reads only the newest frame (what the
+scene's shapes are changes little between two frames; where things move is the center branch's, which
+still reads every frame), so a training step costs about half.
 """
 
 from __future__ import annotations
@@ -92,21 +95,25 @@ class PointCloudEncoder(nn.Module):
         center_aware: the local branch adds each group's center embedding before pooling over groups.
         hand_index: start of the end effector's world xyz in ``agent_pos`` (the cloud's frame); the center
             branch then reads ``[c, c - hand]`` per center. None: world coordinates only.
+        local_frames: ``"all"`` (every frame through the local branch) or ``"last"`` (the newest only).
     """
 
     def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
                  n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None,
-                 center_aware: bool = False, hand_index: int | None = None):
+                 center_aware: bool = False, hand_index: int | None = None, local_frames: str = "all"):
         super().__init__()
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
         if hand_index is not None and hand_index < 0:
             raise ValueError(f"hand_index must be >= 0 (a position in agent_pos) or None, got {hand_index}")
-        self.n_obs_steps, self.hand_index = n_obs_steps, hand_index
+        if local_frames not in ("all", "last"):
+            raise ValueError(f"local_frames must be 'all' or 'last', got {local_frames!r}")
+        self.n_obs_steps, self.hand_index, self.local_frames = n_obs_steps, hand_index, local_frames
         self.local_dim, self.center_dim = local_dim, center_dim
         self.local = LocalGroupEncoder(local_dim, channels, n_blocks, center_aware)
         self.center = CenterEncoder(center_dim, center_hidden, 3 if hand_index is None else 6)
-        self.local_proj = nn.Linear(n_obs_steps * local_dim, local_dim) if n_obs_steps > 1 else nn.Identity()
+        local_in = n_obs_steps if local_frames == "all" else 1
+        self.local_proj = nn.Linear(local_in * local_dim, local_dim) if local_in > 1 else nn.Identity()
         self.center_proj = nn.Linear(n_obs_steps * center_dim, center_dim) if n_obs_steps > 1 else nn.Identity()
         self.normalize = cloud_range is not None
         if self.normalize:
@@ -137,10 +144,11 @@ class PointCloudEncoder(nn.Module):
         if self.normalize:
             groups, centers = groups * self.cloud_scale, (centers - self.cloud_mid) * self.cloud_scale
             hand = None if hand is None else (hand - self.cloud_mid) * self.cloud_scale
-        f_l = self.local(groups.reshape(-1, g, k, 3), centers.reshape(-1, g, 3))  # [M*To, local_dim]
+        lg, lc = (groups, centers) if self.local_frames == "all" else (groups[..., -1:, :, :, :], centers[..., -1:, :, :])
+        f_l = self.local(lg.reshape(-1, g, k, 3), lc.reshape(-1, g, 3))  # [M*To (or M), local_dim]
         if hand is not None:
             centers = torch.cat([centers, centers - hand[..., None, :]], dim=-1)
         f_c = self.center(centers.reshape(-1, g, centers.shape[-1]))
-        f_l = self.local_proj(f_l.reshape(*lead, to * self.local_dim))
+        f_l = self.local_proj(f_l.reshape(*lead, lg.shape[-4] * self.local_dim))
         f_c = self.center_proj(f_c.reshape(*lead, to * self.center_dim))
         return f_l, f_c

@@ -85,6 +85,7 @@ class LatentFlowConfig:
     cond_input: bool = False  # also project the conditions into the velocity net's token inputs
     local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
     hand_relative_centers: bool = False  # centers also as offsets from the hand (tasks whose agent_pos has it)
+    local_frames: str = "all"  # frames the local branch encodes: all | last (about half the encoder's compute)
     latent_scale: str = "per_dim"  # flow targets: per_dim (unit variance per dim) | global (one std)
     tau_dist: str = "uniform"  # training times: uniform (paper) | beta (pi0's, denser at the noise end)
     noise_draws: int = 1  # (x0, tau) draws per target and condition (MAR's diffusion batch multiplier)
@@ -156,7 +157,7 @@ def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = No
     if c.pcd_encoder == "geometry":
         pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels, c.pcd_blocks,
                                         cloud_range=cloud_range, center_aware=c.local_center_aware,
-                                        hand_index=hand_index(c, sm))
+                                        hand_index=hand_index(c, sm), local_frames=c.local_frames)
         center_dim = c.center_dim
     else:
         pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)
