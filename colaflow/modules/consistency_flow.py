@@ -12,11 +12,12 @@ objective chosen by ``objective`` (docs/architecture.md, "Flow objective"):
 - ``"consistency_fm"``: ``"consistency"`` plus the flow-matching term (``fm_weight``), which anchors every
   time to the data instead of only the last ``delta`` of the path.
 
-Two options shape which training samples the objective sees (docs/flow_diagnosis.md, "Time sampling and
-noise draws"): ``tau_dist`` draws the training times uniformly (the paper) or from pi0's shifted Beta(1.5, 1),
-which puts more of them near the noise end ``tau = 0`` where the one-step sampler starts; ``noise_draws``
-pairs each target and condition with that many independent ``(x0, tau)`` draws (MAR's diffusion batch
-multiplier), which is cheap when the conditioner, run once per sample, costs more than the velocity net.
+Two options shape which training samples the objective sees (docs/flow_diagnosis.md, "Time sampling,
+noise draws, hand-relative centers, a cheaper local branch": measured, not the default): ``tau_dist``
+draws the training times uniformly (the paper) or from pi0's shifted Beta(1.5, 1), which puts more of
+them near the noise end ``tau = 0`` where the one-step sampler starts; ``noise_draws`` pairs each target
+and condition with that many independent ``(x0, tau)`` draws (MAR's diffusion batch multiplier), which is
+cheap when the conditioner, run once per sample, costs more than the velocity net.
 
 Every objective trains the same flow function, so sampling is the same: one evaluation
 ``z = f(0, z0)`` by default; with ``steps > 1`` either Euler steps (``sampler="euler"``) or the

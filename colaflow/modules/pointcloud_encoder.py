@@ -19,7 +19,7 @@ Each of the To frames is encoded with shared weights; the per-frame features are
 projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim]. With ``local_frames="last"`` the
 local branch, which holds nearly all of the encoder's compute, reads only the newest frame (what the
 scene's shapes are changes little between two frames; where things move is the center branch's, which
-still reads every frame), so a training step costs about half.
+still reads every frame), so the encoder costs about half.
 """
 
 from __future__ import annotations
