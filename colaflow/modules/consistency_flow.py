@@ -48,13 +48,13 @@ def _expand(tau: Tensor, x: Tensor) -> Tensor:
     return tau.reshape(tau.shape[0], *([1] * (x.dim() - 1)))
 
 
-def _repeat(cond, n: int):
-    """``cond`` (a tensor or a dict of tensors, batch first) with each row repeated ``n`` times in place."""
+def _repeat(x, n: int):
+    """``x`` (a tensor or a dict of tensors, batch first) with each row repeated ``n`` times, next to itself."""
     if n == 1:
-        return cond
-    if isinstance(cond, Tensor):
-        return cond.repeat_interleave(n, 0)
-    return {k: v.repeat_interleave(n, 0) for k, v in cond.items()}
+        return x
+    if isinstance(x, Tensor):
+        return x.repeat_interleave(n, 0)
+    return {k: v.repeat_interleave(n, 0) for k, v in x.items()}
 
 
 def _interp(tau: Tensor, x0: Tensor, x1: Tensor) -> Tensor:
@@ -129,8 +129,7 @@ class ConsistencyFlow(nn.Module):
 
     def loss(self, x1: Tensor, cond, generator: torch.Generator | None = None) -> dict[str, Tensor]:
         """The training loss on data ``x1`` (e.g. unit-scaled latents) under ``objective``; named terms."""
-        if self.noise_draws > 1:
-            x1, cond = x1.repeat_interleave(self.noise_draws, 0), _repeat(cond, self.noise_draws)
+        x1, cond = _repeat(x1, self.noise_draws), _repeat(cond, self.noise_draws)
         b = x1.shape[0]
         x0 = torch.randn(x1.shape, device=x1.device, dtype=x1.dtype, generator=generator)
         tau = self.sample_tau(b, x1, generator)

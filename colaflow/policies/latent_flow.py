@@ -226,7 +226,7 @@ class LatentFlowMethod(PolicyMethod):
         ]
         if c.pcd_encoder == "geometry":
             st += [FPSGroup(c.n_groups, c.group_size)] if group else []
-            hand = (keys.AGENT_POS,) if hand_index(c, self.shape_meta) is not None else ()
+            hand = (keys.AGENT_POS,) if self.pcd_encoder.hand_index is not None else ()  # the encoder reads the hand
             st.append(PointCloudEncode(self.pcd_encoder, in_keys=(keys.PCD_GROUPS, keys.PCD_CENTERS, *hand)))
         else:
             st.append(PointCloudEncode(self.pcd_encoder, in_keys=[keys.POINT_CLOUD]))
