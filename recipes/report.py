@@ -11,6 +11,13 @@ over seeds). The suite groups (Adroit; MetaWorld easy / medium / hard / very har
 from its ``multirun.yaml`` and from suite x (method, seed) seen; the report says how many are
 missing and marks itself PARTIAL when any are. Writes ``report.md``, ``report.png`` (per task) and
 ``smoothness.png`` (per group, lower is smoother) into ``--out`` (default: ``<sweep>/report``).
+
+An ablation is the same method under another config, so its sweep has the same method id as the
+default's. ``--label sweep`` names each run ``<method>@<sweep folder>`` and ``--paired LABEL`` adds
+the seed-paired differences against one of them (the runs of both that share task and seed)::
+
+    python recipes/report.py SWEEPS/default SWEEPS/last_frame --label sweep \
+        --paired colaflow_nowrist@default --out SWEEPS/compare
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ from colaflow.eval.results import (
     group_stats,
     group_table,
     load_results,
+    paired_table,
     paper_table,
     seed_group_stats,
     task_table,
@@ -64,10 +72,12 @@ def _groups(docs: Sequence[Mapping[str, Any]], suite: str | None) -> tuple[dict[
     return by_bench, None
 
 
-def _load(paths: Sequence[str]) -> tuple[list[dict[str, Any]], list[Path], list[Path]]:
-    """Results documents, their files, and the sweep folders among ``paths``."""
+def _load(paths: Sequence[str], by_sweep: bool = False) -> tuple[list[dict[str, Any]], list[Path], list[Path]]:
+    """Results documents, their files, and the sweep folders among ``paths`` (``by_sweep``: each
+    run's method renamed ``<method>@<sweep folder>``)."""
     files: list[Path] = []
     sweeps: list[Path] = []
+    docs: list[dict[str, Any]] = []
     for p in map(Path, paths):
         if p.is_dir() and not (p / "results.json").is_file():
             found = find_results(p)
@@ -75,9 +85,17 @@ def _load(paths: Sequence[str]) -> tuple[list[dict[str, Any]], list[Path], list[
                 raise SystemExit(f"{p} holds no results.json and no multirun.yaml; pass a sweep folder or results files")
             files += found
             sweeps.append(p)
+            docs += [_relabel(load_results(f), p.name if by_sweep else None) for f in found]
         else:
+            if by_sweep:
+                raise SystemExit(f"--label sweep names runs by their sweep folder; {p} is a single run, pass its sweep folder")
             files.append(p / "results.json" if p.is_dir() else p)
-    return [load_results(f) for f in files], files, sweeps
+            docs.append(load_results(files[-1]))
+    return docs, files, sweeps
+
+
+def _relabel(doc: dict[str, Any], sweep: str | None) -> dict[str, Any]:
+    return doc if sweep is None else {**doc, "method": f"{doc['method']}@{sweep}"}
 
 
 def expected(docs: Sequence[Mapping[str, Any]], sweeps: Sequence[Path],
@@ -85,8 +103,9 @@ def expected(docs: Sequence[Mapping[str, Any]], sweeps: Sequence[Path],
     """Runs the report should cover: each sweep's launched runs, and every suite task for each
     (method, seed) that has results (when the suite is known)."""
     runs: list[tuple[str, str, int]] = []
+    labelled = any("@" in str(d["method"]) for d in docs)
     for s in sweeps:
-        runs += expected_runs(s) or []
+        runs += [(f"{m}@{s.name}" if labelled else m, t, seed) for m, t, seed in expected_runs(s) or []]
     if groups is not None:
         seen = sorted({(d["method"], d["seed"]) for d in docs}, key=str)
         runs += [(m, t, s) for m, s in seen for ts in groups.values() for t in ts]
@@ -110,11 +129,22 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--out", default=None, help="folder for the report (default: <sweep>/report or outputs/report)")
     parser.add_argument("--baseline", default="dp3", help="method the Δ columns compare against (default dp3)")
     parser.add_argument("--suite", default=None, help="suite whose groups to use (default: from the runs' config)")
+    parser.add_argument("--label", choices=("method", "sweep"), default="method",
+                        help="name runs by method id, or by <method>@<sweep folder> (ablations of one method)")
+    parser.add_argument("--paired", default=None, metavar="LABEL",
+                        help="add seed-paired differences against this method (or method@sweep) label")
     args = parser.parse_args(argv)
 
-    docs, files, sweeps = _load(args.results)
+    docs, files, sweeps = _load(args.results, by_sweep=args.label == "sweep")
+    if args.label == "sweep" and len({s.name for s in sweeps}) < len(sweeps):
+        raise SystemExit("--label sweep needs sweep folders with different names; "
+                         f"got {', '.join(map(str, sweeps))}")
     if not docs:
         raise SystemExit(f"no finished runs under {', '.join(args.results)} yet; nothing to tabulate")
+    try:
+        paired = paired_table(docs, args.paired) if args.paired else ""
+    except ValueError as e:
+        raise SystemExit(f"--paired: {e}; pass one of those labels (with --label sweep: method@sweep folder)") from None
     groups, suite = _groups(docs, args.suite)
     want = expected(docs, sweeps, groups if suite else None)
     missing = missing_runs(want, docs)
@@ -145,6 +175,9 @@ def main(argv: list[str] | None = None) -> str:
         f"\n\n![smoothness per group]({smooth_png.name})",
         f"## Per task{tag}\n\n{task_table(docs, group_of)}\n\n![success, latency and smoothness]({png.name})",
     ]
+    if paired:
+        sections.append(f"## Seed-paired against {args.paired}{tag}\n\nPer task and training seed, "
+                        "the run's success minus the baseline's with the same seed (both finished).\n\n" + paired)
     if missing:
         sections.append("## Missing runs\n\n" + "\n".join(f"- {m} | {t} | seed {s}" for m, t, s in missing))
     listed = "\n".join(f"- `{p}`" for p in files) if len(files) <= 40 else f"{len(files)} results files under " + \
@@ -153,6 +186,8 @@ def main(argv: list[str] | None = None) -> str:
     (out / "report.md").write_text("\n\n".join(s for s in sections if s) + "\n")
     print(status or f"{len(docs)} runs")
     print(table)
+    if paired:
+        print(paired)
     print(f"wrote {out / 'report.md'}, {png}, {smooth_png}")
     return table
 

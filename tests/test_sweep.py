@@ -229,3 +229,39 @@ def test_like_for_like_keeps_only_the_task_seed_pairs_every_method_finished():
     common = common_runs(docs)
     assert sorted((d["method"], d["task"], d["seed"]) for d in common) == [("a", "x", 0), ("b", "x", 0)]
     assert common_runs(docs[:2]) == docs[:2]
+
+
+def test_report_compares_two_sweeps_of_one_method_seed_paired(tmp_path):
+    """An ablation sweep has the default's method id: --label sweep keeps the two apart, --paired
+    differences only the (task, seed) runs both finished, and a wrong label fails before writing."""
+    def write(sweep, task, seed, success, mse, latency):
+        cfg = _compose(["suite=quick", f"sweep.dir={tmp_path / sweep}", f"task={task}", f"seed={seed}"])
+        doc = _results_doc(cfg, success=success)
+        doc["aggregated"]["latency_ms_median"] = latency
+        doc["train_summary"] = {"flow/val_chunk_mse": mse}
+        Path(cfg.out).mkdir(parents=True)
+        (Path(cfg.out) / "results.json").write_text(json.dumps(doc))
+
+    for seed, (base, var) in enumerate([(40.0, 50.0), (60.0, 40.0)]):
+        write("default", "metaworld/hammer-v3", seed, base, 0.04, 8.0)
+        write("last", "metaworld/hammer-v3", seed, var, 0.03, 6.0)
+    write("default", "adroit/door", 0, 10.0, 0.02, 8.0)
+    write("last", "adroit/door", 0, 30.0, 0.01, 4.0)
+    write("last", "adroit/door", 1, 99.0, 0.01, 4.0)  # no default run with seed 1: not paired
+    report = load_script("recipes/report.py").main
+    sweeps = [str(tmp_path / "default"), str(tmp_path / "last")]
+    out = tmp_path / "cmp"
+    table = report([*sweeps, "--label", "sweep", "--paired", "colaflow_nowrist@default", "--out", str(out)])
+    assert "| colaflow_nowrist@default |" in table and "| colaflow_nowrist@last |" in table
+    md = (out / "report.md").read_text()
+    rows = {r.split(" | ")[1]: r for r in md.splitlines() if r.startswith("| colaflow_nowrist@last | ")}
+    assert rows["metaworld/hammer-v3"] == ("| colaflow_nowrist@last | metaworld/hammer-v3 | 2 | 0: +10, 1: -20 | "
+                                           "-5.0 ± 15.0 | 0.75 | 0.75 |")
+    assert rows["adroit/door"] == "| colaflow_nowrist@last | adroit/door | 1 | 0: +20 | +20.0 | 0.50 | 0.50 |"
+    # three pairs: +10, -20, +20 -> mean +3.3, sample std 20.8, s.e. 12.0
+    assert "| **all pairs** | 3 | 2 up, 1 down, 0 equal | **+3.3** (s.e. 12.0) |" in rows["**all pairs**"]
+    with pytest.raises(SystemExit, match="no runs of the baseline 'colaflow_nowrist'.*colaflow_nowrist@default"):
+        report([*sweeps, "--label", "sweep", "--paired", "colaflow_nowrist", "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit, match="single run, pass its sweep folder"):
+        report([str(tmp_path / "default" / "colaflow_nowrist" / "adroit" / "door" / "seed0"), "--label", "sweep"])

@@ -416,3 +416,58 @@ def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None
             f"{_pm(*s['latency_ms_median'], n, '.2f')} | {_pm(*s['smoothness_mean'], n, '.4f')} | {n} |"
         )
     return "\n".join(lines)
+
+
+def _heldout_mse(doc: Mapping[str, Any]) -> float | None:
+    """The run's held-out chunk MSE of its last stage (``train_summary``), if it recorded one."""
+    ts = doc.get("train_summary") or {}
+    v = ts.get("flow/val_chunk_mse", ts.get("main/val_chunk_mse"))
+    return None if v is None else float(v)
+
+
+def _signed(values: list[float]) -> str:
+    mean, std = _mean_std(values)
+    return f"{mean:+.1f} ± {std:.1f}" if len(values) > 1 else f"{mean:+.1f}"
+
+
+def paired_table(docs: list[Mapping[str, Any]], baseline: str) -> str:
+    """Markdown table of seed-paired differences against ``baseline``: one row per (method, task).
+
+    Only (task, seed) pairs that both runs finished count, so a partial sweep compares like with like.
+    Success Δ is in points per training seed (then mean ± std over seeds); the held-out chunk MSE and
+    the median latency are ratios of the means. The last row per method pools every pair, the
+    statistic a one-seed-per-task ablation can be read by (a seed's spread is often 10-30 points).
+    """
+    _check_unique(docs)
+    base = {(d["task"], d["seed"]): d for d in docs if d["method"] == baseline}
+    if not base:
+        raise ValueError(f"no runs of the baseline {baseline!r}; methods present: "
+                         f"{', '.join(sorted({d['method'] for d in docs}))}")
+    lines = [f"| method | task | seeds | success Δ vs {baseline} (points, per seed) | mean Δ | "
+             "held-out chunk MSE ratio | latency ratio |", "|---|---|---|---|---:|---:|---:|"]
+
+    def ratio(num: list[float | None], den: list[float | None]) -> str:
+        pairs = [(a, b) for a, b in zip(num, den, strict=True) if a is not None and b]
+        return f"{np.mean([a for a, _ in pairs]) / np.mean([b for _, b in pairs]):.2f}" if pairs else "—"
+
+    for method in sorted({d["method"] for d in docs} - {baseline}):
+        pooled: list[float] = []
+        mine = sorted((d for d in docs if d["method"] == method and (d["task"], d["seed"]) in base),
+                      key=lambda d: (d["task"], str(d["seed"])))
+        for task in dict.fromkeys(d["task"] for d in mine):
+            runs = [d for d in mine if d["task"] == task]
+            pairs = [(d, base[(task, d["seed"])]) for d in runs]
+            deltas = [float(d["aggregated"]["pc_success"]) - float(b["aggregated"]["pc_success"]) for d, b in pairs]
+            pooled += deltas
+            per_seed = ", ".join(f"{d['seed']}: {x:+.0f}" for (d, _), x in zip(pairs, deltas, strict=True))
+            mse = ratio([_heldout_mse(d) for d, _ in pairs], [_heldout_mse(b) for _, b in pairs])
+            lat = ratio([d["aggregated"].get("latency_ms_median") for d, _ in pairs],
+                        [b["aggregated"].get("latency_ms_median") for _, b in pairs])
+            lines.append(f"| {method} | {task} | {len(pairs)} | {per_seed} | "
+                         f"{_signed(deltas)} | {mse} | {lat} |")
+        if pooled:
+            up, down = sum(x > 0 for x in pooled), sum(x < 0 for x in pooled)
+            se = float(np.std(pooled, ddof=1) / math.sqrt(len(pooled))) if len(pooled) > 1 else float("nan")
+            lines.append(f"| {method} | **all pairs** | {len(pooled)} | {up} up, {down} down, "
+                         f"{len(pooled) - up - down} equal | **{np.mean(pooled):+.1f}** (s.e. {se:.1f}) | | |")
+    return "\n".join(lines)
