@@ -5,6 +5,7 @@
     python benchmarks/benchmark_latency.py --write docs/benchmarks.md
     python benchmarks/benchmark_latency.py --methods colaflow flowpolicy --profile   # where the time goes
     python benchmarks/benchmark_latency.py --methods colaflow_nowrist --exported     # eager vs torch.export
+    python benchmarks/benchmark_latency.py --methods colaflow_nowrist colaflow_nowrist:local_frames=last  # an ablation
 
 Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly initialised weights
 (latency does not depend on the weight values; latent statistics are fitted on random chunks so
@@ -40,10 +41,24 @@ DEFAULT_METHODS = ("colaflow", "colaflow_nowrist", "colaflow_dp3enc", "vqflow", 
 BEGIN, END = "<!-- latency:begin -->", "<!-- latency:end -->"
 
 
-def method_config(cfg_id: str, widths: str) -> dict:
-    from colaflow.policies.registry import compose_method_config
+def method_config(spec: str, widths: str) -> dict:
+    """The method config of ``spec``: a config id, optionally with method overrides for an ablation,
+    ``colaflow_nowrist:local_frames=last[,key=value...]`` (values read as YAML)."""
+    import dataclasses
 
+    import yaml
+
+    from colaflow.policies.registry import compose_method_config, method_class, registry_id
+
+    cfg_id, _, overrides = spec.partition(":")
     cfg = compose_method_config(cfg_id, CONFIGS.parent)
+    options = {f.name for f in dataclasses.fields(method_class(registry_id(cfg)).config_class)}
+    for item in filter(None, overrides.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq or key not in options:
+            raise SystemExit(f"--methods {spec}: {item!r} is not KEY=VALUE with an option of method {cfg_id!r} "
+                             f"(options: {', '.join(sorted(options))})")
+        cfg[key] = yaml.safe_load(value)
     if widths == "cpu" and "down_dims" in cfg:  # the yaml holds the papers' widths
         cfg["down_dims"] = [d // 4 for d in cfg["down_dims"]]
     return cfg
@@ -221,7 +236,8 @@ def main(argv: list[str] | None = None) -> dict:
     from colaflow.eval.latency import summarize_ms
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), help="config ids (recipes/configs/method)")
+    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS),
+                   help="config ids (recipes/configs/method), each optionally ID:key=value[,key=value] (an ablation)")
     p.add_argument("--widths", choices=("cpu", "paper"), default="cpu")
     p.add_argument("--rounds", type=int, default=30, help="timed calls per method")
     p.add_argument("--warmup", type=int, default=10)
