@@ -99,13 +99,12 @@ def _relabel(doc: dict[str, Any], sweep: str | None) -> dict[str, Any]:
 
 
 def expected(docs: Sequence[Mapping[str, Any]], sweeps: Sequence[Path],
-             groups: Mapping[str, Sequence[str]] | None) -> list[tuple[str, str, int]]:
+             groups: Mapping[str, Sequence[str]] | None, by_sweep: bool = False) -> list[tuple[str, str, int]]:
     """Runs the report should cover: each sweep's launched runs, and every suite task for each
-    (method, seed) that has results (when the suite is known)."""
+    (method, seed) that has results (when the suite is known); ``by_sweep`` as in `_load`."""
     runs: list[tuple[str, str, int]] = []
-    labelled = any("@" in str(d["method"]) for d in docs)
     for s in sweeps:
-        runs += [(f"{m}@{s.name}" if labelled else m, t, seed) for m, t, seed in expected_runs(s) or []]
+        runs += [(f"{m}@{s.name}" if by_sweep else m, t, seed) for m, t, seed in expected_runs(s) or []]
     if groups is not None:
         seen = sorted({(d["method"], d["seed"]) for d in docs}, key=str)
         runs += [(m, t, s) for m, s in seen for ts in groups.values() for t in ts]
@@ -146,7 +145,7 @@ def main(argv: list[str] | None = None) -> str:
     except ValueError as e:
         raise SystemExit(f"--paired: {e}; pass one of those labels (with --label sweep: method@sweep folder)") from None
     groups, suite = _groups(docs, args.suite)
-    want = expected(docs, sweeps, groups if suite else None)
+    want = expected(docs, sweeps, groups if suite else None, by_sweep=args.label == "sweep")
     missing = missing_runs(want, docs)
     out = Path(args.out) if args.out else (sweeps[0] / "report" if len(sweeps) == 1 else Path("outputs/report"))
     out.mkdir(parents=True, exist_ok=True)
