@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -108,6 +109,8 @@ def test_held_out_metrics_are_reported(tiny_dataset, tmp_path):
     assert 0.0 < summary["latent/val_recon_mse"] < 1.0  # normalised actions in [-1, 1]
     assert summary["flow/val_chunk_mse"] > 0.0
     assert summary["latent/samples_per_s"] > 0
+    assert summary["latent/steps_run"] == 30 and summary["flow/steps_run"] == 2  # recorded without a budget too
+    assert math.isclose(summary["latent/epochs_run"], 30 * 16 / len(train))  # what an equal-epoch comparison reads
 
 
 def _frame_windows(dataset: Path, method):

@@ -175,7 +175,8 @@ def fit(
     when it is due, and once at the end of it. ``augment`` (e.g. ``colaflow.data.augment.SceneShift``)
     transforms each training batch, drawing from the sampler's generator (so a resumed run draws the same
     offsets); validation and probes see the data as it is. ``cfg.budget_s`` ends training (any stage) once that many
-    seconds of optimisation have been spent; the steps actually run are recorded in the summary.
+    seconds of optimisation have been spent; the steps actually run (and the epochs
+    they make of ``train_windows``) are recorded in the summary.
     Returns summary metrics (final losses, samples/s per stage, steps run, validation metrics).
     """
     if len(train_windows) == 0:
@@ -271,8 +272,9 @@ def fit(
         if step > s0:
             summary[f"{stage}/samples_per_s"] = (step - s0) * cfg.batch_size / max(elapsed, 1e-9)
         summary.update({f"{stage}/{k}": v for k, v in last.items()})
+        summary[f"{stage}/steps_run"] = step
+        summary[f"{stage}/epochs_run"] = step * cfg.batch_size / len(train_windows)  # equal-epoch comparisons
         if cfg.budget_s is not None:
-            summary[f"{stage}/steps_run"] = step
             summary["train_s"] = train_s
         if probing and step > 0:
             _run_probe(probe, ema, method, logger, stage, step, global_step, train_s)  # the end point: the weights this stage hands over
