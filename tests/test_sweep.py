@@ -23,6 +23,7 @@ from colaflow.eval.results import (
     common_runs,
     group_table,
     seed_group_stats,
+    task_table,
 )
 from colaflow.eval.sweep import config_differences, expected_runs, finished_results, sweep_jobs
 from colaflow.training.run_folder import MARKER
@@ -219,6 +220,21 @@ def test_group_table_is_the_mean_over_tasks_per_seed_then_over_seeds():
     stats = seed_group_stats(docs, {"g1": ["x", "y"], "g2": ["z"]})
     assert stats["a"]["g1"] == (30.0, 10.0, 2) and stats["a"]["g2"] == (90.0, 0.0, 1)
     assert group_table(docs, {"g1": ["x", "y"], "g2": ["z"]}).splitlines()[2] == "| a | 30.0 ± 10.0 | 90.0 | 2 |"
+
+
+def test_task_table_shows_the_policy_stage_epochs_and_training_time_each_method_had():
+    def doc(m, s, v, summary):
+        return {"method": m, "task": "metaworld/hammer-v3", "seed": s, "train_summary": summary,
+                "aggregated": {"pc_success": v, "latency_ms_median": 4.0, "smoothness_mean": 0.05}}
+
+    docs = [doc("colaflow_nowrist", 0, 80.0, {"latent/epochs_run": 200.0, "flow/epochs_run": 20.0, "train_cpu_s": 500.0}),
+            doc("colaflow_nowrist", 1, 60.0, {"latent/epochs_run": 200.0, "flow/epochs_run": 22.0, "train_cpu_s": 700.0}),
+            doc("dp3", 0, 50.0, {"main/epochs_run": 20.0, "train_cpu_s": 900.0}),
+            doc("flowpolicy", 0, 10.0, {})]  # a run from before the epoch record
+    rows = {r.split(" | ")[2]: r for r in task_table(docs).splitlines()[2:]}
+    assert rows["colaflow_nowrist"].endswith("| 70.0 ± 10.0 | 4.00 ± 0.00 | 0.0500 ± 0.0000 | 21.0 | 600 | 2 |")
+    assert rows["dp3"].endswith("| 50.0 | 4.00 | 0.0500 | 20.0 | 900 | 1 |")
+    assert rows["flowpolicy"].endswith("| n/a | n/a | 1 |")
 
 
 def test_like_for_like_keeps_only_the_task_seed_pairs_every_method_finished():

@@ -394,7 +394,8 @@ def group_table(
 
 
 def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None = None) -> str:
-    """Markdown table per task and method: success, latency and smoothness (mean ± std over seeds)."""
+    """Markdown table per task and method: success, latency and smoothness (mean ± std over seeds), and the
+    training each run had (mean epochs of its policy stage, mean training CPU seconds)."""
     stats = group_stats(docs)
     group_of = dict(group_of or {})
     order = list(GROUP_NAMES) + sorted(set(group_of.values()) - set(GROUP_NAMES))
@@ -406,16 +407,32 @@ def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None
         g = group_of.get(key[1], benchmark_of(key[1]))
         return (order.index(g) if g in order else len(order), key[1], key[0])
 
-    lines = ["| task | group | method | success (%) | latency median (ms) | smoothness | seeds |",
-             "|---|---|---|---:|---:|---:|---:|"]
+    budget = {}
+    for d in docs:
+        budget.setdefault((d["method"], d["task"]), []).append(_policy_stage_budget(d))
+    lines = ["| task | group | method | success (%) | latency median (ms) | smoothness | policy-stage epochs | "
+             "training CPU s | seeds |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for key in sorted(stats, key=rank):
         s, n = stats[key], len(n_seeds[key])
         group = GROUP_NAMES.get(group_of.get(key[1], ""), group_of.get(key[1], benchmark_of(key[1])))
+        epochs, cpu = ([v for v in col if v is not None] for col in zip(*budget[key], strict=True))
         lines.append(
             f"| {key[1]} | {group} | {key[0]} | {_pm(*s['pc_success'], n)} | "
-            f"{_pm(*s['latency_ms_median'], n, '.2f')} | {_pm(*s['smoothness_mean'], n, '.4f')} | {n} |"
+            f"{_pm(*s['latency_ms_median'], n, '.2f')} | {_pm(*s['smoothness_mean'], n, '.4f')} | "
+            f"{_fmt(float(np.mean(epochs)) if epochs else None)} | {_fmt(float(np.mean(cpu)) if cpu else None, '.0f')} | {n} |"
         )
     return "\n".join(lines)
+
+
+def _policy_stage_budget(doc: Mapping[str, Any]) -> tuple[float | None, float | None]:
+    """Epochs of the observation-conditioned stage (``flow`` or ``main``) and training CPU seconds, if recorded.
+
+    What an equal-epoch or equal-time comparison holds fixed; runs older than the epoch record show "n/a".
+    """
+    ts = doc.get("train_summary") or {}
+    epochs = ts.get("flow/epochs_run", ts.get("main/epochs_run"))
+    cpu = ts.get("train_cpu_s")
+    return (None if epochs is None else float(epochs)), (None if cpu is None else float(cpu))
 
 
 def _heldout_mse(doc: Mapping[str, Any]) -> float | None:
