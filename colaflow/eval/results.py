@@ -399,47 +399,43 @@ def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None
     stats = group_stats(docs)
     group_of = dict(group_of or {})
     order = list(GROUP_NAMES) + sorted(set(group_of.values()) - set(GROUP_NAMES))
-    n_seeds = {}
+    runs: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     for d in docs:
-        n_seeds.setdefault((d["method"], d["task"]), set()).add(d["seed"])
+        runs.setdefault((d["method"], d["task"]), []).append(d)
 
     def rank(key: tuple[str, str]) -> tuple:
         g = group_of.get(key[1], benchmark_of(key[1]))
         return (order.index(g) if g in order else len(order), key[1], key[0])
 
-    budget = {}
-    for d in docs:
-        budget.setdefault((d["method"], d["task"]), []).append(_policy_stage_budget(d))
+    def mean_of(key: tuple[str, str], name: str, spec: str) -> str:
+        """Mean over the runs that recorded ``name`` (what an equal-epoch or equal-time comparison holds fixed)."""
+        vals = [v for v in (_summary_value(d, name) for d in runs[key]) if v is not None]
+        return _fmt(float(np.mean(vals)) if vals else None, spec)
+
     lines = ["| task | group | method | success (%) | latency median (ms) | smoothness | policy-stage epochs | "
              "training CPU s | seeds |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for key in sorted(stats, key=rank):
-        s, n = stats[key], len(n_seeds[key])
+        s, n = stats[key], len({d["seed"] for d in runs[key]})
         group = GROUP_NAMES.get(group_of.get(key[1], ""), group_of.get(key[1], benchmark_of(key[1])))
-        epochs, cpu = ([v for v in col if v is not None] for col in zip(*budget[key], strict=True))
         lines.append(
             f"| {key[1]} | {group} | {key[0]} | {_pm(*s['pc_success'], n)} | "
             f"{_pm(*s['latency_ms_median'], n, '.2f')} | {_pm(*s['smoothness_mean'], n, '.4f')} | "
-            f"{_fmt(float(np.mean(epochs)) if epochs else None)} | {_fmt(float(np.mean(cpu)) if cpu else None, '.0f')} | {n} |"
+            f"{mean_of(key, 'epochs_run', '.1f')} | {mean_of(key, 'train_cpu_s', '.0f')} | {n} |"
         )
     return "\n".join(lines)
 
 
-def _policy_stage_budget(doc: Mapping[str, Any]) -> tuple[float | None, float | None]:
-    """Epochs of the observation-conditioned stage (``flow`` or ``main``) and training CPU seconds, if recorded.
-
-    What an equal-epoch or equal-time comparison holds fixed; runs older than the epoch record show "n/a".
-    """
+def _summary_value(doc: Mapping[str, Any], name: str) -> float | None:
+    """``name`` from the run's ``train_summary``: a run-wide key, else the policy stage's (``flow``, else ``main``:
+    the observation-conditioned stage); None if the run did not record it (e.g. runs older than the epoch record)."""
     ts = doc.get("train_summary") or {}
-    epochs = ts.get("flow/epochs_run", ts.get("main/epochs_run"))
-    cpu = ts.get("train_cpu_s")
-    return (None if epochs is None else float(epochs)), (None if cpu is None else float(cpu))
+    v = ts.get(name, ts.get(f"flow/{name}", ts.get(f"main/{name}")))
+    return None if v is None else float(v)
 
 
 def _heldout_mse(doc: Mapping[str, Any]) -> float | None:
     """The run's held-out chunk MSE of its last stage (``train_summary``), if it recorded one."""
-    ts = doc.get("train_summary") or {}
-    v = ts.get("flow/val_chunk_mse", ts.get("main/val_chunk_mse"))
-    return None if v is None else float(v)
+    return _summary_value(doc, "val_chunk_mse")
 
 
 def _signed(values: list[float]) -> str:
