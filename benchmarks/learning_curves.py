@@ -1,10 +1,13 @@
 """Learning-curve figures and a table of a folder of runs (a sweep, or ablation runs).
 
     python benchmarks/learning_curves.py ROOT [ROOT ...] [--out DIR] [--label dir|method]
+    python benchmarks/learning_curves.py default=SWEEP_A/colaflow_nowrist no_norm=SWEEP_B/colaflow_nowrist
 
 Every ``results.json`` under the ROOTs with a ``learning_curve`` is grouped by task; within a task, runs
 with the same label (``method``: the method id; ``dir``: the first folder under its ROOT, e.g. an ablation
-name) are the training seeds of one curve, so methods from several sweep folders share one figure. Writes
+name; a root written ``NAME=PATH``: NAME for every run under PATH, which is how one method's ablation
+sweeps, whose runs all carry the same method id, get a line each) are the training seeds of one curve,
+so methods from several sweep folders share one figure. Writes
 ``curves_<task>.png`` per task and ``curves.md`` (success at every probe point and at the final
 50-episode evaluation) into ``--out`` (default: the first ROOT).
 """
@@ -19,27 +22,38 @@ from pathlib import Path
 from colaflow.eval.curve_plots import plot_learning_curves
 
 
-def collect(roots: list[Path], label: str) -> dict[str, dict[str, list[dict]]]:
-    """``{task: {label: [results docs]}}`` of every finished run under the ``roots``."""
+def named_root(arg: str) -> tuple[str | None, Path]:
+    """``"NAME=PATH" -> ("NAME", PATH)``; a plain path has no name of its own (``--label`` decides)."""
+    name, sep, path = arg.partition("=")
+    if sep and name and "/" not in name:
+        return name, Path(path)
+    return None, Path(arg)
+
+
+def collect(roots: list[Path | tuple[str | None, Path]], label: str) -> dict[str, dict[str, list[dict]]]:
+    """``{task: {label: [results docs]}}`` of every finished run under the ``roots`` (paths, or
+    ``(name, path)`` pairs whose name, when given, labels every run under that path)."""
     out: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
-    for root in roots:
+    for item in roots:
+        fixed, root = item if isinstance(item, tuple) else (None, item)
         for f in sorted(root.rglob("results.json")):
             doc = json.loads(f.read_text())
-            name = f.relative_to(root).parts[0] if label == "dir" else doc.get("method", "?")
+            name = fixed or (f.relative_to(root).parts[0] if label == "dir" else doc.get("method", "?"))
             out[doc.get("task", "?")][name].append(doc)
     return out
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("roots", type=Path, nargs="+")
+    p.add_argument("roots", type=named_root, nargs="+", help="run folders, each PATH or NAME=PATH")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--label", choices=("dir", "method"), default="method")
     args = p.parse_args()
-    out = args.out or args.roots[0]
+    paths = [path for _, path in args.roots]
+    out = args.out or paths[0]
     runs = collect(args.roots, args.label)
     if not runs:
-        raise SystemExit(f"no results.json under {', '.join(map(str, args.roots))}")
+        raise SystemExit(f"no results.json under {', '.join(map(str, paths))}: point at a run or sweep folder")
     lines = ["| task | run | seeds | probe success (step: rate) | final success | train s |", "|---|---|---|---|---|---|"]
     for task, by_label in sorted(runs.items()):
         curves = {k: [d.get("learning_curve") or [] for d in docs] for k, docs in by_label.items()}

@@ -375,6 +375,34 @@ def test_learning_curves_merge_methods_from_several_sweep_folders(tmp_path, monk
     assert (tmp_path / "fig" / "curves_metaworld_hammer-v3.png").stat().st_size > 10_000
 
 
+def test_learning_curves_name_each_ablation_sweep_of_one_method(tmp_path, monkeypatch):
+    """``NAME=PATH`` roots give one line per ablation sweep although every run has the same method id;
+    a path with ``=`` in a folder name below the first part stays a path."""
+    import json
+    import sys
+    from pathlib import Path
+
+    script = load_script("benchmarks/learning_curves.py")
+    assert script.named_root("no_norm=/x/y") == ("no_norm", Path("/x/y"))
+    assert script.named_root("/x/a=b/y") == (None, Path("/x/a=b/y"))
+    for sweep, final in (("default", 0.80), ("no_norm", 0.68)):
+        run = tmp_path / sweep / "colaflow_nowrist" / "metaworld" / "assembly-v3" / "seed0"
+        run.mkdir(parents=True)
+        doc = {"method": "colaflow_nowrist", "task": "metaworld/assembly-v3", "aggregated": {"success_rate": final},
+               "train_s": 300.0, "learning_curve": [{"step": 250, "train_s": 150.0, "success_rate": final,
+                                                    "val_chunk_mse": 0.03}]}
+        (run / "results.json").write_text(json.dumps(doc))
+    monkeypatch.setattr(sys, "argv", ["learning_curves.py", f"base={tmp_path / 'default' / 'colaflow_nowrist'}",
+                                      f"paper_norm={tmp_path / 'no_norm' / 'colaflow_nowrist'}", "--out", str(tmp_path / "fig")])
+    script.main()
+    table = (tmp_path / "fig" / "curves.md").read_text()
+    assert "| metaworld/assembly-v3 | base | 1 | 250:0.80 | 0.80 | 300 |" in table
+    assert "| metaworld/assembly-v3 | paper_norm | 1 | 250:0.68 | 0.68 | 300 |" in table
+    monkeypatch.setattr(sys, "argv", ["learning_curves.py", str(tmp_path / "nowhere")])
+    with pytest.raises(SystemExit, match="no results.json under"):
+        script.main()
+
+
 def test_latent_oracle_replays_the_demonstrations_and_reports_the_blur_per_action_dimension(
         tiny_dataset, tiny_checkpoint, tmp_path, capsys):
     """The raw replay reproduces the expert's success (the env is replayable from a demonstration's seed);
