@@ -30,12 +30,11 @@ def named_root(arg: str) -> tuple[str | None, Path]:
     return None, Path(arg)
 
 
-def collect(roots: list[Path | tuple[str | None, Path]], label: str) -> dict[str, dict[str, list[dict]]]:
-    """``{task: {label: [results docs]}}`` of every finished run under the ``roots`` (paths, or
-    ``(name, path)`` pairs whose name, when given, labels every run under that path)."""
+def collect(roots: list[tuple[str | None, Path]], label: str) -> dict[str, dict[str, list[dict]]]:
+    """``{task: {label: [results docs]}}`` of every finished run under the ``roots`` (``named_root`` pairs:
+    a name, when given, labels every run under its path; else ``label`` decides)."""
     out: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
-    for item in roots:
-        fixed, root = item if isinstance(item, tuple) else (None, item)
+    for fixed, root in roots:
         for f in sorted(root.rglob("results.json")):
             doc = json.loads(f.read_text())
             name = fixed or (f.relative_to(root).parts[0] if label == "dir" else doc.get("method", "?"))
