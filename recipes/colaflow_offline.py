@@ -22,6 +22,8 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from colaflow import keys
@@ -193,10 +195,23 @@ def _run(cfg: DictConfig, device, eval_cfg: EvalConfig) -> dict:
     return results
 
 
+SWEEP_OUT = "${sweep.dir}/${method.id}/${task}/seed${seed}"
+
+
+def out_in_sweep(cfg: DictConfig, multirun: bool, overrides: list[str]) -> DictConfig:
+    """In a multirun, a run writes under ``sweep.dir`` (beside its hydra subfolder) unless the command line
+    sets ``out=``: with the plain run's ``outputs/<method>/<task>/seed<s>`` two sweeps of one method (an
+    ablation and its control) would share run folders (docs/benchmarks.md, "Where results go")."""
+    if multirun and not any(o.lstrip("+~").split("=", 1)[0] == "out" for o in overrides):
+        cfg.out = SWEEP_OUT
+    return cfg
+
+
 @hydra.main(version_base=None, config_path="configs", config_name="colaflow_offline")
 @report_user_errors
 def main(cfg: DictConfig) -> None:
-    run(cfg)
+    hc = HydraConfig.get()
+    run(out_in_sweep(cfg, hc.mode == RunMode.MULTIRUN, list(hc.overrides.task)))
 
 
 if __name__ == "__main__":

@@ -96,6 +96,11 @@ def test_foreign_and_truncated_folders_are_refused(tmp_path, state_dataset):
         DemoDataset(foreign)
     with pytest.raises(FileNotFoundError, match="collect_demos"):
         DemoDataset(tmp_path / "nothing")
+    a_file = tmp_path / "a_file"  # data.dir= naming a file: the same one-line refusal, the file untouched
+    a_file.write_text("my notes")
+    with pytest.raises(DatasetError, match="not a colaflow dataset"):
+        DemoWriter(a_file, task="metaworld/door-open-v3", target_episodes=2)
+    assert a_file.read_text() == "my notes"
     # truncated: meta says more frames than the data holds
 
     trunc = tmp_path / "trunc"

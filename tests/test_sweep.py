@@ -132,6 +132,40 @@ def _run(cmd, **kw):
     return subprocess.run([sys.executable, *cmd], cwd=ROOT, env=ENV, capture_output=True, text=True, **kw)
 
 
+def test_a_multirun_without_a_suite_writes_its_runs_under_sweep_dir(tmp_path):
+    """Two ablation sweeps of one method must not share run folders: a real multirun (Hydra's basic
+    launcher) with no suite= finds its finished runs under sweep.dir, not under outputs/; out= still wins."""
+    sweep, elsewhere = tmp_path / "ablation", tmp_path / "mine"
+    (tmp_path / "no_demos").write_text("not a dataset: a run that is not skipped stops at once (one-line error)")
+    for seed in (0, 1):
+        cfg = _compose(["task=adroit/door", "train.steps.flow=3", f"sweep.dir={sweep}", f"seed={seed}",
+                        f"data.dir={tmp_path / 'no_demos'}", f"out={sweep}/colaflow_nowrist/adroit/door/seed{seed}"])
+        Path(cfg.out).mkdir(parents=True)
+        (Path(cfg.out) / "results.json").write_text(json.dumps(_results_doc(cfg)))
+        (Path(cfg.out) / MARKER).write_text(json.dumps({"format": "colaflow-run", "version": 1}))
+    common = [str(ROOT / "recipes/colaflow_offline.py"), "-m", "task=adroit/door", "train.steps.flow=3",
+              f"sweep.dir={sweep}", f"data.dir={tmp_path / 'no_demos'}"]
+
+    def multirun(*extra):  # from tmp_path, so that a run sent to outputs/ lands there, not in the repository
+        return subprocess.run([sys.executable, *common, *extra], cwd=tmp_path, env=ENV, capture_output=True,
+                              text=True, timeout=300)
+
+    proc = multirun("seed=0,1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout + proc.stderr
+    for seed in (0, 1):
+        assert f"finished: {sweep}/colaflow_nowrist/adroit/door/seed{seed}/results.json matches this config" in out
+    assert not (tmp_path / "outputs").exists()
+
+    mine = _compose(["task=adroit/door", "train.steps.flow=3", f"sweep.dir={sweep}", "seed=0",
+                     f"data.dir={tmp_path / 'no_demos'}", f"out={elsewhere}"])
+    elsewhere.mkdir()
+    (elsewhere / "results.json").write_text(json.dumps(_results_doc(mine)))
+    (elsewhere / MARKER).write_text(json.dumps({"format": "colaflow-run", "version": 1}))
+    proc = multirun("seed=0", f"out={elsewhere}")
+    assert proc.returncode == 0 and f"finished: {elsewhere}/results.json matches" in proc.stdout + proc.stderr
+
+
 @pytest.mark.slow
 def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_changed_config(tmp_path):
     """A real multirun through hydra-submitit-launcher: every run already has matching results, so each

@@ -57,10 +57,12 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def dataset_state(root: str | Path) -> str:
-    """'missing', 'empty', 'complete', 'incomplete' or 'foreign'."""
+    """'missing', 'empty', 'complete', 'incomplete' or 'foreign' (a file where the folder should be is foreign)."""
     root = Path(root)
     if not root.exists():
         return "missing"
+    if not root.is_dir():
+        return "foreign"
     if (root / "meta.json").exists():
         meta = _read_json(root / "meta.json")
         return "complete" if meta.get("format") == FORMAT and meta.get("complete") else "foreign"

@@ -74,7 +74,7 @@ eval:
 skip_finished: true         # a run whose out/results.json exists and matches this config is not redone (sweeps resume)
 
 sweep:                      # multirun (-m) only
-  dir: outputs/sweeps/${oc.select:suite.name,multirun}   # suite=... runs write out=<dir>/<method>/<task>/seed<seed>
+  dir: outputs/sweeps/${oc.select:suite.name,multirun}   # every multirun writes out=<dir>/<method>/<task>/seed<seed> (unless out= is given)
   max_parallel: 2           # runs at once (hydra's sweeper batches); null on a cluster (the launcher's array_parallelism limits)
 
 resources:                  # per run, read by hydra/launcher=local|slurm (recipes/configs/hydra/launcher/)
