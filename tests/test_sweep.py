@@ -109,6 +109,14 @@ def _results_doc(cfg, success=50.0, smooth=0.1):
             "config": run_cfg}
 
 
+def _leave_finished_run(cfg, **doc_kw):
+    """``cfg.out`` as a finished run leaves it: its ``results.json`` for ``cfg`` and the run-folder marker."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(_results_doc(cfg, **doc_kw)))
+    (out / MARKER).write_text(json.dumps({"format": "colaflow-run", "version": 1}))
+
+
 def test_finished_results_match_the_config_and_refuse_another(tmp_path):
     cfg = _compose(["task=adroit/door", "train.steps.flow=7", f"out={tmp_path}"])
     assert finished_results(tmp_path, OmegaConf.to_container(cfg, resolve=True)) is None  # nothing there yet
@@ -140,9 +148,7 @@ def test_a_multirun_without_a_suite_writes_its_runs_under_sweep_dir(tmp_path):
     for seed in (0, 1):
         cfg = _compose(["task=adroit/door", "train.steps.flow=3", f"sweep.dir={sweep}", f"seed={seed}",
                         f"data.dir={tmp_path / 'no_demos'}", f"out={sweep}/colaflow_nowrist/adroit/door/seed{seed}"])
-        Path(cfg.out).mkdir(parents=True)
-        (Path(cfg.out) / "results.json").write_text(json.dumps(_results_doc(cfg)))
-        (Path(cfg.out) / MARKER).write_text(json.dumps({"format": "colaflow-run", "version": 1}))
+        _leave_finished_run(cfg)
     common = [str(ROOT / "recipes/colaflow_offline.py"), "-m", "task=adroit/door", "train.steps.flow=3",
               f"sweep.dir={sweep}", f"data.dir={tmp_path / 'no_demos'}"]
 
@@ -159,9 +165,7 @@ def test_a_multirun_without_a_suite_writes_its_runs_under_sweep_dir(tmp_path):
 
     mine = _compose(["task=adroit/door", "train.steps.flow=3", f"sweep.dir={sweep}", "seed=0",
                      f"data.dir={tmp_path / 'no_demos'}", f"out={elsewhere}"])
-    elsewhere.mkdir()
-    (elsewhere / "results.json").write_text(json.dumps(_results_doc(mine)))
-    (elsewhere / MARKER).write_text(json.dumps({"format": "colaflow-run", "version": 1}))
+    _leave_finished_run(mine)
     proc = multirun("seed=0", f"out={elsewhere}")
     assert proc.returncode == 0 and f"finished: {elsewhere}/results.json matches" in proc.stdout + proc.stderr
 
@@ -176,9 +180,7 @@ def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_chang
     tasks, methods = ["metaworld/door-open-v3", "adroit/hammer"], ["colaflow_nowrist", "dp3"]
     for i, (t, m) in enumerate((t, m) for t in tasks for m in methods):
         cfg = _compose([*common, f"task={t}", f"method={m}", "seed=0"])
-        Path(cfg.out).mkdir(parents=True)
-        (Path(cfg.out) / "results.json").write_text(json.dumps(_results_doc(cfg, success=10.0 * i)))
-        (Path(cfg.out) / MARKER).write_text(json.dumps({"format": "colaflow-run", "version": 1}))  # as a run leaves it
+        _leave_finished_run(cfg, success=10.0 * i)
     cmd = ["recipes/colaflow_offline.py", "-m", "hydra/launcher=submitit_local", *common,
            f"task={','.join(tasks)}", f"method={','.join(methods)}", "seed=0"]
     proc = _run(cmd, timeout=400)
