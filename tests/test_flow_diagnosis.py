@@ -427,8 +427,33 @@ def test_latent_oracle_replays_the_demonstrations_and_reports_the_blur_per_actio
     assert len(per_dim["mse"]) == len(per_dim["max_abs"]) == 4
     assert all(p >= e - 1e-6 for p, e in zip(per_dim["max_abs"], err.tolist(), strict=True))
     assert all(0 < m <= p * p + 1e-9 for m, p in zip(per_dim["mse"], per_dim["max_abs"], strict=True))
+    closed = tool.main([str(tiny_checkpoint), "--episodes", "1", "--data", str(tiny_dataset), "--closed-loop"])
+    assert closed["closed_loop_raw_success"] == 1.0 and closed["closed_loop_latent_success"] in (0.0, 1.0)
     with pytest.raises(SystemExit, match="pass the demonstrations with --data DIR"):
         tool.main([str(tiny_checkpoint)])  # the tiny run records no data.dir
     with pytest.raises(SystemExit) as missing:
         tool.main([str(tiny_checkpoint), "--data", str(tmp_path / "moved")])
     assert missing.value.code == 2 and capsys.readouterr().err.startswith(f"error: no dataset at {tmp_path / 'moved'}")
+
+
+def test_the_closed_loop_oracle_reads_the_experts_chunk_from_the_state_the_executed_actions_reach(tiny_dataset):
+    """Driven by the demonstration's own first 8 actions, the shadow env's expert continues with exactly the
+    demonstration's next 16 (the env is replayable and the expert deterministic); replanning with the expert's
+    chunks, 8 actions at a time, therefore reproduces the demonstration and succeeds within its length."""
+    import envs
+
+    tool = load_script("benchmarks/latent_oracle.py")
+    ds = tool.DemoDataset(tiny_dataset)
+    demo = ds.frames.get(keys.ACTION)[ds.frames.get(keys.EPISODE) == 0]
+    seed = ds.meta["episode_seeds"][0]
+    task = ds.meta["task"]
+    env = envs.make_env(task, n_obs_steps=1, modalities=())
+    shadow = envs.make_env(task, n_obs_steps=1, modalities=(), episode_len=len(demo) + 16)
+    expert = envs.make_expert(task, shadow)
+    chunk = tool.expert_chunk(shadow, expert, seed, list(demo[:8]), 16)
+    torch.testing.assert_close(chunk, demo[8:24], atol=1e-5, rtol=0)
+    off = tool.expert_chunk(shadow, expert, seed, [-demo[0]] * 8, 16)  # pushed the other way: off the demonstration
+    assert not torch.allclose(off, demo[8:24], atol=1e-3)
+    assert tool.closed_loop_replay(env, shadow, expert, seed, envs.success_mode(task), len(demo))
+    env.close()
+    shadow.close()
