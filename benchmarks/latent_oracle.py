@@ -119,7 +119,7 @@ def closed_loop_replay(env, shadow, expert, seed: int, success_mode: str, episod
     env.set_seed(seed)
     td = env.reset()
     executed: list[torch.Tensor] = []
-    flags = []
+    success = False
     while len(executed) < episode_len:
         chunk = expert_chunk(shadow, expert, seed, executed, horizon)
         run = reconstruct(method, chunk) if method is not None else chunk
@@ -127,12 +127,12 @@ def closed_loop_replay(env, shadow, expert, seed: int, success_mode: str, episod
             td.set(keys.ACTION, a)
             td = env.step(td)
             nxt = td.get("next")
-            flags.append(bool(nxt.get(keys.SUCCESS).any()))
-            if success_mode == "any" and flags[-1]:
+            success = bool(nxt.get(keys.SUCCESS).any())
+            if success and success_mode == "any":
                 return True  # judged at any step: the rest of the episode cannot change it
             executed.append(a)
             td = nxt
-    return any(flags) if success_mode == "any" else flags[-1]
+    return success  # the final step's ("any": no step succeeded, so False)
 
 
 @report_user_errors
