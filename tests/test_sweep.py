@@ -81,6 +81,16 @@ def test_quick_suite_is_a_small_part_of_paper37_with_the_same_groups():
     assert all(groups.get(g) for g in ("metaworld_medium", "metaworld_hard", "metaworld_very_hard"))
 
 
+def test_unnamed_suite_has_dp3_groups_and_no_task_of_the_quick_suite():
+    groups, swept = _suite("unnamed")
+    tasks = [t for ts in groups.values() for t in ts]
+    assert sorted(swept) == sorted(tasks) and len(set(tasks)) == len(tasks) == 5
+    assert all(_dp3_group(t) == g for g, ts in groups.items() for t in ts)
+    quick, _ = _suite("quick")
+    assert not set(tasks) & {t for ts in quick.values() for t in ts}
+    assert set(tasks) <= set(envs.list_tasks())
+
+
 def _compose(overrides):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
         return compose("colaflow_offline", overrides=overrides)
