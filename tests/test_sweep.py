@@ -268,7 +268,7 @@ def test_group_table_is_the_mean_over_tasks_per_seed_then_over_seeds():
     assert group_table(docs, {"g1": ["x", "y"], "g2": ["z"]}).splitlines()[2] == "| a | 30.0 ± 10.0 | 90.0 | 2 |"
 
 
-def test_task_table_shows_the_policy_stage_epochs_and_training_time_each_method_had():
+def test_task_table_shows_each_seed_and_the_policy_stage_epochs_and_training_time_each_method_had():
     def doc(m, s, v, summary):
         return {"method": m, "task": "metaworld/hammer-v3", "seed": s, "train_summary": summary,
                 "aggregated": {"pc_success": v, "latency_ms_median": 4.0, "smoothness_mean": 0.05}}
@@ -278,8 +278,9 @@ def test_task_table_shows_the_policy_stage_epochs_and_training_time_each_method_
             doc("dp3", 0, 50.0, {"main/epochs_run": 20.0, "train_cpu_s": 900.0}),
             doc("flowpolicy", 0, 10.0, {})]  # a run from before the epoch record
     rows = {r.split(" | ")[2]: r for r in task_table(docs).splitlines()[2:]}
-    assert rows["colaflow_nowrist"].endswith("| 70.0 ± 10.0 | 4.00 ± 0.00 | 0.0500 ± 0.0000 | 21.0 | 600 | 2 |")
-    assert rows["dp3"].endswith("| 50.0 | 4.00 | 0.0500 | 20.0 | 900 | 1 |")
+    assert rows["colaflow_nowrist"].endswith(
+        "| 70.0 ± 10.0 | 0: 80 / 1: 60 | 4.00 ± 0.00 | 0.0500 ± 0.0000 | 21.0 | 600 | 2 |")
+    assert rows["dp3"].endswith("| 50.0 | 0: 50 | 4.00 | 0.0500 | 20.0 | 900 | 1 |")
     assert rows["flowpolicy"].endswith("| n/a | n/a | 1 |")
 
 

@@ -394,8 +394,9 @@ def group_table(
 
 
 def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None = None) -> str:
-    """Markdown table per task and method: success, latency and smoothness (mean ± std over seeds), and the
-    training each run had (mean epochs of its policy stage, mean training CPU seconds)."""
+    """Markdown table per task and method: success, latency and smoothness (mean ± std over seeds), each seed's
+    success (a partial sweep's seeds are read one by one), and the training each run had (mean epochs of its
+    policy stage, mean training CPU seconds)."""
     stats = group_stats(docs)
     group_of = dict(group_of or {})
     order = list(GROUP_NAMES) + sorted(set(group_of.values()) - set(GROUP_NAMES))
@@ -412,13 +413,17 @@ def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None
         vals = [v for v in (_summary_value(d, name) for d in runs[key]) if v is not None]
         return _fmt(float(np.mean(vals)) if vals else None, spec)
 
-    lines = ["| task | group | method | success (%) | latency median (ms) | smoothness | policy-stage epochs | "
-             "training CPU s | seeds |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    def per_seed(key: tuple[str, str]) -> str:
+        by_seed = sorted(runs[key], key=lambda d: str(d["seed"]))
+        return " / ".join(f"{d['seed']}: {float(d['aggregated']['pc_success']):.0f}" for d in by_seed)
+
+    lines = ["| task | group | method | success (%) | per seed (%) | latency median (ms) | smoothness | "
+             "policy-stage epochs | training CPU s | seeds |", "|---|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for key in sorted(stats, key=rank):
         s, n = stats[key], len({d["seed"] for d in runs[key]})
         group = GROUP_NAMES.get(group_of.get(key[1], ""), group_of.get(key[1], benchmark_of(key[1])))
         lines.append(
-            f"| {key[1]} | {group} | {key[0]} | {_pm(*s['pc_success'], n)} | "
+            f"| {key[1]} | {group} | {key[0]} | {_pm(*s['pc_success'], n)} | {per_seed(key)} | "
             f"{_pm(*s['latency_ms_median'], n, '.2f')} | {_pm(*s['smoothness_mean'], n, '.4f')} | "
             f"{mean_of(key, 'epochs_run', '.1f')} | {mean_of(key, 'train_cpu_s', '.0f')} | {n} |"
         )
