@@ -24,6 +24,7 @@ from colaflow.data.dataset import (
     dataset_state,
     load_demo_meta,
 )
+from colaflow.data.disturb import DisturbedExpert
 from colaflow.data.windows import episode_starts
 from colaflow.errors import ConfigError
 from colaflow.io.locks import release_lock, take_lock
@@ -42,13 +43,15 @@ from envs import (
 def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
             seed0: int = 100000, episode_len: int | None = None,
             modalities=("point_cloud", "wrist_image", "pixels"), n_points: int | None = None,
-            progress: bool = True) -> dict:
+            action_noise: float = 0.0, noise_hold: int = 8, progress: bool = True) -> dict:
     """Collect ``episodes`` successful expert episodes of ``task`` into ``out``; returns the dataset meta.
 
     The task name and episode count are checked before any folder is made (docs/reliability.md).
     One collector per dataset: a second process asked for the same ``out`` (two runs of a sweep on
     one task) waits for the first, then finds the dataset complete and reuses it. ``n_points``: points
-    per cloud (None: ``EnvConfig``'s 512).
+    per cloud (None: ``EnvConfig``'s 512). ``action_noise`` > 0 collects disturbed demonstrations
+    (``colaflow.data.disturb``: the env runs the expert's action plus noise of that std, in half-box units,
+    held ``noise_hold`` steps; the dataset keeps the expert's action as the label).
     """
     try:
         parse_task(task)
@@ -56,6 +59,9 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
         raise ConfigError(f"task={task!r}: {err}") from None
     if episodes < 1:
         raise ConfigError(f"episodes={episodes} must be >= 1")
+    if action_noise < 0 or noise_hold < 1:
+        raise ConfigError(f"action_noise={action_noise} must be >= 0 and noise_hold={noise_hold} >= 1 "
+                          "(0 collects the expert's own actions)")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     lock = out.parent / f".{out.name}.lock"  # beside the dataset: its folder holds the dataset only
@@ -66,13 +72,15 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
         fd = take_lock(lock, wait=True)
     try:
         return _collect(task, episodes, out, overwrite=overwrite, max_attempts=max_attempts, seed0=seed0,
-                        episode_len=episode_len, modalities=modalities, n_points=n_points, progress=progress)
+                        episode_len=episode_len, modalities=modalities, n_points=n_points,
+                        noise=(float(action_noise), int(noise_hold)), progress=progress)
     finally:
         release_lock(fd)
 
 
 def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attempts: int | None, seed0: int,
-             episode_len: int | None, modalities, n_points: int | None, progress: bool) -> dict:
+             episode_len: int | None, modalities, n_points: int | None, noise: tuple[float, int],
+             progress: bool) -> dict:
     if dataset_state(out) == "complete" and not overwrite:
         meta = load_demo_meta(out)
         if meta["task"] != task or meta["n_episodes"] < episodes:
@@ -84,6 +92,7 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
         if n_points is not None and have is not None and have != int(n_points):
             raise DatasetExistsError(f"{out} holds a complete dataset with clouds of {have} points, not {n_points}; "
                                      "pass overwrite=true to replace it or choose another out=")
+        check_demos_noise(out, meta, *noise)
         print(f"dataset {out} is complete ({meta['n_episodes']} episodes); nothing to do")
         return meta
     overrides = {"modalities": tuple(modalities)}
@@ -93,11 +102,16 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
         overrides["n_points"] = int(n_points)
     env = make_env(task, n_obs_steps=1, **overrides)
     expert = make_expert(task, env)
+    if noise[0] > 0:
+        space = env.action_spec.space
+        expert = DisturbedExpert(expert, space.low, space.high, *noise)
     cfg = EnvConfig().replace(**overrides)
     if cfg.episode_len is None:
         cfg = cfg.replace(episode_len=default_episode_len(task))
     info = {"env": dataclasses.asdict(cfg), "seed0": seed0, "expert": type(expert).__name__,
             "success_mode": success_mode(task)}
+    if noise[0] > 0:
+        info["action_noise"] = {"std": noise[0], "hold": noise[1]}
     if keys.POINT_CLOUD in cfg.modalities:
         info["point_cloud_crop"] = [list(b) for b in point_cloud_crop(task)]
     writer = DemoWriter(out, task=task, target_episodes=episodes, overwrite=overwrite, info=info)
@@ -131,6 +145,22 @@ def check_demos_points(root: str | Path, meta: dict, n_points: int | None) -> No
     if have is not None and have != want:
         raise DatasetError(f"data.dir={root} holds clouds of {have} points, but env.n_points={want}; recollect it "
                            f"(data.overwrite=true, or a new data.dir), or set env.n_points={have}")
+
+
+def demos_noise(meta: dict) -> tuple[float, int]:
+    """(std, hold) of a dataset's disturbed collection; (0.0, 8) for the expert's own actions (and for a
+    dataset whose meta predates the setting)."""
+    rec = meta.get("action_noise") or {}
+    return float(rec.get("std", 0.0)), int(rec.get("hold", 8))
+
+
+def check_demos_noise(root: str | Path, meta: dict, std: float, hold: int) -> None:
+    """Refuse a dataset collected with other action noise than the run asks for (``data.action_noise``)."""
+    have = demos_noise(meta)
+    if (have[0] > 0 or std > 0) and (have[0], have[1] if have[0] > 0 else hold) != (float(std), int(hold)):
+        raise DatasetError(f"data.dir={root} was collected with action noise std={have[0]} hold={have[1]}, but the run "
+                           f"asks for std={std} hold={hold}; recollect it (data.overwrite=true, or a new data.dir), or "
+                           f"set data.action_noise={have[0]} data.noise_hold={have[1]}")
 
 
 def check_demos_crop(root: str | Path, meta: dict, task: str) -> None:

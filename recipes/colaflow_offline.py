@@ -37,7 +37,7 @@ from colaflow.training.run_config import validate_run_config
 from colaflow.training.run_folder import MARKER, RunFolderLock
 from colaflow.training.setup import build_run
 from colaflow.training.trainer import TrainConfig, fit
-from envs.collect import check_demos_crop, check_demos_points, collect
+from envs.collect import check_demos_crop, check_demos_noise, check_demos_points, collect
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
@@ -46,11 +46,13 @@ def ensure_demos(cfg: DictConfig) -> Path:
     root = Path(cfg.data.dir)
     if dataset_state(root) != "complete" or cfg.data.overwrite:
         collect(cfg.task, cfg.data.episodes, root, overwrite=cfg.data.overwrite, max_attempts=cfg.data.max_attempts,
-                seed0=cfg.data.seed0, episode_len=cfg.env.episode_len, n_points=cfg.env.n_points)
+                seed0=cfg.data.seed0, episode_len=cfg.env.episode_len, n_points=cfg.env.n_points,
+                action_noise=cfg.data.action_noise, noise_hold=cfg.data.noise_hold)
     meta = load_demo_meta(root)
     check_dataset_for_run(root, meta, task=cfg.task, episodes=cfg.data.episodes)
     check_demos_crop(root, meta, cfg.task)
     check_demos_points(root, meta, cfg.env.n_points)
+    check_demos_noise(root, meta, cfg.data.action_noise, cfg.data.noise_hold)
     return root
 
 

@@ -229,3 +229,49 @@ def test_a_dataset_cropped_to_another_box_is_refused(tiny_dataset):
     check_demos_crop(tiny_dataset, legacy, "metaworld/door-open-v3")
     with pytest.raises(DatasetError, match=r"predates the recorded crop box and \d+ % .*outside"):
         check_demos_crop(tiny_dataset, legacy, "metaworld/hand-insert-v3")
+
+
+def test_disturbed_demonstrations_label_the_experts_action_at_the_states_the_noise_reached(tmp_path, state_dataset):
+    """``action_noise``: the env runs expert + held noise, the dataset keeps the expert's own action at each visited
+    state (DART): replaying the executed actions reproduces the episode, the expert re-run on its states gives the
+    labels; the same seed draws the same noise; a dataset of other noise, or a resumed collection of other
+    settings, is refused."""
+    import numpy as np
+    from conftest import TASK
+
+    from colaflow.data.disturb import EXECUTED_ACTION
+    from envs import make_env, make_expert
+    from envs.collect import check_demos_noise, collect, demos_noise
+
+    root = tmp_path / "noisy"
+    meta = collect(TASK, 2, root, seed0=100000, modalities=(), action_noise=0.3, noise_hold=4, progress=False)
+    assert demos_noise(meta) == (0.3, 4) and demos_noise(load_demo_meta(state_dataset)) == (0.0, 8)
+    frames = DemoDataset(root).frames
+    label, executed = frames[keys.ACTION], frames[EXECUTED_ACTION]
+    ep0 = frames[keys.EPISODE] == 0
+    noise = (executed - label)[ep0]
+    assert noise.abs().max() > 0.05 and executed.abs().max() <= 1.0
+    # held for 4 steps, then redrawn (episode 0's first steps are not clipped at the box)
+    assert torch.allclose(noise[0], noise[3], atol=1e-6) and not torch.allclose(noise[3], noise[4], atol=1e-3)
+    # the executed actions replay the episode; the expert on the states they reach gives the labels
+    env, seed = make_env(TASK, n_obs_steps=1, modalities=()), meta["episode_seeds"][0]
+    expert = make_expert(TASK, env)
+    env.set_seed(seed)
+    td = env.reset()
+    for t in range(int(ep0.sum())):
+        assert np.allclose(td[keys.STATE].reshape(-1).numpy(), frames[keys.STATE][ep0][t].numpy(), atol=1e-5)
+        assert torch.allclose(expert(td.clone())[keys.ACTION].reshape(-1), label[ep0][t], atol=1e-5)
+        td = env.step(td.set(keys.ACTION, executed[ep0][t]))["next"]
+    env.close()
+    # the same seed draws the same noise: a second collection is the same dataset
+    again = collect(TASK, 2, tmp_path / "noisy2", seed0=100000, modalities=(), action_noise=0.3, noise_hold=4,
+                    progress=False)
+    assert again["fingerprint"] == meta["fingerprint"]
+    with pytest.raises(DatasetError, match=r"action noise std=0.3 hold=4, but the run asks for std=0.0"):
+        check_demos_noise(root, meta, 0.0, 8)
+    check_demos_noise(state_dataset, load_demo_meta(state_dataset), 0.0, 3)  # no noise: the hold is moot
+    # an unfinished dataset is resumed only with the settings it was started with
+    part = tmp_path / "part"
+    DemoWriter(part, task=TASK, target_episodes=2, info={"action_noise": {"std": 0.3, "hold": 4}})
+    with pytest.raises(DatasetError, match=r"unfinished dataset collected with other settings \(action_noise"):
+        collect(TASK, 2, part, seed0=100000, modalities=(), progress=False)

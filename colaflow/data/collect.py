@@ -11,6 +11,7 @@ from tqdm.auto import tqdm
 
 from colaflow import keys
 from colaflow.data.dataset import DatasetError, DemoWriter
+from colaflow.data.disturb import EXECUTED_ACTION, EXPERT_ACTION, DisturbedExpert
 
 FRAME_KEYS = (keys.STATE, keys.AGENT_POS, keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS, keys.ACTION)
 NEXT_KEYS = (keys.REWARD, keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.SUCCESS)
@@ -32,8 +33,12 @@ def episode_success(rollout: TensorDictBase, mode: str) -> bool:
 
 
 def to_frames(rollout: TensorDictBase, history_keys: Sequence[str]) -> TensorDictBase:
-    """Keep the dataset keys of a rollout, dropping the env's length-1 history dim."""
+    """Keep the dataset keys of a rollout, dropping the env's length-1 history dim. A disturbed rollout
+    (``DisturbedExpert``) stores the expert's action as ``action`` and the one the env ran as ``executed_action``."""
     out = rollout.select(*[k for k in FRAME_KEYS if k in rollout.keys()])
+    if EXPERT_ACTION in rollout.keys():
+        out.set(EXECUTED_ACTION, rollout.get(keys.ACTION))
+        out.set(keys.ACTION, rollout.get(EXPERT_ACTION))
     for k in history_keys:
         if k in out.keys():
             v = out.get(k)
@@ -73,6 +78,8 @@ def collect_demos(
             )
         seed = seed0 + attempt
         env.set_seed(seed)
+        if isinstance(expert, DisturbedExpert):
+            expert.reset(seed)
         with torch.no_grad():
             rollout = env.rollout(max_steps, policy=expert, break_when_any_done=True)
         if episode_success(rollout, success_mode):

@@ -185,6 +185,13 @@ class DemoWriter:
                     f"{self.root} is an unfinished dataset of task {progress.get('task')!r}, not {task!r}; "
                     "use another out= folder"
                 )
+            if "info" in progress and progress["info"] != json.loads(json.dumps(self.info)):
+                differ = sorted(k for k in set(progress["info"]) | set(self.info)
+                                if progress["info"].get(k) != json.loads(json.dumps(self.info.get(k))))
+                raise DatasetError(
+                    f"{self.root} is an unfinished dataset collected with other settings ({', '.join(differ)}); "
+                    "resume it with the same settings, or use another out= folder"
+                )
             self.attempts = int(progress.get("attempts", 0))
         for tmp in self.episodes_dir.glob(".*"):  # half-written episodes of a killed run
             shutil.rmtree(tmp, ignore_errors=True)
@@ -215,7 +222,7 @@ class DemoWriter:
         write_json_atomic(
             self.root / "progress.json",
             {"format": FORMAT, "version": VERSION, "task": self.task, "attempts": self.attempts,
-             "accepted": self.n_episodes, "target": self.target},
+             "accepted": self.n_episodes, "target": self.target, "info": self.info},
         )
 
     def add_episode(self, episode: TensorDictBase, *, attempt: int, seed: int) -> None:

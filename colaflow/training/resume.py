@@ -22,6 +22,7 @@ from colaflow.io.checkpoint import read_config, read_meta
 
 NOT_COMPARED = ("out", "threads", "eval", "hydra", "train.resume", "train.checkpoint_every", "train.log_every",
                 "train.curve", "data.dir", "data.overwrite", "data.max_attempts", "data.seed0", "data.episodes",
+                "data.action_noise", "data.noise_hold",
                 "logger", "device", "suite", "sweep", "resources", "skip_finished")
 """Settings that do not change what training computes (the dataset itself is compared by fingerprint;
 ``train.curve`` only probes the EMA weights; logger, device and the sweep bookkeeping say where and how

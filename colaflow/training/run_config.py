@@ -75,6 +75,11 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     episodes = _int(cfg, "data.episodes", 1, hint=" (demonstrations to collect and train on)")
     _int(cfg, "data.seed0", 0)
     _int(cfg, "data.max_attempts", episodes, optional=True, hint=" (at least data.episodes), or null for the default")
+    _int(cfg, "data.noise_hold", 1, hint=" (steps each action-noise draw is held)")
+    noise = _get(cfg, "data.action_noise")
+    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or noise < 0:
+        raise ConfigError(f"data.action_noise={noise!r} must be a number >= 0 (std of the disturbance in half-box "
+                          "units; 0 collects the expert's own actions)")
     val = _get(cfg, "data.val_fraction")
     if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0 <= val < 1:
         raise ConfigError(f"data.val_fraction={val!r} must be a number in [0, 1) (the held-out share of episodes)")

@@ -28,6 +28,8 @@ data:
   seed0: 100000
   max_attempts: null
   val_fraction: 0.1        # held-out episodes for stage-1 reconstruction MSE
+  action_noise: 0.0        # > 0: collect disturbed demonstrations (DART; docs/flow_diagnosis.md); paper: 0
+  noise_hold: 8            # steps each noise draw is held
   overwrite: false
 
 train:
