@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -285,3 +287,25 @@ def test_adroit_expert_wiring():
     assert td["action"].shape == (20, 28) and td["action"].dtype == torch.float32
     assert td["action"].abs().max() <= 1.0 and td["action"].std(0).max() > 1e-3  # it acts on the state
     assert (td["next", keys.AGENT_POS][-1, -1] - td[keys.AGENT_POS][0, -1]).abs().max() > 1e-3
+
+
+def test_expert_success_under_action_noise_writes_its_own_section(tmp_path):
+    """`recipes/expert_success.py --action-noise`: the expert acts through the disturbance (its episodes change),
+    and the rows go to a section of their own beside the undisturbed one, which is kept."""
+    from conftest import load_script
+
+    script = load_script("recipes/expert_success.py")
+    doc = tmp_path / "experts.md"
+    task = "metaworld/door-open-v3"
+    script.main(["--tasks", task, "--episodes", "2", "--seed0", "100000", "--doc", str(doc),
+                 "--json", str(tmp_path / "plain.json")])
+    script.main(["--tasks", task, "--episodes", "2", "--seed0", "100000", "--doc", str(doc), "--action-noise", "0.3",
+                 "--noise-hold", "4", "--json", str(tmp_path / "noisy.json")])
+    text = doc.read_text()
+    assert text.count("## MetaWorld\n") == 1 and text.count("## MetaWorld, action noise 0.3 held 4 steps\n") == 1
+    assert "--action-noise 0.3" in text.split("## MetaWorld, action noise")[1]
+    plain, noisy = (json.loads((tmp_path / f"{n}.json").read_text())[0] for n in ("plain", "noisy"))
+    assert plain["mean_steps_success"] != noisy["mean_steps_success"]
+    script.main(["--tasks", task, "--episodes", "1", "--seed0", "100000", "--doc", str(doc)])  # replaces its own only
+    assert doc.read_text().count("## MetaWorld, action noise 0.3 held 4 steps\n") == 1
+    assert "1 seeded episodes" in doc.read_text().split("## MetaWorld, action")[0]

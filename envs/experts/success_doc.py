@@ -35,10 +35,10 @@ Rows for door, hammer, pen and relocate come from `python recipes/adroit_expert_
 """
 
 
-def update_doc(path: Path, suite: str, text: str) -> None:
-    """Replace (or add) the suite's `## ` section of the doc, keeping the rest."""
+def update_doc(path: Path, title: str, text: str) -> None:
+    """Replace (or add) the `## <title>` section of the doc (a suite's title: `TITLES`), keeping the rest."""
     doc = path.read_text() if path.exists() else DOC_HEAD + METAWORLD_PLACEHOLDER + "\n" + ADROIT_PLACEHOLDER
-    pattern = re.compile(rf"^## {TITLES[suite]}\n.*?(?=^## |\Z)", re.S | re.M)
+    pattern = re.compile(rf"^## {re.escape(TITLES.get(title, title))}\n.*?(?=^## |\Z)", re.S | re.M)
     if pattern.search(doc):
         doc = pattern.sub(lambda _: text + "\n", doc, count=1)
     else:
@@ -46,10 +46,10 @@ def update_doc(path: Path, suite: str, text: str) -> None:
     path.write_text(doc.rstrip("\n") + "\n")
 
 
-def write_section(path: Path, suite: str, text: str, rows: list[dict], json_path: Path | None = None) -> None:
-    """Write the suite's section ``text`` into the doc at ``path`` (`update_doc`) and, when
+def write_section(path: Path, title: str, text: str, rows: list[dict], json_path: Path | None = None) -> None:
+    """Write the section ``text`` titled ``title`` (or a suite's `TITLES` key) into the doc at ``path`` (`update_doc`) and, when
     ``json_path`` is given, the per-task ``rows`` as JSON there."""
-    update_doc(path, suite, text)
+    update_doc(path, title, text)
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(rows, indent=1))
