@@ -24,7 +24,7 @@ from colaflow.data.dataset import (
     dataset_state,
     load_demo_meta,
 )
-from colaflow.data.disturb import DisturbedExpert
+from colaflow.data.disturb import disturb
 from colaflow.data.windows import episode_starts
 from colaflow.errors import ConfigError
 from colaflow.io.locks import release_lock, take_lock
@@ -101,10 +101,7 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
     if n_points is not None:
         overrides["n_points"] = int(n_points)
     env = make_env(task, n_obs_steps=1, **overrides)
-    expert = make_expert(task, env)
-    if noise[0] > 0:
-        space = env.action_spec.space
-        expert = DisturbedExpert(expert, space.low, space.high, *noise)
+    expert = disturb(make_expert(task, env), env.action_spec, *noise)
     cfg = EnvConfig().replace(**overrides)
     if cfg.episode_len is None:
         cfg = cfg.replace(episode_len=default_episode_len(task))
@@ -156,8 +153,11 @@ def demos_noise(meta: dict) -> tuple[float, int]:
 
 def check_demos_noise(root: str | Path, meta: dict, std: float, hold: int) -> None:
     """Refuse a dataset collected with other action noise than the run asks for (``data.action_noise``)."""
+    def setting(s: float, h: int) -> tuple[float, int | None]:  # without noise the hold means nothing
+        return (float(s), int(h)) if s > 0 else (0.0, None)
+
     have = demos_noise(meta)
-    if (have[0] > 0 or std > 0) and (have[0], have[1] if have[0] > 0 else hold) != (float(std), int(hold)):
+    if setting(*have) != setting(std, hold):
         raise DatasetError(f"data.dir={root} was collected with action noise std={have[0]} hold={have[1]}, but the run "
                            f"asks for std={std} hold={hold}; recollect it (data.overwrite=true, or a new data.dir), or "
                            f"set data.action_noise={have[0]} data.noise_hold={have[1]}")

@@ -30,7 +30,7 @@ import torch
 import envs
 from colaflow import keys
 from colaflow.data.collect import success_from_flags
-from colaflow.data.disturb import DisturbedExpert
+from colaflow.data.disturb import DisturbedExpert, disturb
 from envs.config import EnvConfig
 from envs.experts.success_doc import TITLES, write_section
 
@@ -39,10 +39,7 @@ def measure_task(task: str, episodes: int, episode_len: int, seed0: int, noise: 
     """Success rate and episode lengths of `task`'s expert over seeded episodes (``noise``: std and hold of
     the disturbance it acts through; std 0: none)."""
     env = envs.make_env(task, config=EnvConfig.state_only(episode_len=episode_len))
-    expert = envs.make_expert(task, env)
-    if noise[0] > 0:
-        space = env.action_spec.space
-        expert = DisturbedExpert(expert, space.low, space.high, *noise)
+    expert = disturb(envs.make_expert(task, env), env.action_spec, *noise)
     mode = envs.success_mode(task)
     successes, steps = [], []
     t0 = time.perf_counter()

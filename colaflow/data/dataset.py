@@ -185,9 +185,9 @@ class DemoWriter:
                     f"{self.root} is an unfinished dataset of task {progress.get('task')!r}, not {task!r}; "
                     "use another out= folder"
                 )
-            if "info" in progress and progress["info"] != json.loads(json.dumps(self.info)):
-                differ = sorted(k for k in set(progress["info"]) | set(self.info)
-                                if progress["info"].get(k) != json.loads(json.dumps(self.info.get(k))))
+            started, now = progress.get("info"), json.loads(json.dumps(self.info))  # as progress.json holds it
+            if started is not None and started != now:
+                differ = sorted(k for k in set(started) | set(now) if started.get(k) != now.get(k))
                 raise DatasetError(
                     f"{self.root} is an unfinished dataset collected with other settings ({', '.join(differ)}); "
                     "resume it with the same settings, or use another out= folder"

@@ -53,3 +53,11 @@ class DisturbedExpert(TensorDictModuleBase):
         tensordict.set(EXPERT_ACTION, action)
         tensordict.set(keys.ACTION, executed)
         return tensordict
+
+
+def disturb(expert: TensorDictModuleBase, action_spec, std: float, hold: int) -> TensorDictModuleBase:
+    """``expert`` acting through a ``DisturbedExpert`` in the box of ``action_spec`` (an env's); itself when std is 0."""
+    if std <= 0:
+        return expert
+    space = action_spec.space
+    return DisturbedExpert(expert, space.low, space.high, std, hold)
