@@ -9,7 +9,9 @@ it is read). Runs of one method and task with different training seeds are avera
 over seeds). The suite groups (Adroit; MetaWorld easy / medium / hard / very hard) come from
 ``--suite`` or from the runs' own config (``suite=`` of the sweep). The runs a sweep expects come
 from its ``multirun.yaml`` and from suite x (method, seed) seen; the report says how many are
-missing and marks itself PARTIAL when any are. Writes ``report.md``, ``report.png`` (per task) and
+missing and marks itself PARTIAL when any are; each missing run's folder is read for what it holds
+(running now, the checkpoint a rerun resumes from, or not started) and the time the missing runs need
+is estimated from the finished runs' wall time. Writes ``report.md``, ``report.png`` (per task) and
 ``smoothness.png`` (per group, lower is smoother) into ``--out`` (default: ``<sweep>/report``).
 
 An ablation is the same method under another config, so its sweep has the same method id as the
@@ -42,7 +44,8 @@ from colaflow.eval.results import (
     seed_group_stats,
     task_table,
 )
-from colaflow.eval.sweep import expected_runs, find_results, missing_runs
+from colaflow.eval.sweep import expected_runs, find_results, missing_runs, time_left
+from colaflow.training.run_folder import run_folder_state
 
 SUITES = Path(__file__).resolve().parent / "configs" / "suite"
 
@@ -109,6 +112,25 @@ def expected(docs: Sequence[Mapping[str, Any]], sweeps: Sequence[Path],
         seen = sorted({(d["method"], d["seed"]) for d in docs}, key=str)
         runs += [(m, t, s) for m, s in seen for ts in groups.values() for t in ts]
     return list(dict.fromkeys(runs))
+
+
+def _run_state(sweeps: Sequence[Path], method: str, task: str, seed: int) -> str:
+    """What the folder of a missing run holds (`run_folder_state`); with ``method@sweep`` labels, in that sweep."""
+    method, _, name = method.partition("@")
+    folders = [s / method / task / f"seed{seed}" for s in sweeps if not name or s.name == name]
+    return run_folder_state(next((f for f in folders if f.exists()), folders[0])) if folders else "-"
+
+
+def missing_section(missing: Sequence[tuple[str, str, int]], docs: Sequence[Mapping[str, Any]],
+                    sweeps: Sequence[Path]) -> str:
+    """The missing runs with what each folder holds, and the time they need at the finished runs' pace."""
+    rows = "\n".join(f"| {m} | {t} | {s} | {_run_state(sweeps, m, t, s)} |" for m, t, s in missing)
+    left = time_left(missing, docs)
+    est = [f"{m}: {n} x {w / 60:.0f} min = {n * w / 3600:.1f} h" if w is not None else f"{m}: {n} runs, no finished run to time"
+           for m, (n, w) in left.items()]
+    return ("## Missing runs\n\n| method | task | seed | state |\n|---|---|---:|---|\n" + rows + "\n\n"
+            "Time they need, one run at a time, at the median wall time (training with its probes + evaluation) of "
+            "the method's finished runs here, under the load those ran with: " + "; ".join(est) + ".")
 
 
 def _like_for_like(docs: Sequence[Mapping[str, Any]], baseline: str) -> str:
@@ -178,7 +200,7 @@ def main(argv: list[str] | None = None) -> str:
         sections.append(f"## Seed-paired against {args.paired}{tag}\n\nPer task and training seed, "
                         "the run's success minus the baseline's with the same seed (both finished).\n\n" + paired)
     if missing:
-        sections.append("## Missing runs\n\n" + "\n".join(f"- {m} | {t} | seed {s}" for m, t, s in missing))
+        sections.append(missing_section(missing, docs, sweeps))
     listed = "\n".join(f"- `{p}`" for p in files) if len(files) <= 40 else f"{len(files)} results files under " + \
         ", ".join(f"`{s}`" for s in sweeps)
     sections.append(f"Results files:\n{listed}")

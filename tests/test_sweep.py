@@ -206,7 +206,7 @@ def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_chang
     table = load_script("recipes/report.py").main([str(sweep)])
     md = (sweep / "report" / "report.md").read_text()
     # 4 finished runs, 12 expected: each (method, seed) seen x the 6 tasks of suite=quick
-    assert "**PARTIAL**: 8 of 12 expected runs are missing" in md and "- dp3 | adroit/door | seed 0" in md
+    assert "**PARTIAL**: 8 of 12 expected runs are missing" in md and "| dp3 | adroit/door | 0 | not started |" in md
     assert "| dp3 | 30.0 | 10.0 | 20.0 | +0.0 |" in table  # Adroit (hammer 30), MetaWorld (door-open 10)
     assert (sweep / "report" / "smoothness.png").stat().st_size > 5000
 
@@ -328,3 +328,53 @@ def test_report_compares_two_sweeps_of_one_method_seed_paired(tmp_path):
     assert not (tmp_path / "bad").exists()
     with pytest.raises(SystemExit, match="single run, pass its sweep folder"):
         report([str(tmp_path / "default" / "colaflow_nowrist" / "adroit" / "door" / "seed0"), "--label", "sweep"])
+
+
+def test_report_says_what_each_missing_runs_folder_holds_and_the_time_they_need(tiny_dataset, tmp_path):
+    """The missing runs of a sweep folder, each as its folder really is: one the trainer interrupted (the
+    checkpoint's stage and step, which a rerun resumes), one whose holder is a live process holding the
+    run-folder lock, one whose holder was killed (its stale pid is not "running"), one with a damaged
+    checkpoint, the rest never started; the estimate is the median wall time of the finished runs."""
+    from conftest import TINY_COLAFLOW
+
+    from colaflow.training.setup import build_run
+    from colaflow.training.trainer import TrainConfig, TrainingInterrupted, fit
+
+    sweep = tmp_path / "sweep"
+    for seed, (train_s, eval_s) in enumerate([(500.0, 100.0), (900.0, 300.0), (2000.0, 400.0)]):
+        cfg = _compose(["suite=quick", f"sweep.dir={sweep}", "task=metaworld/door-open-v3", f"seed={seed}"])
+        doc = _results_doc(cfg)
+        doc["train_s"], doc["aggregated"]["eval_s"] = train_s, eval_s  # 600, 1200, 2400 s: median 20 min
+        Path(cfg.out).mkdir(parents=True)
+        (Path(cfg.out) / "results.json").write_text(json.dumps(doc))
+    runs = sweep / "colaflow_nowrist"
+    torch_run = build_run(TINY_COLAFLOW, tiny_dataset, n_obs_steps=2)
+    with pytest.raises(TrainingInterrupted):
+        fit(torch_run.method, torch_run.train, TrainConfig(steps={"latent": 2, "flow": 3}, batch_size=4),
+            runs / "adroit/hammer/seed0/checkpoint", {"task": "adroit/hammer", "method": TINY_COLAFLOW, "seed": 0},
+            torch_run.meta, progress=False, stop_after=3)
+    (runs / "adroit/door/seed1/checkpoint").mkdir(parents=True)
+    (runs / "adroit/door/seed1/checkpoint/meta.json").write_text("{\"progress\": ")  # cut short
+    hold = ("import sys, time; from colaflow.training.run_folder import RunFolderLock; "
+            "RunFolderLock(sys.argv[1]).acquire(); print('locked', flush=True); time.sleep(600)")
+    holders = [subprocess.Popen([sys.executable, "-c", hold, str(runs / t / "seed0")], cwd=ROOT, env=ENV,
+                                stdout=subprocess.PIPE, text=True) for t in ("adroit/door", "metaworld/hammer-v3")]
+    try:
+        assert [h.stdout.readline().strip() for h in holders] == ["locked", "locked"]
+        holders[1].kill()
+        holders[1].wait()
+        load_script("recipes/report.py").main([str(sweep)])
+    finally:
+        for h in holders:
+            h.kill()
+            h.wait()
+    md = (sweep / "report" / "report.md").read_text()
+    assert "**PARTIAL**: 15 of 18 expected runs are missing" in md
+    rows = {tuple(r.split(" | ")[1:3]): r.split(" | ")[3].rstrip(" |") for r in md.split("## Missing runs")[1].splitlines()
+            if r.startswith("| colaflow_nowrist | ")}
+    assert rows[("adroit/hammer", "0")] == "stopped, checkpoint at stage 'flow' (2 of 2) step 1: a rerun resumes it"
+    assert rows[("adroit/door", "0")] == f"running (pid {holders[0].pid}), no checkpoint yet"
+    assert rows[("metaworld/hammer-v3", "0")] == "started, no checkpoint: a rerun starts it over"
+    assert rows[("adroit/door", "1")].endswith("unreadable (Expecting value: line 1 column 14 (char 13)): a rerun refuses it")
+    assert rows[("metaworld/assembly-v3", "2")] == "not started" and len(rows) == 15
+    assert "colaflow_nowrist: 15 x 20 min = 5.0 h." in md

@@ -14,6 +14,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from colaflow.config_tree import flatten, under
 from colaflow.eval.results import load_results
 
@@ -128,3 +130,25 @@ def missing_runs(
     """The expected ``(method, task, seed)`` runs that no results document covers."""
     have = {(d["method"], d["task"], d["seed"]) for d in docs}
     return [r for r in expected if r not in have]
+
+
+def run_wall_s(doc: Mapping[str, Any]) -> float | None:
+    """Wall seconds a finished run took to train (learning-curve probes included) and evaluate, or
+    None for a results file without them (an evaluation of a checkpoint)."""
+    train, evaluate = doc.get("train_s"), (doc.get("aggregated") or {}).get("eval_s")
+    return None if train is None or evaluate is None else float(train) + float(evaluate)
+
+
+def time_left(
+    missing: Iterable[tuple[str, str, int]], docs: Iterable[Mapping[str, Any]]
+) -> dict[str, tuple[int, float | None]]:
+    """Per method of the missing runs: how many are missing, and the median wall seconds of that
+    method's finished runs among ``docs`` (None when none has them), the basis of a sweep's estimate."""
+    walls: dict[str, list[float]] = {}
+    for d in docs:
+        if (s := run_wall_s(d)) is not None:
+            walls.setdefault(d["method"], []).append(s)
+    counts: dict[str, int] = {}
+    for method, _, _ in missing:
+        counts[method] = counts.get(method, 0) + 1
+    return {m: (n, float(np.median(walls[m])) if m in walls else None) for m, n in counts.items()}

@@ -11,6 +11,7 @@ else's files and is refused before anything is written (docs/reliability.md).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from types import TracebackType
 
@@ -80,3 +81,42 @@ class RunFolderLock:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.release()
+
+
+def _live_holder(lock: Path) -> int | None:
+    """The pid recorded in a run folder's lock file if that process is alive on this machine.
+
+    Read only (taking the lock to test it could make a run starting at that moment fail). A holder
+    that exited normally cleared the file; one that was killed left its pid, whose process is gone.
+    """
+    try:
+        pid = int(lock.read_text().strip())
+        os.kill(pid, 0)
+    except (OSError, ValueError):  # no file, empty, no such process
+        return None
+    return pid
+
+
+def run_folder_state(folder: str | Path) -> str:
+    """Where an unfinished run folder stands, in words, for a sweep's report (reads only).
+
+    Running (the lock's holder is alive on this machine), the stage and step of its checkpoint (what
+    a rerun resumes from), or not started; a run on another machine shows its checkpoint only.
+    """
+    folder = Path(folder)
+    pid = _live_holder(folder / LOCK)
+    running = f"running (pid {pid})" if pid is not None else ""
+    meta = folder / "checkpoint" / "meta.json"
+    if not meta.is_file():
+        if running:
+            return f"{running}, no checkpoint yet"
+        return "started, no checkpoint: a rerun starts it over" if folder.is_dir() else "not started"
+    try:
+        progress = json.loads(meta.read_text()).get("progress") or {}
+        stages = list(progress.get("stages", []))
+        at, step = int(progress.get("stage_index", 0)), int(progress.get("step", 0))
+    except (OSError, ValueError, AttributeError, TypeError) as err:
+        return f"{running + '; ' if running else ''}{meta} unreadable ({err}): a rerun refuses it"
+    where = ("training complete, not evaluated" if at >= len(stages) else
+             f"checkpoint at stage {stages[at]!r} ({at + 1} of {len(stages)}) step {step}")
+    return f"{running}; {where}" if running else f"stopped, {where}: a rerun resumes it"
