@@ -152,7 +152,8 @@ def _run(cmd, **kw):
 
 def test_a_multirun_without_a_suite_writes_its_runs_under_sweep_dir(tmp_path):
     """Two ablation sweeps of one method must not share run folders: a real multirun (Hydra's basic
-    launcher) with no suite= finds its finished runs under sweep.dir, not under outputs/; out= still wins."""
+    launcher) with no suite= finds its finished runs under sweep.dir, not under outputs/; out= still wins;
+    the runs the folder expects are those of both launches into it."""
     sweep, elsewhere = tmp_path / "ablation", tmp_path / "mine"
     (tmp_path / "no_demos").write_text("not a dataset: a run that is not skipped stops at once (one-line error)")
     for seed in (0, 1):
@@ -178,6 +179,9 @@ def test_a_multirun_without_a_suite_writes_its_runs_under_sweep_dir(tmp_path):
     _leave_finished_run(mine)
     proc = multirun("seed=0", f"out={elsewhere}")
     assert proc.returncode == 0 and f"finished: {elsewhere}/results.json matches" in proc.stdout + proc.stderr
+    # Hydra's multirun.yaml now holds the second launch only; every launch's config is kept beside it
+    assert len(list((sweep / "launches").glob("*.yaml"))) == 2
+    assert expected_runs(sweep) == [("colaflow_nowrist", "adroit/door", 0), ("colaflow_nowrist", "adroit/door", 1)]
 
 
 @pytest.mark.slow

@@ -3,18 +3,22 @@
 A sweep is a Hydra multirun of ``recipes/colaflow_offline.py`` (docs/benchmarks.md, "Sweeps").
 Every run writes ``<out>/results.json``; a run whose results file exists and was made with the same
 configuration is finished and is not redone, so an interrupted sweep resumes by running it again.
-The runs a sweep expects are read back from the ``multirun.yaml`` Hydra writes into the sweep folder,
-expanded by Hydra's own sweeper, so the report can say how many are missing.
+The runs a sweep expects are read back from the configs of its launches (``RecordLaunch`` keeps each,
+Hydra's ``multirun.yaml`` the latest), expanded by Hydra's own sweeper, so the report can say how many
+are missing.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Mapping
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
 
 from colaflow.config_tree import flatten, under
 from colaflow.eval.results import load_results
@@ -97,14 +101,23 @@ def sweep_jobs(overrides: Iterable[str], sweeper_params: Mapping[str, str] | Non
     return [list(job) for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
 
 
-def expected_runs(sweep_dir: str | os.PathLike) -> list[tuple[str, str, int]] | None:
-    """``(method, task, seed)`` of every run the sweep in ``sweep_dir`` was launched with (from its
-    ``multirun.yaml``), or None when the folder holds no ``multirun.yaml``."""
-    from omegaconf import OmegaConf
+LAUNCHES = "launches"
+"""Folder of a sweep that keeps every launch's config: Hydra's ``multirun.yaml`` holds only the latest,
+and two lanes into one folder (the UNet baselines need their own overrides) would forget the first."""
 
-    path = Path(sweep_dir) / "multirun.yaml"
-    if not path.is_file():
-        return None
+
+class RecordLaunch(Callback):
+    """Hydra callback (``hydra.callbacks`` of ``colaflow_offline.yaml``): each multirun's config, as Hydra
+    saves it to ``multirun.yaml``, is also kept as ``<sweep dir>/launches/<UTC time>-<pid>.yaml``."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        folder = Path(str(config.hydra.sweep.dir)) / LAUNCHES
+        folder.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
+        OmegaConf.save(config, folder / f"{stamp}-{os.getpid()}.yaml")
+
+
+def _launch_runs(path: Path) -> list[tuple[str, str, int]]:
     cfg = OmegaConf.load(path)
     hydra = cfg.hydra
     params = OmegaConf.to_container(hydra.sweeper.params, resolve=False) if hydra.sweeper.get("params") else {}
@@ -117,6 +130,17 @@ def expected_runs(sweep_dir: str | os.PathLike) -> list[tuple[str, str, int]] | 
         runs.append((values.get("method", default_method), values.get("task", str(cfg.task)),
                      int(values.get("seed", cfg.seed))))
     return runs
+
+
+def expected_runs(sweep_dir: str | os.PathLike) -> list[tuple[str, str, int]] | None:
+    """``(method, task, seed)`` of every run the sweep in ``sweep_dir`` was launched with (every launch
+    in ``launches/`` and the ``multirun.yaml`` of the latest), or None when it holds neither."""
+    sweep_dir = Path(sweep_dir)
+    configs = sorted((sweep_dir / LAUNCHES).glob("*.yaml")) + [sweep_dir / "multirun.yaml"]
+    configs = [p for p in configs if p.is_file()]
+    if not configs:
+        return None
+    return list(dict.fromkeys(r for p in configs for r in _launch_runs(p)))
 
 
 def find_results(root: str | os.PathLike) -> list[Path]:

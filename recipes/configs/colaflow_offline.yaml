@@ -88,6 +88,9 @@ resources:                  # per run, read by hydra/launcher=local|slurm (recip
 hydra:
   run:
     dir: .                 # nothing is created before validation (docs/reliability.md); out= is locked by the run
+  callbacks:
+    record_launch:         # every multirun's config kept in <sweep.dir>/launches/ (the report's expected runs)
+      _target_: colaflow.eval.sweep.RecordLaunch
   sweep:
     dir: ${sweep.dir}
     subdir: ${method.id}/${task}/seed${seed}/hydra
