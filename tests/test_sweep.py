@@ -336,10 +336,10 @@ def test_report_compares_two_sweeps_of_one_method_seed_paired(tmp_path):
 
 def test_report_says_what_each_missing_runs_folder_holds_and_the_time_they_need(tiny_dataset, tmp_path):
     """The missing runs of a sweep folder, each as its folder really is: one the trainer interrupted (the
-    checkpoint's stage and step, which a rerun resumes), one whose holder is a live process holding the
+    checkpoint's stage and step, which a rerun resumes), one trained but not evaluated, one whose holder is a live process holding the
     run-folder lock, one whose holder was killed (its stale pid is not "running"), one with a damaged
     checkpoint, the rest never started; the estimate is the median wall time of the finished runs."""
-    from conftest import TINY_COLAFLOW
+    from conftest import TINY_COLAFLOW, train_tiny
 
     from colaflow.training.setup import build_run
     from colaflow.training.trainer import TrainConfig, TrainingInterrupted, fit
@@ -357,6 +357,7 @@ def test_report_says_what_each_missing_runs_folder_holds_and_the_time_they_need(
         fit(torch_run.method, torch_run.train, TrainConfig(steps={"latent": 2, "flow": 3}, batch_size=4),
             runs / "adroit/hammer/seed0/checkpoint", {"task": "adroit/hammer", "method": TINY_COLAFLOW, "seed": 0},
             torch_run.meta, progress=False, stop_after=3)
+    train_tiny(tiny_dataset, runs / "metaworld/shelf-place-v3/seed2/checkpoint")  # trained, killed before its evaluation
     (runs / "adroit/door/seed1/checkpoint").mkdir(parents=True)
     (runs / "adroit/door/seed1/checkpoint/meta.json").write_text("{\"progress\": ")  # cut short
     hold = ("import sys, time; from colaflow.training.run_folder import RunFolderLock; "
@@ -380,5 +381,6 @@ def test_report_says_what_each_missing_runs_folder_holds_and_the_time_they_need(
     assert rows[("adroit/door", "0")] == f"running (pid {holders[0].pid}), no checkpoint yet"
     assert rows[("metaworld/hammer-v3", "0")] == "started, no checkpoint: a rerun starts it over"
     assert rows[("adroit/door", "1")].endswith("unreadable (Expecting value: line 1 column 14 (char 13)): a rerun refuses it")
+    assert rows[("metaworld/shelf-place-v3", "2")] == "stopped after training: a rerun evaluates its checkpoint"
     assert rows[("metaworld/assembly-v3", "2")] == "not started" and len(rows) == 15
     assert "colaflow_nowrist: 15 x 20 min = 5.0 h." in md

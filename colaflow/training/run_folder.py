@@ -117,6 +117,8 @@ def run_folder_state(folder: str | Path) -> str:
         at, step = int(progress.get("stage_index", 0)), int(progress.get("step", 0))
     except (OSError, ValueError, AttributeError, TypeError) as err:
         return f"{running + '; ' if running else ''}{meta} unreadable ({err}): a rerun refuses it"
-    where = ("training complete, not evaluated" if at >= len(stages) else
-             f"checkpoint at stage {stages[at]!r} ({at + 1} of {len(stages)}) step {step}")
+    if at >= len(stages):
+        return f"{running}; training complete, evaluating" if running else \
+            "stopped after training: a rerun evaluates its checkpoint"
+    where = f"checkpoint at stage {stages[at]!r} ({at + 1} of {len(stages)}) step {step}"
     return f"{running}; {where}" if running else f"stopped, {where}: a rerun resumes it"
