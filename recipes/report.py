@@ -8,7 +8,7 @@ Each argument is a results.json, a folder holding one, or a sweep folder (every 
 it is read). Runs of one method and task with different training seeds are averaged (mean ± std
 over seeds). The suite groups (Adroit; MetaWorld easy / medium / hard / very hard) come from
 ``--suite`` or from the runs' own config (``suite=`` of the sweep). The runs a sweep expects come
-from its ``multirun.yaml`` and from suite x (method, seed) seen; the report says how many are
+from its launches (``launches/`` and ``multirun.yaml``) and from suite x (method, seed) seen; the report says how many are
 missing and marks itself PARTIAL when any are; each missing run's folder is read for what it holds
 (running now, the checkpoint a rerun resumes from, or not started) and the time the missing runs need
 is estimated from the finished runs' wall time. Writes ``report.md``, ``report.png`` (per task) and

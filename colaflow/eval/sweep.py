@@ -11,6 +11,7 @@ are missing.
 from __future__ import annotations
 
 import os
+from collections import Counter
 from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
@@ -172,7 +173,5 @@ def time_left(
     for d in docs:
         if (s := run_wall_s(d)) is not None:
             walls.setdefault(d["method"], []).append(s)
-    counts: dict[str, int] = {}
-    for method, _, _ in missing:
-        counts[method] = counts.get(method, 0) + 1
+    counts = Counter(method for method, _, _ in missing)
     return {m: (n, float(np.median(walls[m])) if m in walls else None) for m, n in counts.items()}

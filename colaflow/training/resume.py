@@ -19,6 +19,7 @@ from typing import Any
 from colaflow.config_tree import flatten, under
 from colaflow.errors import ColaflowError
 from colaflow.io.checkpoint import read_config, read_meta
+from colaflow.training.run_folder import checkpoint_position
 
 NOT_COMPARED = ("out", "threads", "eval", "hydra", "train.resume", "train.checkpoint_every", "train.log_every",
                 "train.curve", "data.dir", "data.overwrite", "data.max_attempts", "data.seed0", "data.episodes",
@@ -77,10 +78,8 @@ def check_resume(
         diffs.append(f"dataset fingerprint: {meta.get('dataset_fingerprint')!r} -> {dataset_fingerprint!r}")
     if diffs:
         raise ResumeError(f"{ckpt_dir} was trained by another run ({'; '.join(diffs)}); resuming would mix the two: {fresh}")
-    progress = meta.get("progress") or {}
-    stages = list(progress.get("stages", []))
-    at, step = int(progress.get("stage_index", 0)), int(progress.get("step", 0))
-    done = dict(progress.get("done_steps", {}))
+    stages, at, step = checkpoint_position(meta)
+    done = dict((meta.get("progress") or {}).get("done_steps", {}))
     old_steps, new_steps = stage_steps(old_cfg.get("train", {})), stage_steps(run_cfg.get("train", {}))
     notes = []
     for i, stage in enumerate(stages):

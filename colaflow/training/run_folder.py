@@ -97,6 +97,13 @@ def _live_holder(lock: Path) -> int | None:
     return pid
 
 
+def checkpoint_position(meta: dict) -> tuple[list[str], int, int]:
+    """A checkpoint's stages, the index of the stage it is in (``len(stages)``: training complete) and
+    the step inside that stage, from its ``meta.json`` (``progress``, as the trainer writes it)."""
+    progress = meta.get("progress") or {}
+    return list(progress.get("stages", [])), int(progress.get("stage_index", 0)), int(progress.get("step", 0))
+
+
 def run_folder_state(folder: str | Path) -> str:
     """Where an unfinished run folder stands, in words, for a sweep's report (reads only).
 
@@ -112,9 +119,7 @@ def run_folder_state(folder: str | Path) -> str:
             return f"{running}, no checkpoint yet"
         return "started, no checkpoint: a rerun starts it over" if folder.is_dir() else "not started"
     try:
-        progress = json.loads(meta.read_text()).get("progress") or {}
-        stages = list(progress.get("stages", []))
-        at, step = int(progress.get("stage_index", 0)), int(progress.get("step", 0))
+        stages, at, step = checkpoint_position(json.loads(meta.read_text()))
     except (OSError, ValueError, AttributeError, TypeError) as err:
         return f"{running + '; ' if running else ''}{meta} unreadable ({err}): a rerun refuses it"
     if at >= len(stages):
