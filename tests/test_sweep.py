@@ -22,6 +22,8 @@ from colaflow.eval.results import (
     SCHEMA_VERSION,
     common_runs,
     group_table,
+    incomplete_seeds,
+    paper_table,
     seed_group_stats,
     task_table,
 )
@@ -271,6 +273,27 @@ def test_group_table_is_the_mean_over_tasks_per_seed_then_over_seeds():
     assert stats["a"]["g1"] == (30.0, 10.0, 2) and stats["a"]["g2"] == (90.0, 0.0, 1)
     assert group_table(docs, {"g1": ["x", "y"], "g2": ["z"]}).splitlines()[2] == "| a | 30.0 ± 10.0 | 90.0 | 2 |"
 
+
+
+def test_a_seed_that_has_not_finished_every_task_is_left_out_of_the_means_and_named():
+    """A partial sweep: seed 1 finished only the easy task; averaging it as a suite mean would read 90 % for a
+    method whose complete seed scores 50 %."""
+    def doc(t, s, v):
+        return {"method": "fp", "task": t, "seed": s,
+                "aggregated": {"pc_success": v, "latency_ms_median": 1.0, "smoothness_mean": 0.1}}
+
+    docs = [doc("metaworld/a", 0, 80.0), doc("metaworld/b", 0, 20.0), doc("adroit/c", 0, 50.0),
+            doc("metaworld/a", 1, 90.0)]
+    assert incomplete_seeds(docs, {"metaworld/a", "metaworld/b", "adroit/c"}) == {1: (1, 3)}
+    table = paper_table(docs)
+    row = [c.strip() for c in table.splitlines()[2].strip("|").split("|")]
+    assert row[1:4] == ["50.0", "50.0", "50.0"] and row[-1] == "1"  # seed 0 only: (80 + 20) / 2, 50, 50
+    assert table.endswith("Left out of the means (PARTIAL seeds, not every task finished): fp seed 1 (1 of 3 tasks).")
+    groups = {"easy": ["metaworld/a"], "hard": ["metaworld/b"], "pair": ["metaworld/a", "metaworld/b"]}
+    stats = seed_group_stats(docs, groups)
+    assert stats["fp"]["easy"] == (85.0, 5.0, 2) and stats["fp"]["pair"] == (50.0, 0.0, 1)
+    assert group_table(docs, groups).endswith("fp seed 1 from pair (1 of 2 tasks).")
+    assert "Left out" not in paper_table(docs[:3]) and "Left out" not in group_table(docs[:3], groups)
 
 def test_task_table_shows_each_seed_and_the_policy_stage_epochs_and_training_time_each_method_had():
     def doc(m, s, v, summary):

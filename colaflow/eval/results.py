@@ -243,6 +243,20 @@ def common_runs(docs: list[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
     return [d for d in docs if done[(d["task"], d["seed"])] == methods]
 
 
+def incomplete_seeds(runs: list[Mapping[str, Any]], tasks: Sequence[str] | set[str]) -> dict[Any, tuple[int, int]]:
+    """``{seed: (tasks it finished, tasks the method has)}`` for the seeds of one method's ``runs`` that lack some
+    of the ``tasks`` another of its seeds finished: a mean over such a seed's tasks is a mean over other tasks,
+    so the seed averages (`paper_table`, `seed_group_stats`) leave it out and the report names it."""
+    tasks = set(tasks)
+    have: dict[Any, set[str]] = {}
+    for d in runs:
+        if d["task"] in tasks:
+            have.setdefault(d["seed"], set()).add(d["task"])
+    union = set().union(*have.values()) if have else set()
+    return {seed: (len(t), len(union)) for seed, t in sorted(have.items(), key=lambda kv: str(kv[0]))
+            if t != union}
+
+
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
     v = [x for x in values if x is not None]
     if not v:
@@ -275,8 +289,10 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
 
     Success per benchmark: for each training seed the mean success over that benchmark's tasks,
     then mean ± std (population) over seeds. Avg.: per seed the mean of the benchmark means, then
-    mean ± std. Δ columns are against ``baseline`` (— when it is absent). Avg. time: mean of the
-    per-run median chunk latency; smoothness: mean of the per-run mean score.
+    mean ± std. A seed missing a task the method has from another seed is left out of the means
+    that task belongs to (`incomplete_seeds`; a line below the table names it). Δ columns are
+    against ``baseline`` (— when it is absent). Avg. time: mean of the per-run median chunk
+    latency; smoothness: mean of the per-run mean score. Seeds: the seeds in Avg.
     """
     _check_unique(docs)
     if not docs:
@@ -284,23 +300,25 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
     present = {benchmark_of(d["task"]) for d in docs}
     suites = [s for s in BENCHMARK_NAMES if s in present] + sorted(present - set(BENCHMARK_NAMES))
     rows: dict[str, dict[str, Any]] = {}
+    left: dict[str, dict[Any, tuple[int, int]]] = {}
     for method in sorted({d["method"] for d in docs}):
         mine = [d for d in docs if d["method"] == method]
         seeds = sorted({d["seed"] for d in mine}, key=str)
+        left[method] = incomplete_seeds(mine, {d["task"] for d in mine})
         per_suite: dict[str, list[float]] = {s: [] for s in suites}
         avg: list[float] = []
         for seed in seeds:
             means = []
             for s in suites:
-                vals = [
-                    d["aggregated"]["pc_success"]
-                    for d in mine
-                    if d["seed"] == seed and benchmark_of(d["task"]) == s
-                ]
+                in_suite = [d for d in mine if benchmark_of(d["task"]) == s]
+                if seed in incomplete_seeds(in_suite, {d["task"] for d in in_suite}):
+                    continue
+                vals = [d["aggregated"]["pc_success"] for d in in_suite if d["seed"] == seed]
                 if vals:
                     per_suite[s].append(float(np.mean(vals)))
                     means.append(float(np.mean(vals)))
-            avg.append(float(np.mean(means)))
+            if seed not in left[method]:
+                avg.append(float(np.mean(means)))
         lat = [d["aggregated"]["latency_ms_median"] for d in mine]
         smooth = [d["aggregated"]["smoothness_mean"] for d in mine]
         rows[method] = {
@@ -308,7 +326,7 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
             "avg": (_mean_std(avg), len(avg)),
             "time": _mean_std(lat)[0],
             "smooth": _mean_std(smooth)[0],
-            "n_seeds": len(seeds),
+            "n_seeds": len(avg),
         }
     base = rows.get(baseline)
     header = [
@@ -345,7 +363,9 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
             str(r["n_seeds"]),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    parts = [f"{m} seed {seed} ({k} of {n} tasks)" for m, seeds in left.items() for seed, (k, n) in seeds.items()]
+    note = f"Left out of the means (PARTIAL seeds, not every task finished): {', '.join(parts)}." if parts else ""
+    return "\n".join(lines) + (f"\n\n{note}" if note else "")
 
 
 # --- suite groups (Adroit; MetaWorld easy / medium / hard / very hard as DP3 groups them) ----------
@@ -362,16 +382,19 @@ def seed_group_stats(
     docs: list[Mapping[str, Any]], groups: Mapping[str, Sequence[str]], metric: str = "pc_success"
 ) -> dict[str, dict[str, tuple[float | None, float | None, int]]]:
     """``{method: {group: (mean, std, n_seeds)}}``: per training seed the mean of ``metric`` over the
-    group's tasks that seed has, then mean ± std (population) over seeds, as `paper_table` does."""
+    group's tasks, then mean ± std (population) over seeds, as `paper_table` does; a seed missing one of
+    the group's tasks that another seed of the method finished is left out (`incomplete_seeds`)."""
     _check_unique(docs)
     out: dict[str, dict[str, tuple[float | None, float | None, int]]] = {}
     for method in sorted({d["method"] for d in docs}):
         out[method] = {}
+        mine = [d for d in docs if d["method"] == method]
         for group, tasks in groups.items():
+            skip = incomplete_seeds(mine, tasks)
             by_seed: dict[Any, list[float]] = {}
-            for d in docs:
+            for d in mine:
                 v = d["aggregated"].get(metric)
-                if d["method"] == method and d["task"] in set(tasks) and v is not None:
+                if d["task"] in set(tasks) and d["seed"] not in skip and v is not None:
                     by_seed.setdefault(d["seed"], []).append(float(v))
             means = [float(np.mean(v)) for _, v in sorted(by_seed.items(), key=lambda kv: str(kv[0]))]
             out[method][group] = (*_mean_std(means), len(means))
@@ -382,15 +405,21 @@ def group_table(
     docs: list[Mapping[str, Any]], groups: Mapping[str, Sequence[str]], metric: str = "pc_success",
     spec: str = ".1f",
 ) -> str:
-    """Markdown table: one row per method, one column per suite group (mean ± std over seeds)."""
+    """Markdown table: one row per method, one column per suite group (mean ± std over seeds); a line below
+    names the seeds a group's mean left out (`incomplete_seeds`)."""
     stats = seed_group_stats(docs, groups, metric)
     header = ["Method", *[f"{GROUP_NAMES.get(g, g)} ({len(t)})" for g, t in groups.items()], "Seeds"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    skipped = []
     for method, row in stats.items():
-        seeds = len({d["seed"] for d in docs if d["method"] == method})
+        mine = [d for d in docs if d["method"] == method]
+        seeds = len({d["seed"] for d in mine})
         cells = [_pm(m, s, n, spec) for m, s, n in row.values()]
         lines.append("| " + " | ".join([method, *cells, str(seeds)]) + " |")
-    return "\n".join(lines)
+        skipped += [f"{method} seed {seed} from {GROUP_NAMES.get(g, g)} ({k} of {n} tasks)"
+                    for g, tasks in groups.items() for seed, (k, n) in incomplete_seeds(mine, tasks).items()]
+    note = f"Left out (PARTIAL seeds, not every task of the group finished): {', '.join(skipped)}." if skipped else ""
+    return "\n".join(lines) + (f"\n\n{note}" if note else "")
 
 
 def task_table(docs: list[Mapping[str, Any]], group_of: Mapping[str, str] | None = None) -> str:
