@@ -284,10 +284,12 @@ def test_a_seed_that_has_not_finished_every_task_is_left_out_of_the_means_and_na
 
     docs = [doc("metaworld/a", 0, 80.0), doc("metaworld/b", 0, 20.0), doc("adroit/c", 0, 50.0),
             doc("metaworld/a", 1, 90.0)]
+    docs[3]["aggregated"]["latency_ms_median"] = 9.0  # not in the time column either
     assert incomplete_seeds(docs, {"metaworld/a", "metaworld/b", "adroit/c"}) == {1: (1, 3)}
     table = paper_table(docs)
     row = [c.strip() for c in table.splitlines()[2].strip("|").split("|")]
     assert row[1:4] == ["50.0", "50.0", "50.0"] and row[-1] == "1"  # seed 0 only: (80 + 20) / 2, 50, 50
+    assert row[5] == "1.0"
     assert table.endswith("Left out of the means (PARTIAL seeds, not every task finished): fp seed 1 (1 of 3 tasks).")
     groups = {"easy": ["metaworld/a"], "hard": ["metaworld/b"], "pair": ["metaworld/a", "metaworld/b"]}
     stats = seed_group_stats(docs, groups)

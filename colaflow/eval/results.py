@@ -292,7 +292,7 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
     mean ± std. A seed missing a task the method has from another seed is left out of the means
     that task belongs to (`incomplete_seeds`; a line below the table names it). Δ columns are
     against ``baseline`` (— when it is absent). Avg. time: mean of the per-run median chunk
-    latency; smoothness: mean of the per-run mean score. Seeds: the seeds in Avg.
+    latency; smoothness: mean of the per-run mean score (both over the seeds in Avg.). Seeds: the seeds in Avg.
     """
     _check_unique(docs)
     if not docs:
@@ -319,8 +319,9 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
                     means.append(float(np.mean(vals)))
             if seed not in left[method]:
                 avg.append(float(np.mean(means)))
-        lat = [d["aggregated"]["latency_ms_median"] for d in mine]
-        smooth = [d["aggregated"]["smoothness_mean"] for d in mine]
+        counted = [d for d in mine if d["seed"] not in left[method]]
+        lat = [d["aggregated"]["latency_ms_median"] for d in counted]
+        smooth = [d["aggregated"]["smoothness_mean"] for d in counted]
         rows[method] = {
             "suites": {s: (_mean_std(per_suite[s]), len(per_suite[s])) for s in suites},
             "avg": (_mean_std(avg), len(avg)),
