@@ -274,7 +274,6 @@ def test_group_table_is_the_mean_over_tasks_per_seed_then_over_seeds():
     assert group_table(docs, {"g1": ["x", "y"], "g2": ["z"]}).splitlines()[2] == "| a | 30.0 ± 10.0 | 90.0 | 2 |"
 
 
-
 def test_a_seed_that_has_not_finished_every_task_is_left_out_of_the_means_and_named():
     """A partial sweep: seed 1 finished only the easy task; averaging it as a suite mean would read 90 % for a
     method whose complete seed scores 50 %."""
@@ -296,6 +295,7 @@ def test_a_seed_that_has_not_finished_every_task_is_left_out_of_the_means_and_na
     assert stats["fp"]["easy"] == (85.0, 5.0, 2) and stats["fp"]["pair"] == (50.0, 0.0, 1)
     assert group_table(docs, groups).endswith("fp seed 1 from pair (1 of 2 tasks).")
     assert "Left out" not in paper_table(docs[:3]) and "Left out" not in group_table(docs[:3], groups)
+
 
 def test_task_table_shows_each_seed_and_the_policy_stage_epochs_and_training_time_each_method_had():
     def doc(m, s, v, summary):

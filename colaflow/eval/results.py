@@ -243,14 +243,17 @@ def common_runs(docs: list[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
     return [d for d in docs if done[(d["task"], d["seed"])] == methods]
 
 
-def incomplete_seeds(runs: list[Mapping[str, Any]], tasks: Sequence[str] | set[str]) -> dict[Any, tuple[int, int]]:
+def incomplete_seeds(
+    runs: list[Mapping[str, Any]], tasks: Sequence[str] | set[str] | None = None
+) -> dict[Any, tuple[int, int]]:
     """``{seed: (tasks it finished, tasks the method has)}`` for the seeds of one method's ``runs`` that lack some
-    of the ``tasks`` another of its seeds finished: a mean over such a seed's tasks is a mean over other tasks,
-    so the seed averages (`paper_table`, `seed_group_stats`) leave it out and the report names it."""
-    tasks = set(tasks)
+    of the ``tasks`` (default: all of theirs) another of its seeds finished: a mean over such a seed's tasks is a
+    mean over other tasks, so the seed averages (`paper_table`, `seed_group_stats`) leave it out and the report
+    names it."""
+    wanted = None if tasks is None else set(tasks)
     have: dict[Any, set[str]] = {}
     for d in runs:
-        if d["task"] in tasks:
+        if wanted is None or d["task"] in wanted:
             have.setdefault(d["seed"], set()).add(d["task"])
     union = set().union(*have.values()) if have else set()
     return {seed: (len(t), len(union)) for seed, t in sorted(have.items(), key=lambda kv: str(kv[0]))
@@ -304,16 +307,17 @@ def paper_table(docs: list[Mapping[str, Any]], baseline: str = "dp3") -> str:
     for method in sorted({d["method"] for d in docs}):
         mine = [d for d in docs if d["method"] == method]
         seeds = sorted({d["seed"] for d in mine}, key=str)
-        left[method] = incomplete_seeds(mine, {d["task"] for d in mine})
+        left[method] = incomplete_seeds(mine)
+        in_suite = {s: [d for d in mine if benchmark_of(d["task"]) == s] for s in suites}
+        skip = {s: incomplete_seeds(in_suite[s]) for s in suites}
         per_suite: dict[str, list[float]] = {s: [] for s in suites}
         avg: list[float] = []
         for seed in seeds:
             means = []
             for s in suites:
-                in_suite = [d for d in mine if benchmark_of(d["task"]) == s]
-                if seed in incomplete_seeds(in_suite, {d["task"] for d in in_suite}):
+                if seed in skip[s]:
                     continue
-                vals = [d["aggregated"]["pc_success"] for d in in_suite if d["seed"] == seed]
+                vals = [d["aggregated"]["pc_success"] for d in in_suite[s] if d["seed"] == seed]
                 if vals:
                     per_suite[s].append(float(np.mean(vals)))
                     means.append(float(np.mean(vals)))
@@ -391,11 +395,11 @@ def seed_group_stats(
         out[method] = {}
         mine = [d for d in docs if d["method"] == method]
         for group, tasks in groups.items():
-            skip = incomplete_seeds(mine, tasks)
+            wanted, skip = set(tasks), incomplete_seeds(mine, tasks)
             by_seed: dict[Any, list[float]] = {}
             for d in mine:
                 v = d["aggregated"].get(metric)
-                if d["task"] in set(tasks) and d["seed"] not in skip and v is not None:
+                if d["task"] in wanted and d["seed"] not in skip and v is not None:
                     by_seed.setdefault(d["seed"], []).append(float(v))
             means = [float(np.mean(v)) for _, v in sorted(by_seed.items(), key=lambda kv: str(kv[0]))]
             out[method][group] = (*_mean_std(means), len(means))
