@@ -11,7 +11,8 @@ from colaflow.policies.executor import ChunkExecutor
 
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
-                device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None):
+                device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None,
+                sampler: str | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
 
     ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
@@ -31,6 +32,11 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
 
     ``replan_every`` replaces the checkpoint's ``n_action_steps`` (actions of each chunk executed before
     the next chunk is predicted; 1 to the chunk's horizon).
+
+    ``sample_steps`` (latent-flow methods) replaces the checkpoint's number of flow evaluations per chunk and
+    ``sampler`` how steps > 1 are taken (``euler``: integrate the learned velocity; ``consistency``: predict the
+    end point and re-noise). One step of a flow-matching field returns about the conditional mean latent;
+    Euler steps draw a sample of the learned distribution (docs/flow_diagnosis.md, "Euler steps").
     """
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
@@ -42,6 +48,10 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
             raise ValueError(f"method {meta['method']!r} has no noise_scale option (only the latent-flow methods "
                              "scale their base noise); leave noise_scale unset")
         method.config.noise_scale = float(noise_scale)  # ConsistencyFlowSample refuses a negative one
+    if sample_steps is not None and int(sample_steps) < 1:
+        raise ValueError(f"sample_steps={sample_steps} must be >= 1 (flow evaluations per chunk)")
+    if sampler is not None:
+        _set_sampler(method, meta["method"], sampler)
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     dev = resolve_device(device)
     if dev.type != "cpu":
@@ -60,6 +70,17 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     if clip.bounded:
         chunk = with_action_clip(chunk, clip)
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=steps)
+
+
+def _set_sampler(method, method_id: str, sampler: str) -> None:
+    """Make a latent-flow method take its steps > 1 with ``sampler`` (the flow reads it at sampling time)."""
+    flow = getattr(method, "flow", None)
+    if not hasattr(flow, "SAMPLERS"):
+        raise ValueError(f"method {method_id!r} has no sampler option (only the latent-flow methods have one); "
+                         "leave sampler unset")
+    if sampler not in flow.SAMPLERS:
+        raise ValueError(f"sampler={sampler!r} must be one of {flow.SAMPLERS}")
+    flow.sampler = method.config.sampler = sampler
 
 
 def check_cloud_crop(checkpoint_dir: str | Path, meta: dict, method, env) -> None:

@@ -157,6 +157,10 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     det = variant("noise0", 2, noise_scale=0.0)
     assert det["method"] == "colaflow_nowrist+noise0" and det["config"]["method"]["noise_scale"] == 0.0
     assert (tmp_path / "noise0" / "results.json").exists()
+    # three Euler steps of the flow: labelled apart and recorded
+    euler = variant("euler3", 1, sample_steps=3, sampler="euler")
+    assert euler["method"] == "colaflow_nowrist+euler3"
+    assert euler["config"]["method"]["sample_steps"] == 3 and euler["config"]["method"]["sampler"] == "euler"
     # executing 4 actions per chunk: twice the chunk calls, labelled and recorded
     short = variant("replan4", 1, replan_every=4)
     assert short["method"] == "colaflow_nowrist+replan4" and short["config"]["env"]["n_action_steps"] == 4

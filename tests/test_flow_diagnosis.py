@@ -4,8 +4,10 @@ wall-clock budget, learning-curve probe): known answers and real training on sma
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from conftest import load_script
@@ -348,6 +350,23 @@ def test_failure_modes_split_missed_grasps_from_lost_objects_and_outer_placement
     assert s["closest_cm_success"] == 0.6 and s["closest_cm_failure"] == 2.0
 
 
+def test_failure_modes_trace_plays_the_expert_and_the_policy_on_one_seed(tiny_checkpoint):
+    import colaflow
+
+    tool = load_script("benchmarks/failure_modes.py")
+    kwargs = {k: v for k, v in colaflow.policy_env_kwargs(tiny_checkpoint).items() if k != "task"}
+    kwargs["episode_len"] = 40
+    states, actions, ok = tool.rollout(None, "metaworld/door-open-v3", 3, kwargs)
+    assert states.shape[0] == actions.shape[0] + 1 == 41 and actions.shape[1] == 4
+    again, _, _ = tool.rollout(None, "metaworld/door-open-v3", 3, kwargs)
+    assert np.array_equal(states, again)  # a seeded episode: the expert's trace is reproducible
+    assert states[-1, 2] != states[0, 2]  # the hand moved
+    lines = tool.trace(states, actions, (5, 8))
+    assert len(lines) == 3 and lines[0].startswith("t   5  hand z") and f"{actions[5, 2]:+.2f}" in lines[0]
+    p_states, p_actions, _ = tool.rollout(str(tiny_checkpoint), "metaworld/door-open-v3", 3, kwargs, sample_steps=2)
+    assert p_actions.shape == actions.shape and np.isfinite(p_actions).all() and np.abs(p_actions).max() <= 1.0
+
+
 def test_learning_curves_merge_methods_from_several_sweep_folders(tmp_path, monkeypatch, capsys):
     """Two sweep folders (e.g. a re-run method beside the baselines' sweep) give one figure per task with
     a line per method, and a table row per method with its seeds' probe points and final success."""
@@ -457,3 +476,29 @@ def test_the_closed_loop_oracle_reads_the_experts_chunk_from_the_state_the_execu
     assert tool.closed_loop_replay(env, shadow, expert, seed, envs.success_mode(task), len(demo))
     env.close()
     shadow.close()
+
+
+def test_sampler_steps_reevaluates_each_run_once_with_euler_steps_and_tabulates_them(tiny_checkpoint, tmp_path):
+    import shutil
+
+    from colaflow.eval.config import EvalConfig
+    from colaflow.eval.recipe import evaluate_checkpoint
+
+    tool = load_script("benchmarks/sampler_steps.py")
+    run = tmp_path / "sweep" / "colaflow_nowrist" / "metaworld" / "door-open-v3" / "seed0"
+    shutil.copytree(tiny_checkpoint, run / "checkpoint")
+    own = evaluate_checkpoint(run / "checkpoint", EvalConfig(episodes=1, latency_calls=3, progress=False, plots=False),
+                              out_dir=run, verbose=False)
+    assert tool.latent_flow_runs([tmp_path / "sweep"]) == [run]  # eval_* folders and runs without checkpoints are not runs
+    text = tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--out", str(tmp_path / "t.md")])
+    euler = json.loads((run / "eval_euler3" / "results.json").read_text())
+    assert euler["method"] == "colaflow_nowrist+euler3" and euler["config"]["method"]["sampler"] == "euler"
+    assert euler["settings"]["seeds"] == own["settings"]["seeds"]  # the run's own episodes
+    one = f"{own['aggregated']['pc_success']:.0f} % / {own['aggregated']['smoothness_mean']:.4f}"
+    assert f"| metaworld/door-open-v3 | colaflow_nowrist | 0 | {one}" in text  # 1 step: the run's own evaluation
+    assert "3 steps vs 1:" in text and (tmp_path / "t.md").read_text().strip() == text.strip()
+    stamp = (run / "eval_euler3" / "results.json").stat().st_mtime_ns
+    tool.main([str(tmp_path / "sweep"), "--steps", "1", "3"])
+    assert (run / "eval_euler3" / "results.json").stat().st_mtime_ns == stamp  # finished evaluation reused
+    with pytest.raises(SystemExit, match="include 1"):
+        tool.main([str(tmp_path / "sweep"), "--steps", "2", "3"])

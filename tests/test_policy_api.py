@@ -55,6 +55,28 @@ def test_sample_steps_reaches_the_flow_sampler(tiny_checkpoint):
     assert len(samplers) == 1 and samplers[0].steps == 3
 
 
+def test_sampler_reaches_the_flow_and_only_changes_multi_step_chunks(tiny_checkpoint):
+    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
+    env = envs.make_env(**kwargs, episode_len=4)
+    env.set_seed(0)
+    obs = env.reset()
+    env.close()
+
+    def chunk(**options):
+        policy = colaflow.load_policy(tiny_checkpoint, seed=3, **options)
+        with torch.no_grad():
+            return policy.chunk_policy(obs.unsqueeze(0).copy()).get(keys.ACTION_CHUNK)
+
+    # one step is f(0, z0) for both samplers; with 3 steps Euler integrates the velocity instead of re-noising
+    assert torch.equal(chunk(sample_steps=1, sampler="euler"), chunk(sample_steps=1, sampler="consistency"))
+    euler, renoise = chunk(sample_steps=3, sampler="euler"), chunk(sample_steps=3, sampler="consistency")
+    assert torch.isfinite(euler).all() and not torch.allclose(euler, renoise)
+    with pytest.raises(ValueError, match="sampler='heun' must be one of"):
+        colaflow.load_policy(tiny_checkpoint, sampler="heun")
+    with pytest.raises(ValueError, match="sample_steps=0 must be >= 1"):
+        colaflow.load_policy(tiny_checkpoint, sample_steps=0)
+
+
 def test_noise_scale_zero_makes_the_chunk_a_function_of_the_observation(tiny_checkpoint):
     kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
     env = envs.make_env(**kwargs, episode_len=4)

@@ -36,10 +36,12 @@ def global_camera(task: str) -> str | None:
 
 
 def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, noise_scale: float | None = None,
-                       replan_every: int | None = None) -> Any:
+                       replan_every: int | None = None, sample_steps: int | None = None,
+                       sampler: str | None = None) -> Any:
     from colaflow.api import load_policy
 
-    return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale, replan_every=replan_every)
+    return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale, replan_every=replan_every,
+                       sample_steps=sample_steps, sampler=sampler)
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -167,6 +169,8 @@ def evaluate_checkpoint(
     device: str | None = None,
     noise_scale: float | None = None,
     replan_every: int | None = None,
+    sample_steps: int | None = None,
+    sampler: str | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
@@ -175,7 +179,9 @@ def evaluate_checkpoint(
     scale of the base noise (recorded in the results' ``config.method``; the method is then labelled
     ``<method>+noise<scale>``, so a report keeps it apart from the checkpoint's own sampling);
     ``replan_every`` replaces its ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``,
-    the method labelled ``<method>+replan<n>``)."""
+    the method labelled ``<method>+replan<n>``); ``sample_steps`` and ``sampler`` replace a latent-flow
+    checkpoint's flow evaluations per chunk and how they are taken (recorded in ``config.method``, the method
+    labelled ``+euler10``, ``+steps10`` without a sampler, ``+euler`` with the checkpoint's steps)."""
     from colaflow.api import policy_env_kwargs
     from colaflow.io.checkpoint import read_config, read_meta
 
@@ -196,11 +202,20 @@ def evaluate_checkpoint(
         _checkpoint_policy(ckpt, None, replan_every=replan_every)  # an interval outside the chunk fails here, once
         cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
         label += f"+replan{int(replan_every)}"
+    if sample_steps is not None or sampler is not None:
+        _checkpoint_policy(ckpt, None, sample_steps=sample_steps, sampler=sampler)  # a method without them fails here
+        method_cfg = dict(cfg.get("method", {}))
+        if sample_steps is not None:
+            method_cfg["sample_steps"] = int(sample_steps)
+        if sampler is not None:
+            method_cfg["sampler"] = sampler
+        cfg = {**cfg, "method": method_cfg}
+        label += f"+{sampler or 'steps'}{'' if sample_steps is None else int(sample_steps)}"
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,
         policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, noise_scale=noise_scale,
-                                         replan_every=replan_every),
+                                         replan_every=replan_every, sample_steps=sample_steps, sampler=sampler),
         method=label,
         seed=cfg.get("seed"),
         checkpoint=ckpt,

@@ -14,6 +14,8 @@ threads: 1                 # torch intra-op threads, fixed for rollouts and late
 logger: csv                # csv | tensorboard | wandb (offline) | none; aggregated metrics under <out_dir>/logs
 device: auto               # auto | cpu | cuda: where the policy computes (auto: CUDA if torch sees a GPU)
 noise_scale: null          # latent-flow methods: base-noise scale at inference (0: deterministic); null: the checkpoint's
+sample_steps: null         # latent-flow methods: flow evaluations per chunk; null: the checkpoint's (1)
+sampler: null              # euler | consistency: how sample_steps > 1 are taken; null: the checkpoint's
 replan_every: null         # actions of each chunk executed before replanning (1-16); null: the checkpoint's n_action_steps (8)
 out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
 

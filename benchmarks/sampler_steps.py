@@ -1,0 +1,126 @@
+"""Success, smoothness and latency of latent-flow checkpoints by the number of Euler steps of their sampler.
+
+    python benchmarks/sampler_steps.py SWEEP [SWEEP ...] [--steps 1 2 4 10] [--episodes 50] [--out FILE.md]
+
+Every ``results.json`` below the given folders that belongs to a latent-flow run (its checkpoint beside it)
+is re-evaluated with ``sample_steps=N sampler=euler`` for each ``N`` of ``--steps`` but 1, on the same seeded
+episodes as its own evaluation (``recipes/evaluate.py checkpoint=... sample_steps=N sampler=euler``, into
+``<run>/eval_euler<N>/``); ``N = 1`` is the run's own evaluation (one step is the same for every sampler).
+A folder that already holds a finished evaluation with the same settings is reused, so an interrupted
+benchmark continues where it stopped. The table gives, per run, success and smoothness at each step count,
+and below it the mean over runs and the seed-paired change against one step (the chunk latency of each step
+count: ``benchmarks/benchmark_latency.py --methods colaflow_nowrist colaflow_nowrist:sample_steps=4,sampler=euler``,
+timed in one process; an evaluation's own latency shares the machine with its rollouts).
+Why: one step of a flow-matching field returns about the conditional mean latent, which washes out
+demonstrations whose timing the observation does not fix; Euler steps draw a sample (docs/flow_diagnosis.md,
+"Euler steps: the one-step sampler returns the mean").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def latent_flow_runs(folders: list[Path]) -> list[Path]:
+    """Run folders (``results.json`` + ``checkpoint/``) below ``folders`` whose method samples a latent flow."""
+    runs = []
+    for folder in folders:
+        for res in sorted(folder.rglob("results.json")):
+            run = res.parent
+            if run.name.startswith("eval") or not (run / "checkpoint" / "meta.json").is_file():
+                continue  # an evaluation's own folder, or a run without its checkpoint
+            method = json.loads(res.read_text()).get("config", {}).get("method", {})
+            if "sampler" in method or str(method.get("id", "")).startswith(("colaflow", "vqflow")):
+                runs.append(run)
+    return runs
+
+
+def evaluate_steps(run: Path, steps: int, episodes: int) -> dict:
+    """``run``'s checkpoint with ``steps`` Euler steps (its own results for 1 step); reused when finished."""
+    own = json.loads((run / "results.json").read_text())
+    if steps == 1:
+        return own
+    seeds = list(own["settings"]["seeds"])[:episodes]
+    out = run / f"eval_euler{steps}"
+    done = out / "results.json"
+    if done.is_file():
+        doc = json.loads(done.read_text())
+        if doc["settings"].get("seeds") == seeds:
+            return doc
+    from colaflow.eval.config import EvalConfig
+    from colaflow.eval.recipe import evaluate_checkpoint
+
+    settings = EvalConfig(episodes=len(seeds), seed0=int(seeds[0]), num_envs=1, progress=False, plots=False)
+    return evaluate_checkpoint(run / "checkpoint", settings, out_dir=out, sample_steps=steps, sampler="euler",
+                               verbose=False)
+
+
+def row_values(doc: dict) -> tuple[float, float]:
+    a = doc["aggregated"]
+    return float(a["pc_success"]), float(a["smoothness_mean"])
+
+
+def table(rows: list[tuple[str, str, int, dict[int, tuple[float, float]]]], steps: list[int]) -> str:
+    """Markdown: one line per run, then the means and the paired change against one step."""
+    head = "| task | method | seed | " + " | ".join(f"{n} step{'s' * (n > 1)}: success / smoothness"
+                                                   for n in steps) + " |"
+    lines = [head, "|---|---|---:|" + "---:|" * len(steps)]
+    for task, method, seed, vals in rows:
+        cells = [f"{vals[n][0]:.0f} % / {vals[n][1]:.4f}" for n in steps]
+        lines.append(f"| {task} | {method} | {seed} | " + " | ".join(cells) + " |")
+    succ = {n: np.array([v[n][0] for *_, v in rows]) for n in steps}
+    lines.append(f"| **mean over {len(rows)} runs** | | | " + " | ".join(
+        f"**{succ[n].mean():.1f} %** / {np.mean([v[n][1] for *_, v in rows]):.4f}" for n in steps) + " |")
+    base = succ[steps[0]]
+    diffs = []
+    for n in steps[1:]:
+        d = succ[n] - base
+        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+        diffs.append(f"{n} steps vs {steps[0]}: {d.mean():+.1f} points (s.e. {se:.1f}; "
+                     f"{int((d > 0).sum())} up / {int((d == 0).sum())} level / {int((d < 0).sum())} down)")
+    return "\n".join(lines) + "\n\nPaired change in success: " + "; ".join(diffs) + "."
+
+
+def main(argv: list[str] | None = None) -> str:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("folders", nargs="+", type=Path, help="sweep or run folders holding results.json")
+    p.add_argument("--steps", nargs="+", type=int, default=[1, 2, 4, 10])
+    p.add_argument("--episodes", type=int, default=None, help="default: each run's own episode count")
+    p.add_argument("--out", type=Path, default=None, help="markdown file for the table")
+    args = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(1)
+    steps = sorted(set(args.steps))
+    if steps[0] != 1 or any(n < 1 for n in steps):
+        raise SystemExit(f"--steps {args.steps}: include 1 (the runs' own evaluation, the baseline) and only counts >= 1")
+    runs = latent_flow_runs(args.folders)
+    if not runs:
+        raise SystemExit(f"no latent-flow run (results.json with checkpoint/) below {[str(f) for f in args.folders]}; "
+                         "pass the folders a sweep or the main job wrote")
+    rows = []
+    for run in runs:
+        own = json.loads((run / "results.json").read_text())
+        episodes = args.episodes or int(own["n_episodes"])
+        vals = {n: row_values(evaluate_steps(run, n, episodes)) for n in steps}
+        rows.append((own["task"], own["method"], int(own["seed"]), vals))
+        print(f"{own['task']} seed {own['seed']}: " + ", ".join(f"{n}: {vals[n][0]:.0f} %" for n in steps), flush=True)
+    cmd = "python benchmarks/sampler_steps.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = (f"Euler steps of the latent flow's sampler, on each run's own evaluation episodes. Command: `{cmd}`\n\n"
+            + table(rows, steps))
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    return text
+
+
+if __name__ == "__main__":
+    main()
