@@ -55,17 +55,27 @@ def test_sample_steps_reaches_the_flow_sampler(tiny_checkpoint):
     assert len(samplers) == 1 and samplers[0].steps == 3
 
 
-def test_sampler_reaches_the_flow_and_only_changes_multi_step_chunks(tiny_checkpoint):
-    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
-    env = envs.make_env(**kwargs, episode_len=4)
+def reset_observation(checkpoint):
+    """A seeded reset of the checkpoint's env (its task, frames and modalities)."""
+    env = envs.make_env(**colaflow.policy_env_kwargs(checkpoint), episode_len=4)
     env.set_seed(0)
     obs = env.reset()
     env.close()
+    return obs
+
+
+def chunk_of(checkpoint, obs, **options):
+    """The chunk the loaded policy's chunk stage predicts for ``obs`` (``options``: ``load_policy``'s)."""
+    policy = colaflow.load_policy(checkpoint, **options)
+    with torch.no_grad():
+        return policy.chunk_policy(obs.unsqueeze(0).copy()).get(keys.ACTION_CHUNK)
+
+
+def test_sampler_reaches_the_flow_and_only_changes_multi_step_chunks(tiny_checkpoint):
+    obs = reset_observation(tiny_checkpoint)
 
     def chunk(**options):
-        policy = colaflow.load_policy(tiny_checkpoint, seed=3, **options)
-        with torch.no_grad():
-            return policy.chunk_policy(obs.unsqueeze(0).copy()).get(keys.ACTION_CHUNK)
+        return chunk_of(tiny_checkpoint, obs, seed=3, **options)
 
     # one step is f(0, z0) for both samplers; with 3 steps Euler integrates the velocity instead of re-noising
     assert torch.equal(chunk(sample_steps=1, sampler="euler"), chunk(sample_steps=1, sampler="consistency"))
@@ -78,19 +88,10 @@ def test_sampler_reaches_the_flow_and_only_changes_multi_step_chunks(tiny_checkp
 
 
 def test_noise_scale_zero_makes_the_chunk_a_function_of_the_observation(tiny_checkpoint):
-    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
-    env = envs.make_env(**kwargs, episode_len=4)
-    env.set_seed(0)
-    obs = env.reset()
-    env.close()
+    obs = reset_observation(tiny_checkpoint)
 
     def chunks(**options):
-        out = []
-        for seed in (1, 2):
-            policy = colaflow.load_policy(tiny_checkpoint, seed=seed, **options)
-            with torch.no_grad():
-                out.append(policy.chunk_policy(obs.unsqueeze(0).copy()).get(keys.ACTION_CHUNK))
-        return out
+        return [chunk_of(tiny_checkpoint, obs, seed=seed, **options) for seed in (1, 2)]
 
     a, b = chunks()
     assert not torch.allclose(a, b)  # the paper's sampler: another noise seed, another chunk
