@@ -41,9 +41,8 @@ def latent_flow_runs(folders: list[Path]) -> list[Path]:
     return runs
 
 
-def evaluate_steps(run: Path, steps: int, episodes: int) -> dict:
-    """``run``'s checkpoint with ``steps`` Euler steps (its own results for 1 step); reused when finished."""
-    own = json.loads((run / "results.json").read_text())
+def evaluate_steps(run: Path, own: dict, steps: int, episodes: int) -> dict:
+    """``run``'s checkpoint with ``steps`` Euler steps (``own``, its results, for 1 step); reused when finished."""
     if steps == 1:
         return own
     seeds = list(own["settings"]["seeds"])[:episodes]
@@ -109,7 +108,7 @@ def main(argv: list[str] | None = None) -> str:
     for run in runs:
         own = json.loads((run / "results.json").read_text())
         episodes = args.episodes or int(own["n_episodes"])
-        vals = {n: row_values(evaluate_steps(run, n, episodes)) for n in steps}
+        vals = {n: row_values(evaluate_steps(run, own, n, episodes)) for n in steps}
         rows.append((own["task"], own["method"], int(own["seed"]), vals))
         print(f"{own['task']} seed {own['seed']}: " + ", ".join(f"{n}: {vals[n][0]:.0f} %" for n in steps), flush=True)
     cmd = "python benchmarks/sampler_steps.py " + " ".join(argv if argv is not None else sys.argv[1:])

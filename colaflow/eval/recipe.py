@@ -194,16 +194,16 @@ def evaluate_checkpoint(
     if train_env.get("episode_len") is not None:  # None: the task's default
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
+    options = {"noise_scale": noise_scale, "replan_every": replan_every, "sample_steps": sample_steps, "sampler": sampler}
+    if any(v is not None for v in options.values()):  # a method without an option, or a bad value, fails here, once
+        _checkpoint_policy(ckpt, None, **options)
     if noise_scale is not None:
-        _checkpoint_policy(ckpt, None, noise_scale=noise_scale)  # a method without the option fails here, once
         cfg = {**cfg, "method": {**cfg.get("method", {}), "noise_scale": float(noise_scale)}}
     label = str(meta["method"]) + ("" if noise_scale is None else f"+noise{noise_scale:g}")
     if replan_every is not None:
-        _checkpoint_policy(ckpt, None, replan_every=replan_every)  # an interval outside the chunk fails here, once
         cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
         label += f"+replan{int(replan_every)}"
     if sample_steps is not None or sampler is not None:
-        _checkpoint_policy(ckpt, None, sample_steps=sample_steps, sampler=sampler)  # a method without them fails here
         method_cfg = dict(cfg.get("method", {}))
         if sample_steps is not None:
             method_cfg["sample_steps"] = int(sample_steps)
@@ -214,8 +214,7 @@ def evaluate_checkpoint(
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,
-        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, noise_scale=noise_scale,
-                                         replan_every=replan_every, sample_steps=sample_steps, sampler=sampler),
+        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, **options),
         method=label,
         seed=cfg.get("seed"),
         checkpoint=ckpt,
