@@ -1,11 +1,14 @@
 """Success, smoothness and latency of latent-flow checkpoints by the number of Euler steps of their sampler.
 
-    python benchmarks/sampler_steps.py SWEEP [SWEEP ...] [--steps 1 2 4 10] [--episodes 50] [--out FILE.md]
+    python benchmarks/sampler_steps.py SWEEP [SWEEP ...] [--steps 1 2 4 10] [--noise-scales 1 0.5] [--episodes 50] [--out FILE.md]
 
 Every ``results.json`` below the given folders that belongs to a latent-flow run (its checkpoint beside it)
 is re-evaluated with ``sample_steps=N sampler=euler`` for each ``N`` of ``--steps`` but 1, on the same seeded
 episodes as its own evaluation (``recipes/evaluate.py checkpoint=... sample_steps=N sampler=euler``, into
-``<run>/eval_euler<N>/``); ``N = 1`` is the run's own evaluation (one step is the same for every sampler).
+``<run>/eval_euler<N>/``); ``N = 1`` is the run's own evaluation (one step is the same for every sampler). ``--noise-scales`` adds, for
+each step count above 1, the base noise scaled by each value (the sampler's temperature: ``noise_scale=S``, into
+``<run>/eval_euler<N>_noise<S>/``): below 1 a sample is drawn nearer the middle of the learned distribution
+(one step from scaled noise stays near the mean: ``recipes/evaluate.py noise_scale=S``).
 A folder that already holds a finished evaluation with the same settings is reused, so an interrupted
 benchmark continues where it stopped. The table gives, per run, success and smoothness at each step count,
 and below it the mean over runs and the seed-paired change against one step (the chunk latency of each step
@@ -41,12 +44,18 @@ def latent_flow_runs(folders: list[Path]) -> list[Path]:
     return runs
 
 
-def evaluate_steps(run: Path, own: dict, steps: int, episodes: int) -> dict:
-    """``run``'s checkpoint with ``steps`` Euler steps (``own``, its results, for 1 step); reused when finished."""
-    if steps == 1:
+def variant_dir(steps: int, noise_scale: float) -> str:
+    """The evaluation folder of ``steps`` Euler steps from base noise scaled by ``noise_scale``."""
+    return f"eval_euler{steps}" + ("" if noise_scale == 1.0 else f"_noise{noise_scale:g}")
+
+
+def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale: float = 1.0) -> dict:
+    """``run``'s checkpoint with ``steps`` Euler steps from base noise scaled by ``noise_scale`` (``own``, its
+    results, for 1 step at scale 1); reused when finished."""
+    if steps == 1 and noise_scale == 1.0:
         return own
     seeds = list(own["settings"]["seeds"])[:episodes]
-    out = run / f"eval_euler{steps}"
+    out = run / variant_dir(steps, noise_scale)
     done = out / "results.json"
     if done.is_file():
         doc = json.loads(done.read_text())
@@ -57,7 +66,7 @@ def evaluate_steps(run: Path, own: dict, steps: int, episodes: int) -> dict:
 
     settings = EvalConfig(episodes=len(seeds), seed0=int(seeds[0]), num_envs=1, progress=False, plots=False)
     return evaluate_checkpoint(run / "checkpoint", settings, out_dir=out, sample_steps=steps, sampler="euler",
-                               verbose=False)
+                               noise_scale=None if noise_scale == 1.0 else noise_scale, verbose=False)
 
 
 def row_values(doc: dict) -> tuple[float, float]:
@@ -65,23 +74,30 @@ def row_values(doc: dict) -> tuple[float, float]:
     return float(a["pc_success"]), float(a["smoothness_mean"])
 
 
-def table(rows: list[tuple[str, str, int, dict[int, tuple[float, float]]]], steps: list[int]) -> str:
-    """Markdown: one line per run, then the means and the paired change against one step."""
-    head = "| task | method | seed | " + " | ".join(f"{n} step{'s' * (n > 1)}: success / smoothness"
-                                                   for n in steps) + " |"
-    lines = [head, "|---|---|---:|" + "---:|" * len(steps)]
+Variant = tuple[int, float]  # (Euler steps, base-noise scale)
+
+
+def variant_name(v: Variant) -> str:
+    n, scale = v
+    return f"{n} step{'s' * (n > 1)}" + ("" if scale == 1.0 else f", noise {scale:g}")
+
+
+def table(rows: list[tuple[str, str, int, dict[Variant, tuple[float, float]]]], variants: list[Variant]) -> str:
+    """Markdown: one line per run, then the means and the paired change against the first variant."""
+    head = "| task | method | seed | " + " | ".join(f"{variant_name(v)}: success / smoothness" for v in variants) + " |"
+    lines = [head, "|---|---|---:|" + "---:|" * len(variants)]
     for task, method, seed, vals in rows:
-        cells = [f"{vals[n][0]:.0f} % / {vals[n][1]:.4f}" for n in steps]
+        cells = [f"{vals[v][0]:.0f} % / {vals[v][1]:.4f}" for v in variants]
         lines.append(f"| {task} | {method} | {seed} | " + " | ".join(cells) + " |")
-    succ = {n: np.array([v[n][0] for *_, v in rows]) for n in steps}
+    succ = {v: np.array([vals[v][0] for *_, vals in rows]) for v in variants}
     lines.append(f"| **mean over {len(rows)} runs** | | | " + " | ".join(
-        f"**{succ[n].mean():.1f} %** / {np.mean([v[n][1] for *_, v in rows]):.4f}" for n in steps) + " |")
-    base = succ[steps[0]]
+        f"**{succ[v].mean():.1f} %** / {np.mean([vals[v][1] for *_, vals in rows]):.4f}" for v in variants) + " |")
+    base = succ[variants[0]]
     diffs = []
-    for n in steps[1:]:
-        d = succ[n] - base
+    for v in variants[1:]:
+        d = succ[v] - base
         se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
-        diffs.append(f"{n} steps vs {steps[0]}: {d.mean():+.1f} points (s.e. {se:.1f}; "
+        diffs.append(f"{variant_name(v)} vs {variant_name(variants[0])}: {d.mean():+.1f} points (s.e. {se:.1f}; "
                      f"{int((d > 0).sum())} up / {int((d == 0).sum())} level / {int((d < 0).sum())} down)")
     return "\n".join(lines) + "\n\nPaired change in success: " + "; ".join(diffs) + "."
 
@@ -90,6 +106,8 @@ def main(argv: list[str] | None = None) -> str:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("folders", nargs="+", type=Path, help="sweep or run folders holding results.json")
     p.add_argument("--steps", nargs="+", type=int, default=[1, 2, 4, 10])
+    p.add_argument("--noise-scales", nargs="+", type=float, default=[1.0],
+                   help="base-noise scales (temperatures) evaluated at every step count above 1; 1: the learned distribution")
     p.add_argument("--episodes", type=int, default=None, help="default: each run's own episode count")
     p.add_argument("--out", type=Path, default=None, help="markdown file for the table")
     args = p.parse_args(argv)
@@ -100,6 +118,10 @@ def main(argv: list[str] | None = None) -> str:
     steps = sorted(set(args.steps))
     if steps[0] != 1 or any(n < 1 for n in steps):
         raise SystemExit(f"--steps {args.steps}: include 1 (the runs' own evaluation, the baseline) and only counts >= 1")
+    if any(not scale >= 0 for scale in args.noise_scales):
+        raise SystemExit(f"--noise-scales {args.noise_scales}: scales of the base noise are >= 0 (1: unchanged)")
+    scales = sorted(set(args.noise_scales) | {1.0}, reverse=True)  # 1 first: its 1-step column is the baseline
+    variants = [(n, scale) for scale in scales for n in steps if n > 1 or scale == 1.0]
     runs = latent_flow_runs(args.folders)
     if not runs:
         raise SystemExit(f"no latent-flow run (results.json with checkpoint/) below {[str(f) for f in args.folders]}; "
@@ -108,12 +130,13 @@ def main(argv: list[str] | None = None) -> str:
     for run in runs:
         own = json.loads((run / "results.json").read_text())
         episodes = args.episodes or int(own["n_episodes"])
-        vals = {n: row_values(evaluate_steps(run, own, n, episodes)) for n in steps}
+        vals = {v: row_values(evaluate_steps(run, own, v[0], episodes, v[1])) for v in variants}
         rows.append((own["task"], own["method"], int(own["seed"]), vals))
-        print(f"{own['task']} seed {own['seed']}: " + ", ".join(f"{n}: {vals[n][0]:.0f} %" for n in steps), flush=True)
+        print(f"{own['task']} seed {own['seed']}: " + ", ".join(f"{variant_name(v)}: {vals[v][0]:.0f} %"
+                                                              for v in variants), flush=True)
     cmd = "python benchmarks/sampler_steps.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = (f"Euler steps of the latent flow's sampler, on each run's own evaluation episodes. Command: `{cmd}`\n\n"
-            + table(rows, steps))
+            + table(rows, variants))
     print(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -496,9 +496,18 @@ def test_sampler_steps_reevaluates_each_run_once_with_euler_steps_and_tabulates_
     assert euler["settings"]["seeds"] == own["settings"]["seeds"]  # the run's own episodes
     one = f"{own['aggregated']['pc_success']:.0f} % / {own['aggregated']['smoothness_mean']:.4f}"
     assert f"| metaworld/door-open-v3 | colaflow_nowrist | 0 | {one}" in text  # 1 step: the run's own evaluation
-    assert "3 steps vs 1:" in text and (tmp_path / "t.md").read_text().strip() == text.strip()
+    assert "3 steps vs 1 step:" in text and (tmp_path / "t.md").read_text().strip() == text.strip()
     stamp = (run / "eval_euler3" / "results.json").stat().st_mtime_ns
     tool.main([str(tmp_path / "sweep"), "--steps", "1", "3"])
     assert (run / "eval_euler3" / "results.json").stat().st_mtime_ns == stamp  # finished evaluation reused
     with pytest.raises(SystemExit, match="include 1"):
         tool.main([str(tmp_path / "sweep"), "--steps", "2", "3"])
+    text = tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--noise-scales", "0.5"])
+    cold = json.loads((run / "eval_euler3_noise0.5" / "results.json").read_text())
+    assert cold["config"]["method"]["noise_scale"] == 0.5 and cold["config"]["method"]["sample_steps"] == 3
+    assert cold["settings"]["seeds"] == own["settings"]["seeds"]
+    assert not (run / "eval_euler1_noise0.5").exists()  # one step from scaled noise is not a sampler variant
+    assert (run / "eval_euler3" / "results.json").stat().st_mtime_ns == stamp
+    assert "3 steps, noise 0.5 vs 1 step:" in text and "3 steps vs 1 step:" in text
+    with pytest.raises(SystemExit, match=">= 0"):
+        tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--noise-scales", "-1"])
