@@ -102,6 +102,29 @@ def table(rows: list[tuple[str, str, int, dict[Variant, tuple[float, float]]]], 
     return "\n".join(lines) + "\n\nPaired change in success: " + "; ".join(diffs) + "."
 
 
+def per_task(rows: list[tuple[str, str, int, dict[Variant, tuple[float, float]]]], variants: list[Variant]) -> str:
+    """Markdown: success per task and method, mean ± std over its seeds, then the mean over tasks (each task
+    weighs the same however many seeds it has)."""
+    groups: dict[tuple[str, str], list[dict[Variant, tuple[float, float]]]] = {}
+    for task, method, _, vals in rows:
+        groups.setdefault((task, method), []).append(vals)
+    lines = ["| task | method | seeds | " + " | ".join(variant_name(v) for v in variants) + " | change vs "
+             + variant_name(variants[0]) + " |", "|---|---|---:|" + "---:|" * (len(variants) + 1)]
+    means = {v: [] for v in variants}
+    for (task, method), runs in sorted(groups.items()):
+        cells = []
+        for v in variants:
+            x = np.array([r[v][0] for r in runs])
+            means[v].append(x.mean())
+            cells.append(f"{x.mean():.1f} ± {x.std():.1f} %" if len(x) > 1 else f"{x.mean():.1f} %")
+        change = ", ".join(f"{np.mean([r[v][0] - r[variants[0]][0] for r in runs]):+.1f}" for v in variants[1:])
+        lines.append(f"| {task} | {method} | {len(runs)} | " + " | ".join(cells) + f" | {change} |")
+    lines.append(f"| **mean over {len(groups)} tasks** | | | " + " | ".join(f"**{np.mean(means[v]):.1f} %**"
+                                                                           for v in variants) + " | "
+                 + ", ".join(f"{np.mean(means[v]) - np.mean(means[variants[0]]):+.1f}" for v in variants[1:]) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> str:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("folders", nargs="+", type=Path, help="sweep or run folders holding results.json")
@@ -136,7 +159,8 @@ def main(argv: list[str] | None = None) -> str:
                                                               for v in variants), flush=True)
     cmd = "python benchmarks/sampler_steps.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = (f"Euler steps of the latent flow's sampler, on each run's own evaluation episodes. Command: `{cmd}`\n\n"
-            + table(rows, variants))
+            + table(rows, variants) + "\n\nPer task (mean ± std over seeds; std over the seeds' 50-episode "
+            "successes):\n\n" + per_task(rows, variants))
     print(text)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -497,6 +497,7 @@ def test_sampler_steps_reevaluates_each_run_once_with_euler_steps_and_tabulates_
     one = f"{own['aggregated']['pc_success']:.0f} % / {own['aggregated']['smoothness_mean']:.4f}"
     assert f"| metaworld/door-open-v3 | colaflow_nowrist | 0 | {one}" in text  # 1 step: the run's own evaluation
     assert "3 steps vs 1 step:" in text and (tmp_path / "t.md").read_text().strip() == text.strip()
+    assert f"| metaworld/door-open-v3 | colaflow_nowrist | 1 | {own['aggregated']['pc_success']:.1f} % |" in text  # per task
     stamp = (run / "eval_euler3" / "results.json").stat().st_mtime_ns
     tool.main([str(tmp_path / "sweep"), "--steps", "1", "3"])
     assert (run / "eval_euler3" / "results.json").stat().st_mtime_ns == stamp  # finished evaluation reused
