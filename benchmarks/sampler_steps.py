@@ -1,4 +1,4 @@
-"""Success, smoothness and latency of latent-flow checkpoints by the number of Euler steps of their sampler.
+"""Success and smoothness of latent-flow checkpoints by the number of Euler steps of their sampler (and its temperature).
 
     python benchmarks/sampler_steps.py SWEEP [SWEEP ...] [--steps 1 2 4 10] [--noise-scales 1 0.5] [--episodes 50] [--out FILE.md]
 
@@ -10,8 +10,9 @@ each step count above 1, the base noise scaled by each value (the sampler's temp
 ``<run>/eval_euler<N>_noise<S>/``): below 1 a sample is drawn nearer the middle of the learned distribution
 (one step from scaled noise stays near the mean: ``recipes/evaluate.py noise_scale=S``).
 A folder that already holds a finished evaluation with the same settings is reused, so an interrupted
-benchmark continues where it stopped. The table gives, per run, success and smoothness at each step count,
-and below it the mean over runs and the seed-paired change against one step (the chunk latency of each step
+benchmark continues where it stopped. The first table gives, per run, success and smoothness at each step count,
+and below it the mean over runs and the seed-paired change against one step; the second, per task, the mean ± std
+over its seeds and the mean over tasks (the chunk latency of each step
 count: ``benchmarks/benchmark_latency.py --methods colaflow_nowrist colaflow_nowrist:sample_steps=4,sampler=euler``,
 timed in one process; an evaluation's own latency shares the machine with its rollouts).
 Why: one step of a flow-matching field returns about the conditional mean latent, which washes out
@@ -30,17 +31,19 @@ from pathlib import Path
 import numpy as np
 
 
-def latent_flow_runs(folders: list[Path]) -> list[Path]:
-    """Run folders (``results.json`` + ``checkpoint/``) below ``folders`` whose method samples a latent flow."""
+def latent_flow_runs(folders: list[Path]) -> list[tuple[Path, dict]]:
+    """Run folders (``results.json`` + ``checkpoint/``) below ``folders`` whose method samples a latent flow,
+    each with its results."""
     runs = []
     for folder in folders:
         for res in sorted(folder.rglob("results.json")):
             run = res.parent
             if run.name.startswith("eval") or not (run / "checkpoint" / "meta.json").is_file():
                 continue  # an evaluation's own folder, or a run without its checkpoint
-            method = json.loads(res.read_text()).get("config", {}).get("method", {})
+            doc = json.loads(res.read_text())
+            method = doc.get("config", {}).get("method", {})
             if "sampler" in method or str(method.get("id", "")).startswith(("colaflow", "vqflow")):
-                runs.append(run)
+                runs.append((run, doc))
     return runs
 
 
@@ -150,8 +153,7 @@ def main(argv: list[str] | None = None) -> str:
         raise SystemExit(f"no latent-flow run (results.json with checkpoint/) below {[str(f) for f in args.folders]}; "
                          "pass the folders a sweep or the main job wrote")
     rows = []
-    for run in runs:
-        own = json.loads((run / "results.json").read_text())
+    for run, own in runs:
         episodes = args.episodes or int(own["n_episodes"])
         vals = {v: row_values(evaluate_steps(run, own, v[0], episodes, v[1])) for v in variants}
         rows.append((own["task"], own["method"], int(own["seed"]), vals))

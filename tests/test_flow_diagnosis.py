@@ -489,7 +489,7 @@ def test_sampler_steps_reevaluates_each_run_once_with_euler_steps_and_tabulates_
     shutil.copytree(tiny_checkpoint, run / "checkpoint")
     own = evaluate_checkpoint(run / "checkpoint", EvalConfig(episodes=1, latency_calls=3, progress=False, plots=False),
                               out_dir=run, verbose=False)
-    assert tool.latent_flow_runs([tmp_path / "sweep"]) == [run]  # eval_* folders and runs without checkpoints are not runs
+    assert [r for r, _ in tool.latent_flow_runs([tmp_path / "sweep"])] == [run]  # eval_* folders and runs without checkpoints are not runs
     text = tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--out", str(tmp_path / "t.md")])
     euler = json.loads((run / "eval_euler3" / "results.json").read_text())
     assert euler["method"] == "colaflow_nowrist+euler3" and euler["config"]["method"]["sampler"] == "euler"
