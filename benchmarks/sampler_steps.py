@@ -1,6 +1,7 @@
 """Success and smoothness of latent-flow checkpoints by the number of Euler steps of their sampler (and its temperature).
 
-    python benchmarks/sampler_steps.py SWEEP [SWEEP ...] [--steps 1 2 4 10] [--noise-scales 1 0.5] [--episodes 50] [--out FILE.md]
+    python benchmarks/sampler_steps.py SWEEP [SWEEP ...] [--steps 1 2 4 10] [--noise-scales 1 0.5] [--candidates 1 16]
+        [--episodes 50] [--out FILE.md]
 
 Every ``results.json`` below the given folders that belongs to a latent-flow run (its checkpoint beside it)
 is re-evaluated with ``sample_steps=N sampler=euler`` for each ``N`` of ``--steps`` but 1, on the same seeded
@@ -8,7 +9,10 @@ episodes as its own evaluation (``recipes/evaluate.py checkpoint=... sample_step
 ``<run>/eval_euler<N>/``); ``N = 1`` is the run's own evaluation (one step is the same for every sampler). ``--noise-scales`` adds, for
 each step count above 1, the base noise scaled by each value (the sampler's temperature: ``noise_scale=S``, into
 ``<run>/eval_euler<N>_noise<S>/``): below 1 a sample is drawn nearer the middle of the learned distribution
-(one step from scaled noise stays near the mean: ``recipes/evaluate.py noise_scale=S``).
+(one step from scaled noise stays near the mean: ``recipes/evaluate.py noise_scale=S``). ``--candidates`` adds, for each
+of those, that many chunks sampled per re-plan of which the one continuing the executed chunk is kept
+(``candidates=C``, into ``<run>/eval_euler<N>[_noise<S>]_select<C>/``; docs/flow_diagnosis.md, "Keeping one mode over
+re-plans").
 A folder that already holds a finished evaluation with the same settings is reused, so an interrupted
 benchmark continues where it stopped. The first table gives, per run, success and smoothness at each step count,
 and below it the mean over runs and the seed-paired change against one step; the second, per task, the mean ± std
@@ -47,18 +51,21 @@ def latent_flow_runs(folders: list[Path]) -> list[tuple[Path, dict]]:
     return runs
 
 
-def variant_dir(steps: int, noise_scale: float) -> str:
-    """The evaluation folder of ``steps`` Euler steps from base noise scaled by ``noise_scale``."""
-    return f"eval_euler{steps}" + ("" if noise_scale == 1.0 else f"_noise{noise_scale:g}")
+def variant_dir(steps: int, noise_scale: float, candidates: int = 1) -> str:
+    """The evaluation folder of ``steps`` Euler steps from base noise scaled by ``noise_scale``, keeping one of
+    ``candidates`` chunks."""
+    return (f"eval_euler{steps}" + ("" if noise_scale == 1.0 else f"_noise{noise_scale:g}")
+            + ("" if candidates == 1 else f"_select{candidates}"))
 
 
-def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale: float = 1.0) -> dict:
-    """``run``'s checkpoint with ``steps`` Euler steps from base noise scaled by ``noise_scale`` (``own``, its
-    results, for 1 step at scale 1); reused when finished."""
-    if steps == 1 and noise_scale == 1.0:
+def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale: float = 1.0,
+                   candidates: int = 1) -> dict:
+    """``run``'s checkpoint with ``steps`` Euler steps from base noise scaled by ``noise_scale``, keeping the most
+    coherent of ``candidates`` chunks (``own``, its results, for the run's own sampler); reused when finished."""
+    if steps == 1 and noise_scale == 1.0 and candidates == 1:
         return own
     seeds = list(own["settings"]["seeds"])[:episodes]
-    out = run / variant_dir(steps, noise_scale)
+    out = run / variant_dir(steps, noise_scale, candidates)
     done = out / "results.json"
     if done.is_file():
         doc = json.loads(done.read_text())
@@ -69,7 +76,8 @@ def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale:
 
     settings = EvalConfig(episodes=len(seeds), seed0=int(seeds[0]), num_envs=1, progress=False, plots=False)
     return evaluate_checkpoint(run / "checkpoint", settings, out_dir=out, sample_steps=steps, sampler="euler",
-                               noise_scale=None if noise_scale == 1.0 else noise_scale, verbose=False)
+                               noise_scale=None if noise_scale == 1.0 else noise_scale,
+                               candidates=None if candidates == 1 else candidates, verbose=False)
 
 
 def row_values(doc: dict) -> tuple[float, float]:
@@ -77,12 +85,13 @@ def row_values(doc: dict) -> tuple[float, float]:
     return float(a["pc_success"]), float(a["smoothness_mean"])
 
 
-Variant = tuple[int, float]  # (Euler steps, base-noise scale)
+Variant = tuple[int, float, int]  # (Euler steps, base-noise scale, candidates per re-plan)
 
 
 def variant_name(v: Variant) -> str:
-    n, scale = v
-    return f"{n} step{'s' * (n > 1)}" + ("" if scale == 1.0 else f", noise {scale:g}")
+    n, scale, cands = v
+    return (f"{n} step{'s' * (n > 1)}" + ("" if scale == 1.0 else f", noise {scale:g}")
+            + ("" if cands == 1 else f", select {cands}"))
 
 
 def table(rows: list[tuple[str, str, int, dict[Variant, tuple[float, float]]]], variants: list[Variant]) -> str:
@@ -134,6 +143,9 @@ def main(argv: list[str] | None = None) -> str:
     p.add_argument("--steps", nargs="+", type=int, default=[1, 2, 4, 10])
     p.add_argument("--noise-scales", nargs="+", type=float, default=[1.0],
                    help="base-noise scales (temperatures) evaluated at every step count above 1; 1: the learned distribution")
+    p.add_argument("--candidates", nargs="+", type=int, default=[1],
+                   help="chunks sampled per re-plan (the one continuing the executed chunk kept), evaluated with every "
+                        "step count above 1 and scale; 1: one chunk, as trained")
     p.add_argument("--episodes", type=int, default=None, help="default: each run's own episode count")
     p.add_argument("--out", type=Path, default=None, help="markdown file for the table")
     args = p.parse_args(argv)
@@ -146,8 +158,11 @@ def main(argv: list[str] | None = None) -> str:
         raise SystemExit(f"--steps {args.steps}: include 1 (the runs' own evaluation, the baseline) and only counts >= 1")
     if any(not scale >= 0 for scale in args.noise_scales):
         raise SystemExit(f"--noise-scales {args.noise_scales}: scales of the base noise are >= 0 (1: unchanged)")
+    if any(c < 1 for c in args.candidates):
+        raise SystemExit(f"--candidates {args.candidates}: chunks per re-plan are counts >= 1 (1: unchanged)")
     scales = sorted(set(args.noise_scales) | {1.0}, reverse=True)  # 1 first: its 1-step column is the baseline
-    variants = [(n, scale) for scale in scales for n in steps if n > 1 or scale == 1.0]
+    cands = sorted(set(args.candidates) | {1})
+    variants = [(1, 1.0, 1)] + [(n, scale, c) for c in cands for scale in scales for n in steps if n > 1]
     runs = latent_flow_runs(args.folders)
     if not runs:
         raise SystemExit(f"no latent-flow run (results.json with checkpoint/) below {[str(f) for f in args.folders]}; "
@@ -155,7 +170,7 @@ def main(argv: list[str] | None = None) -> str:
     rows = []
     for run, own in runs:
         episodes = args.episodes or int(own["n_episodes"])
-        vals = {v: row_values(evaluate_steps(run, own, v[0], episodes, v[1])) for v in variants}
+        vals = {v: row_values(evaluate_steps(run, own, v[0], episodes, v[1], v[2])) for v in variants}
         rows.append((own["task"], own["method"], int(own["seed"]), vals))
         print(f"{own['task']} seed {own['seed']}: " + ", ".join(f"{variant_name(v)}: {vals[v][0]:.0f} %"
                                                               for v in variants), flush=True)

@@ -12,7 +12,7 @@ from colaflow.policies.executor import ChunkExecutor
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
                 device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None,
-                sampler: str | None = None):
+                sampler: str | None = None, candidates: int | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
 
     ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
@@ -37,6 +37,10 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     ``sampler`` how steps > 1 are taken (``euler``: integrate the learned velocity; ``consistency``: predict the
     end point and re-noise). One step of a flow-matching field returns about the conditional mean latent;
     Euler steps draw a sample of the learned distribution (docs/flow_diagnosis.md, "Euler steps").
+
+    ``candidates`` (latent-flow methods) replaces the checkpoint's number of chunks sampled per re-plan; above 1
+    the one that best continues the chunk being executed is kept (``CoherentSelect``; docs/flow_diagnosis.md,
+    "Keeping one mode over re-plans").
     """
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
@@ -52,6 +56,13 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         raise ValueError(f"sample_steps={sample_steps} must be >= 1 (flow evaluations per chunk)")
     if sampler is not None:
         _set_sampler(method, meta["method"], sampler)
+    if candidates is not None:
+        if not hasattr(method.config, "candidates"):
+            raise ValueError(f"method {meta['method']!r} has no candidates option (only the latent-flow methods "
+                             "choose among sampled chunks); leave candidates unset")
+        if int(candidates) != candidates or candidates < 1:
+            raise ValueError(f"candidates={candidates} must be a whole number >= 1 (chunks sampled per re-plan)")
+        method.config.candidates = int(candidates)
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     dev = resolve_device(device)
     if dev.type != "cpu":

@@ -5,6 +5,7 @@
     python recipes/evaluate.py checkpoint=DIR noise_scale=0   # latent-flow methods: deterministic sampling
     python recipes/evaluate.py checkpoint=DIR replan_every=4  # execute 4 actions per chunk (the checkpoint's: 8)
     python recipes/evaluate.py checkpoint=DIR sample_steps=10 sampler=euler  # latent-flow methods: 10 Euler steps
+    python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16  # keep one mode over re-plans
     python recipes/evaluate.py policy=expert task=metaworld/door-open-v3 episodes=20
 
 Writes results.json (schema in docs/evaluation.md), actions.npz, plots and videos into
@@ -54,7 +55,8 @@ def run(cfg: DictConfig) -> dict:
     return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, settings, out_dir=out, task=cfg.task,
                                                      env_overrides=env_overrides, device=cfg.device,
                                                      noise_scale=cfg.noise_scale, replan_every=cfg.replan_every,
-                                                     sample_steps=cfg.sample_steps, sampler=cfg.sampler))
+                                                     sample_steps=cfg.sample_steps, sampler=cfg.sampler,
+                                                     candidates=cfg.candidates))
 
 
 def log_results(cfg: DictConfig, out: str | Path, results: dict) -> dict:

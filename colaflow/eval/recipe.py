@@ -37,11 +37,11 @@ def global_camera(task: str) -> str | None:
 
 def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, noise_scale: float | None = None,
                        replan_every: int | None = None, sample_steps: int | None = None,
-                       sampler: str | None = None) -> Any:
+                       sampler: str | None = None, candidates: int | None = None) -> Any:
     from colaflow.api import load_policy
 
     return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale, replan_every=replan_every,
-                       sample_steps=sample_steps, sampler=sampler)
+                       sample_steps=sample_steps, sampler=sampler, candidates=candidates)
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -171,6 +171,7 @@ def evaluate_checkpoint(
     replan_every: int | None = None,
     sample_steps: int | None = None,
     sampler: str | None = None,
+    candidates: int | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
@@ -181,7 +182,8 @@ def evaluate_checkpoint(
     ``replan_every`` replaces its ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``,
     the method labelled ``<method>+replan<n>``); ``sample_steps`` and ``sampler`` replace a latent-flow
     checkpoint's flow evaluations per chunk and how they are taken (recorded in ``config.method``, the method
-    labelled ``+euler10``, ``+steps10`` without a sampler, ``+euler`` with the checkpoint's steps)."""
+    labelled ``+euler10``, ``+steps10`` without a sampler, ``+euler`` with the checkpoint's steps); ``candidates``
+    replaces the chunks sampled per re-plan (``config.method.candidates``, the method labelled ``+select<n>``)."""
     from colaflow.api import policy_env_kwargs
     from colaflow.io.checkpoint import read_config, read_meta
 
@@ -194,7 +196,8 @@ def evaluate_checkpoint(
     if train_env.get("episode_len") is not None:  # None: the task's default
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
-    options = {"noise_scale": noise_scale, "replan_every": replan_every, "sample_steps": sample_steps, "sampler": sampler}
+    options = {"noise_scale": noise_scale, "replan_every": replan_every, "sample_steps": sample_steps, "sampler": sampler,
+               "candidates": candidates}
     if any(v is not None for v in options.values()):  # a method without an option, or a bad value, fails here, once
         _checkpoint_policy(ckpt, None, **options)
     if noise_scale is not None:
@@ -211,6 +214,9 @@ def evaluate_checkpoint(
             method_cfg["sampler"] = sampler
         cfg = {**cfg, "method": method_cfg}
         label += f"+{sampler or 'steps'}{'' if sample_steps is None else int(sample_steps)}"
+    if candidates is not None:
+        cfg = {**cfg, "method": {**cfg.get("method", {}), "candidates": int(candidates)}}
+        label += f"+select{int(candidates)}"
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,

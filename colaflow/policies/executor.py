@@ -32,7 +32,7 @@ class ChunkExecutor(TensorDictModuleBase):
     """
 
     def __init__(self, chunk_policy: TensorDictModuleBase, n_steps: int = 16, replan_interval: int = 8, *,
-                 action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK, init_key: str = "is_init"):
+                 action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK, init_key: str = keys.IS_INIT):
         super().__init__()
         self.wrapper = MultiStepActorWrapper(
             chunk_policy, n_steps=n_steps, replan_interval=replan_interval,

@@ -29,6 +29,7 @@ from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta
 from colaflow.policies.stages import (
+    CoherentSelect,
     ConsistencyFlowSample,
     FiLMDecode,
     Normalize,
@@ -73,6 +74,8 @@ class LatentFlowConfig:
     alpha: float = 1e-5
     sample_steps: int = 1
     noise_scale: float = 1.0  # base noise N(0, noise_scale^2 I) at inference; 0: the noise's mean (deterministic)
+    candidates: int = 1  # chunks sampled per re-plan; > 1: keep the one continuing the executed chunk (CoherentSelect)
+    coherence_decay: float = 0.9  # CoherentSelect's weight ratio of consecutive overlapping steps (ours)
     latent_min_std: float = 1e-3  # floor of the fitted latent std
     seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
     # switches of the flow diagnosis (docs/flow_diagnosis.md); these defaults are the paper's design,
@@ -102,6 +105,11 @@ class LatentFlowConfig:
             raise ValueError(f"{name}: tau_dist must be one of {ConsistencyFlow.TAU_DISTS}, got {self.tau_dist!r}")
         if int(self.noise_draws) != self.noise_draws or self.noise_draws < 1:
             raise ValueError(f"{name}: noise_draws must be a whole number >= 1, got {self.noise_draws}")
+        if int(self.candidates) != self.candidates or self.candidates < 1:
+            raise ValueError(f"{name}: candidates must be a whole number >= 1 (chunks sampled per re-plan), "
+                             f"got {self.candidates}")
+        if not 0.0 < self.coherence_decay <= 1.0:
+            raise ValueError(f"{name}: coherence_decay must lie in (0, 1], got {self.coherence_decay}")
         if self.latent_scale not in ("per_dim", "global"):
             raise ValueError(f"{name}: latent_scale must be 'per_dim' or 'global', got {self.latent_scale!r}")
 
@@ -238,17 +246,20 @@ class LatentFlowMethod(PolicyMethod):
         """Raw observations -> ``action_chunk`` [..., 16, A] (and ``latent``), as a ``TensorDictSequential``.
 
         ``seed`` (default ``config.seed``) seeds the base noise; ``steps`` (default ``config.sample_steps``)
-        is the number of flow evaluations. The stages share this method's networks.
+        is the number of flow evaluations. With ``config.candidates > 1`` the sampler and decoder run in a
+        ``CoherentSelect`` stage. The stages share this method's networks.
         """
         c = self.config
         sampler = ConsistencyFlowSample(self.flow, self.latent_shape, COND_KEYS, self.standardizer,
                                         steps=steps or c.sample_steps, seed=c.seed if seed is None else seed,
                                         noise_scale=c.noise_scale)
+        generate = [sampler, *self.latent_post_stages(), FiLMDecode(self.decoder, keys.WRIST_FEATURE if c.wrist else None)]
+        if c.candidates > 1:
+            generate = [CoherentSelect(TensorDictSequential(*generate), c.candidates, self.normalizer,
+                                       c.coherence_decay)]
         stages = [
             *self._obs_stages(),
-            sampler,
-            *self.latent_post_stages(),
-            FiLMDecode(self.decoder, keys.WRIST_FEATURE if c.wrist else None),
+            *generate,
             Unnormalize(self.normalizer, [keys.ACTION_CHUNK_NORM], [keys.ACTION_CHUNK], [keys.ACTION]),
         ]
         return TensorDictSequential(*stages, selected_out_keys=[keys.LATENT, keys.ACTION_CHUNK])
@@ -257,7 +268,7 @@ class LatentFlowMethod(PolicyMethod):
         # kept out of the module tree so the stages' shared networks are not saved twice
         if "_policy" not in self.__dict__:
             policy = self.chunk_policy()
-            sampler = next(m for m in policy.module if isinstance(m, ConsistencyFlowSample))
+            sampler = next(m for m in policy.modules() if isinstance(m, ConsistencyFlowSample))
             self.__dict__["_policy"] = (policy, sampler)
         return self.__dict__["_policy"]
 

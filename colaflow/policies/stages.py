@@ -5,6 +5,8 @@ CoLA-Flow's chunk policy (docs/architecture.md "Pipeline") is the ``TensorDictSe
     ObservationCheck -> Normalize -> FPSGroup -> PointCloudEncode -> [WristEncode]
         -> ConsistencyFlowSample -> FiLMDecode -> Unnormalize
 
+With ``candidates > 1`` the sampler and decoder run inside ``CoherentSelect``, which keeps, of several
+sampled chunks, the one that best continues the chunk being executed (backward coherence).
 Every stage works on TensorDicts of any batch size (``[B]`` or ``[]``): observation keys carry
 the batch dims first, then the ``n_obs_steps`` history dim. ``ObservationCheck`` is shared by all
 methods. ``LatentEncode`` is used in training (action chunk -> posterior).
@@ -281,4 +283,84 @@ class ConsistencyFlowSample(TensorDictModuleBase):
         if self.standardizer is not None:
             z = self.standardizer.unscale(z)
         td.set(self.out_keys[0], z.reshape(*td.batch_size, *self.latent_shape))
+        return td
+
+
+# ---------------------------------------------------------------------------------------------
+# Choosing among sampled chunks
+
+
+class CoherentSelect(TensorDictModuleBase):
+    """Sample ``candidates`` chunks per observation and keep the one that best continues the previous chunk.
+
+    Backward coherence of Bidirectional Decoding (Liu et al., 2024): when the policy re-plans, the chunk it
+    is executing still holds ``H - c`` unexecuted actions (``c``: the executor's ``counter``). Of the
+    candidates decoded by ``generate`` (sampler -> [latent stages] -> decoder, run on the observation repeated
+    ``candidates`` times, so each gets its own base noise) the one with the smallest
+    ``sum_t decay^t ||a_t - a_prev_{c+t}||`` over those overlapping steps (normalised action units, where
+    every action dimension spans [-1, 1]) is kept, so consecutive chunks stay in one mode of the learned
+    distribution instead of switching between modes at every re-plan (docs/flow_diagnosis.md, "Keeping one
+    mode over re-plans").
+
+    The previous chunk is the unnormalised ``action_chunk`` that TorchRL's ``MultiStepActorWrapper`` (the
+    ``ChunkExecutor``) caches in the TensorDict it passes to the policy, with its ``counter``; at an
+    episode's first step (``is_init``), or without a cached chunk (a single call), candidate 0 is kept.
+
+    Args:
+        generate: module writing ``latent`` and ``action_chunk_norm`` from the conditions.
+        candidates: chunks sampled per observation (>= 2).
+        normalizer: the action statistics (the cached chunk is unnormalised).
+        decay: weight ratio of consecutive overlapping steps (1: all equal; below 1 the nearest count most).
+    """
+
+    def __init__(self, generate: TensorDictModuleBase, candidates: int, normalizer: MinMaxNormalizer,
+                 decay: float = 0.9, *, chunk_key: str = keys.ACTION_CHUNK, counter_key: str = keys.CHUNK_COUNTER,
+                 init_key: str = keys.IS_INIT):
+        super().__init__()
+        if int(candidates) != candidates or candidates < 2:
+            raise ValueError(f"candidates must be a whole number >= 2 (chunks to choose from), got {candidates}")
+        if not 0.0 < decay <= 1.0:
+            raise ValueError(f"decay must lie in (0, 1] (weight ratio of consecutive steps), got {decay}")
+        self.generate, self.candidates, self.normalizer, self.decay = generate, int(candidates), normalizer, decay
+        self.chunk_key, self.counter_key, self.init_key = chunk_key, counter_key, init_key
+        self.in_keys = list(generate.in_keys)
+        self.out_keys = [keys.LATENT, keys.ACTION_CHUNK_NORM]
+
+    def previous(self, td: TensorDictBase, b: int) -> tuple[Tensor, Tensor] | None:
+        """The cached chunk, normalised, [b, H, A] and the actions taken from it [b]; None when absent."""
+        names = td.keys()
+        if self.chunk_key not in names or self.counter_key not in names:
+            return None
+        prev = self.normalizer.normalize(keys.ACTION, td.get(self.chunk_key).reshape(b, *td.get(self.chunk_key).shape[-2:]))
+        taken = td.get(self.counter_key).reshape(b).long()
+        if self.init_key in names:  # a new episode: the cache belongs to the last one
+            taken = taken.masked_fill(td.get(self.init_key).reshape(b), prev.shape[1])
+        return prev, taken
+
+    def scores(self, cand: Tensor, prev: Tensor, taken: Tensor) -> Tensor:
+        """``[b, N]`` weighted distance of candidates ``[b, N, H, A]`` to the unexecuted rest of ``prev``."""
+        h = cand.shape[2]
+        t = torch.arange(h, device=cand.device)
+        src = (taken[:, None] + t[None, :]).clamp(max=h - 1)  # [b, H]: the previous chunk's step under step t
+        rest = prev.gather(1, src[..., None].expand(-1, -1, prev.shape[-1]))  # [b, H, A]
+        valid = (taken[:, None] + t[None, :]) < h  # steps the previous chunk still covers
+        w = self.decay ** t.to(cand.dtype) * valid.to(cand.dtype)  # [b, H]
+        dist = (cand - rest[:, None]).norm(dim=-1)  # [b, N, H]
+        return (dist * w[:, None]).sum(-1)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        lead = td.batch_size
+        b, n = math.prod(lead), self.candidates
+        flat = td.select(*self.in_keys).reshape(b)
+        out = self.generate(flat.repeat_interleave(n, dim=0))
+        chunks = out.get(keys.ACTION_CHUNK_NORM).reshape(b, n, *out.get(keys.ACTION_CHUNK_NORM).shape[1:])
+        latents = out.get(keys.LATENT).reshape(b, n, *out.get(keys.LATENT).shape[1:])
+        pick = torch.zeros(b, dtype=torch.long, device=chunks.device)
+        prev = self.previous(td, b)
+        if prev is not None:
+            prev_chunk, taken = prev[0].to(chunks), prev[1].to(chunks.device)
+            pick = torch.where(taken < chunks.shape[2], self.scores(chunks, prev_chunk, taken).argmin(1), pick)
+        rows = torch.arange(b, device=chunks.device)
+        td.set(keys.LATENT, latents[rows, pick].reshape(*lead, *latents.shape[2:]))
+        td.set(keys.ACTION_CHUNK_NORM, chunks[rows, pick].reshape(*lead, *chunks.shape[2:]))
         return td

@@ -98,7 +98,7 @@ class ObservationBuilder:
         else:
             self._history.append(frame)
         td = TensorDict({k: torch.stack([f[k] for f in self._history]) for k in frame}, batch_size=[])
-        td.set("is_init", torch.tensor([first]))
+        td.set(keys.IS_INIT, torch.tensor([first]))
         return td
 
     def __call__(self, obs: RobotObservation) -> TensorDict:
