@@ -1,7 +1,7 @@
 """Success and smoothness of latent-flow checkpoints by the number of Euler steps of their sampler (and its temperature).
 
     python benchmarks/sampler_steps.py SWEEP [SWEEP ...] [--steps 1 2 4 10] [--noise-scales 1 0.5] [--candidates 1 16]
-        [--episodes 50] [--out FILE.md]
+        [--select coherence mode both] [--episodes 50] [--out FILE.md]
 
 Every ``results.json`` below the given folders that belongs to a latent-flow run (its checkpoint beside it)
 is re-evaluated with ``sample_steps=N sampler=euler`` for each ``N`` of ``--steps`` but 1, on the same seeded
@@ -10,9 +10,10 @@ episodes as its own evaluation (``recipes/evaluate.py checkpoint=... sample_step
 each step count above 1, the base noise scaled by each value (the sampler's temperature: ``noise_scale=S``, into
 ``<run>/eval_euler<N>_noise<S>/``): below 1 a sample is drawn nearer the middle of the learned distribution
 (one step from scaled noise stays near the mean: ``recipes/evaluate.py noise_scale=S``). ``--candidates`` adds, for each
-of those, that many chunks sampled per re-plan of which the one continuing the executed chunk is kept
-(``candidates=C``, into ``<run>/eval_euler<N>[_noise<S>]_select<C>/``; docs/flow_diagnosis.md, "Keeping one mode over
-re-plans").
+of those, that many chunks sampled per re-plan of which one is kept by each criterion of ``--select``: the one continuing
+the executed chunk (``coherence``), the samples' medoid (``mode``) or both (``candidates=C select=...``, into
+``<run>/eval_euler<N>[_noise<S>]_select<C>[_<select>]/``, no suffix for coherence; docs/flow_diagnosis.md, "Choosing
+among sampled chunks").
 A folder that already holds a finished evaluation with the same settings is reused, so an interrupted
 benchmark continues where it stopped. The first table gives, per run, success and smoothness at each step count,
 and below it the mean over runs and the seed-paired change against one step; the second, per task, the mean ± std
@@ -51,21 +52,21 @@ def latent_flow_runs(folders: list[Path]) -> list[tuple[Path, dict]]:
     return runs
 
 
-def variant_dir(steps: int, noise_scale: float, candidates: int = 1) -> str:
+def variant_dir(steps: int, noise_scale: float, candidates: int = 1, select: str = "coherence") -> str:
     """The evaluation folder of ``steps`` Euler steps from base noise scaled by ``noise_scale``, keeping one of
-    ``candidates`` chunks."""
+    ``candidates`` chunks by ``select``."""
     return (f"eval_euler{steps}" + ("" if noise_scale == 1.0 else f"_noise{noise_scale:g}")
-            + ("" if candidates == 1 else f"_select{candidates}"))
+            + ("" if candidates == 1 else f"_select{candidates}" + ("" if select == "coherence" else f"_{select}")))
 
 
 def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale: float = 1.0,
-                   candidates: int = 1) -> dict:
-    """``run``'s checkpoint with ``steps`` Euler steps from base noise scaled by ``noise_scale``, keeping the most
-    coherent of ``candidates`` chunks (``own``, its results, for the run's own sampler); reused when finished."""
+                   candidates: int = 1, select: str = "coherence") -> dict:
+    """``run``'s checkpoint with ``steps`` Euler steps from base noise scaled by ``noise_scale``, keeping one of
+    ``candidates`` chunks by ``select`` (``own``, its results, for the run's own sampler); reused when finished."""
     if steps == 1 and noise_scale == 1.0 and candidates == 1:
         return own
     seeds = list(own["settings"]["seeds"])[:episodes]
-    out = run / variant_dir(steps, noise_scale, candidates)
+    out = run / variant_dir(steps, noise_scale, candidates, select)
     done = out / "results.json"
     if done.is_file():
         doc = json.loads(done.read_text())
@@ -77,7 +78,8 @@ def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale:
     settings = EvalConfig(episodes=len(seeds), seed0=int(seeds[0]), num_envs=1, progress=False, plots=False)
     return evaluate_checkpoint(run / "checkpoint", settings, out_dir=out, sample_steps=steps, sampler="euler",
                                noise_scale=None if noise_scale == 1.0 else noise_scale,
-                               candidates=None if candidates == 1 else candidates, verbose=False)
+                               candidates=None if candidates == 1 else candidates,
+                               select=None if candidates == 1 or select == "coherence" else select, verbose=False)
 
 
 def row_values(doc: dict) -> tuple[float, float]:
@@ -85,13 +87,13 @@ def row_values(doc: dict) -> tuple[float, float]:
     return float(a["pc_success"]), float(a["smoothness_mean"])
 
 
-Variant = tuple[int, float, int]  # (Euler steps, base-noise scale, candidates per re-plan)
+Variant = tuple[int, float, int, str]  # (Euler steps, base-noise scale, candidates per re-plan, how one is kept)
 
 
 def variant_name(v: Variant) -> str:
-    n, scale, cands = v
+    n, scale, cands, select = v
     return (f"{n} step{'s' * (n > 1)}" + ("" if scale == 1.0 else f", noise {scale:g}")
-            + ("" if cands == 1 else f", select {cands}"))
+            + ("" if cands == 1 else f", select {cands}" + ("" if select == "coherence" else f" {select}")))
 
 
 def table(rows: list[tuple[str, str, int, dict[Variant, tuple[float, float]]]], variants: list[Variant]) -> str:
@@ -146,6 +148,9 @@ def main(argv: list[str] | None = None) -> str:
     p.add_argument("--candidates", nargs="+", type=int, default=[1],
                    help="chunks sampled per re-plan (the one continuing the executed chunk kept), evaluated with every "
                         "step count above 1 and scale; 1: one chunk, as trained")
+    p.add_argument("--select", nargs="+", default=["coherence"], choices=["coherence", "mode", "both"],
+                   help="how one of --candidates above 1 is kept: coherence (continues the executed chunk), mode "
+                        "(the samples' medoid), both")
     p.add_argument("--episodes", type=int, default=None, help="default: each run's own episode count")
     p.add_argument("--out", type=Path, default=None, help="markdown file for the table")
     args = p.parse_args(argv)
@@ -162,7 +167,9 @@ def main(argv: list[str] | None = None) -> str:
         raise SystemExit(f"--candidates {args.candidates}: chunks per re-plan are counts >= 1 (1: unchanged)")
     scales = sorted(set(args.noise_scales) | {1.0}, reverse=True)  # 1 first: its 1-step column is the baseline
     cands = sorted(set(args.candidates) | {1})
-    variants = [(1, 1.0, 1)] + [(n, scale, c) for c in cands for scale in scales for n in steps if n > 1]
+    selects = list(dict.fromkeys(args.select))
+    variants = [(1, 1.0, 1, "coherence")] + [(n, scale, c, sel) for c in cands for sel in (selects if c > 1 else ["coherence"])
+                                             for scale in scales for n in steps if n > 1]
     runs = latent_flow_runs(args.folders)
     if not runs:
         raise SystemExit(f"no latent-flow run (results.json with checkpoint/) below {[str(f) for f in args.folders]}; "
@@ -170,7 +177,8 @@ def main(argv: list[str] | None = None) -> str:
     rows = []
     for run, own in runs:
         episodes = args.episodes or int(own["n_episodes"])
-        vals = {v: row_values(evaluate_steps(run, own, v[0], episodes, v[1], v[2])) for v in variants}
+        vals = {(n, scale, c, sel): row_values(evaluate_steps(run, own, n, episodes, scale, c, sel))
+                for n, scale, c, sel in variants}
         rows.append((own["task"], own["method"], int(own["seed"]), vals))
         print(f"{own['task']} seed {own['seed']}: " + ", ".join(f"{variant_name(v)}: {vals[v][0]:.0f} %"
                                                               for v in variants), flush=True)

@@ -12,7 +12,7 @@ from colaflow.policies.executor import ChunkExecutor
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
                 device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None,
-                sampler: str | None = None, candidates: int | None = None):
+                sampler: str | None = None, candidates: int | None = None, select: str | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
 
     ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
@@ -38,9 +38,9 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     end point and re-noise). One step of a flow-matching field returns about the conditional mean latent;
     Euler steps draw a sample of the learned distribution (docs/flow_diagnosis.md, "Euler steps").
 
-    ``candidates`` (latent-flow methods) replaces the checkpoint's number of chunks sampled per re-plan; above 1
-    the one that best continues the chunk being executed is kept (``CoherentSelect``; docs/flow_diagnosis.md,
-    "Keeping one mode over re-plans").
+    ``candidates`` (latent-flow methods) replaces the checkpoint's number of chunks sampled per re-plan and
+    ``select`` how one is kept above 1: ``coherence`` (the one continuing the chunk being executed), ``mode`` (the
+    medoid of the samples) or ``both`` (``ChunkSelect``; docs/flow_diagnosis.md, "Choosing among sampled chunks").
     """
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
@@ -63,6 +63,15 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         if int(candidates) != candidates or candidates < 1:
             raise ValueError(f"candidates={candidates} must be a whole number >= 1 (chunks sampled per re-plan)")
         method.config.candidates = int(candidates)
+    if select is not None:
+        from colaflow.policies.stages import ChunkSelect
+
+        if not hasattr(method.config, "select"):
+            raise ValueError(f"method {meta['method']!r} has no select option (only the latent-flow methods "
+                             "choose among sampled chunks); leave select unset")
+        if select not in ChunkSelect.SELECTS:
+            raise ValueError(f"select={select!r} must be one of {tuple(ChunkSelect.SELECTS)}")
+        method.config.select = select
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     dev = resolve_device(device)
     if dev.type != "cpu":

@@ -81,7 +81,15 @@ def export_chunk_policy(chunk_policy: TensorDictModuleBase, example: Sequence[to
 
 
 def global_rng_policy(method) -> TensorDictModuleBase:
-    """``method.chunk_policy()`` with every sampler on torch's global RNG (a seeded generator cannot be exported)."""
+    """``method.chunk_policy()`` with every sampler on torch's global RNG (a seeded generator cannot be exported).
+
+    A chunk policy that chooses among candidates by the chunk being executed (``candidates > 1``) reads the
+    executor's cache, which the exported graph's inputs do not hold, so it is refused.
+    """
+    if getattr(method.config, "candidates", 1) > 1:
+        raise ValueError(f"{method.id}: candidates={method.config.candidates} keeps the sampled chunk that continues the "
+                         "executed one, which an exported graph cannot see; export with candidates=1 "
+                         "(method.config.candidates = 1) and choose among samples in the caller")
     policy = method.chunk_policy(seed=None)
     for m in policy.modules():
         if hasattr(m, "manual_seed") and m is not policy:

@@ -5,7 +5,8 @@
     python recipes/evaluate.py checkpoint=DIR noise_scale=0   # latent-flow methods: deterministic sampling
     python recipes/evaluate.py checkpoint=DIR replan_every=4  # execute 4 actions per chunk (the checkpoint's: 8)
     python recipes/evaluate.py checkpoint=DIR sample_steps=10 sampler=euler  # latent-flow methods: 10 Euler steps
-    python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16  # keep one mode over re-plans
+    python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16  # keep the chunk continuing the last
+    python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16 select=mode  # the samples' medoid
     python recipes/evaluate.py policy=expert task=metaworld/door-open-v3 episodes=20
 
 Writes results.json (schema in docs/evaluation.md), actions.npz, plots and videos into
@@ -56,7 +57,7 @@ def run(cfg: DictConfig) -> dict:
                                                      env_overrides=env_overrides, device=cfg.device,
                                                      noise_scale=cfg.noise_scale, replan_every=cfg.replan_every,
                                                      sample_steps=cfg.sample_steps, sampler=cfg.sampler,
-                                                     candidates=cfg.candidates))
+                                                     candidates=cfg.candidates, select=cfg.select))
 
 
 def log_results(cfg: DictConfig, out: str | Path, results: dict) -> dict:

@@ -113,3 +113,13 @@ def test_deploy_loop_with_the_exported_program_acts_like_the_eager_policy(tiny_c
         robot.close()
     assert actions["eager"].shape == (12, 4)
     assert torch.equal(actions["eager"], actions["exported"])
+
+
+def test_a_policy_choosing_among_candidates_is_refused_not_exported_without_its_choice(tiny_checkpoint, tmp_path):
+    from colaflow.export import write_exported
+
+    method, _, _ = load_checkpoint(tiny_checkpoint)
+    method.config.candidates = 4
+    with pytest.raises(ValueError, match="candidates=4 keeps the sampled chunk that continues"):
+        write_exported(method, tmp_path / "out")
+    assert not (tmp_path / "out" / "policy.pt2").exists()

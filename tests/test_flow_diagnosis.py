@@ -512,3 +512,11 @@ def test_sampler_steps_reevaluates_each_run_once_with_euler_steps_and_tabulates_
     assert "3 steps, noise 0.5 vs 1 step:" in text and "3 steps vs 1 step:" in text
     with pytest.raises(SystemExit, match=">= 0"):
         tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--noise-scales", "-1"])
+    text = tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--candidates", "4"])
+    chosen = json.loads((run / "eval_euler3_select4" / "results.json").read_text())
+    assert chosen["method"] == "colaflow_nowrist+euler3+select4" and chosen["config"]["method"]["candidates"] == 4
+    assert chosen["settings"]["seeds"] == own["settings"]["seeds"]
+    assert (run / "eval_euler3" / "results.json").stat().st_mtime_ns == stamp
+    assert "3 steps, select 4 vs 1 step:" in text and "3 steps vs 1 step:" in text
+    with pytest.raises(SystemExit, match="counts >= 1"):
+        tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--candidates", "0"])

@@ -141,3 +141,108 @@ def test_a_checkpoint_executes_the_actions_per_chunk_it_was_trained_with(tiny_da
     assert colaflow.load_policy(ckpt, replan_every=16).replan_interval == 16
     with pytest.raises(ValueError, match="replan_every=0 must be between 1 and the chunk's 16 actions"):
         colaflow.load_policy(ckpt, replan_every=0)
+
+
+class FixedCandidates(torch.nn.Module):
+    """A stand-in for sampler + decoder: candidate ``i`` of each observation is the chunk ``chunks[i]``."""
+
+    def __init__(self, chunks: torch.Tensor):
+        super().__init__()
+        self.chunks, self.calls = chunks, 0
+
+    def forward(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n = self.chunks.shape[0]
+        idx = torch.arange(cond.shape[0]) % n  # rows come repeated per observation: 0..n-1, 0..n-1, ...
+        self.calls += 1
+        return self.chunks[idx].reshape(cond.shape[0], 2, -1), self.chunks[idx]
+
+
+def test_coherent_select_keeps_the_candidate_that_continues_the_executed_chunk():
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+
+    from colaflow.modules.normalizer import MinMaxNormalizer
+    from colaflow.policies.stages import ChunkSelect
+
+    h, a = 16, 2
+    norm = MinMaxNormalizer({keys.ACTION: (torch.full((a,), -2.0), torch.full((a,), 2.0))})  # unnormalised = 2 x normalised
+    base = torch.linspace(-1, 1, h)[:, None].expand(h, a)
+    cands = torch.stack([base + 0.3, base, base - 0.3, base.flip(0)])  # [4, H, A], normalised
+    gen = FixedCandidates(cands)
+    stage = ChunkSelect(TensorDictModule(gen, in_keys=["cond"], out_keys=[keys.LATENT, keys.ACTION_CHUNK_NORM]),
+                           candidates=4, normalizer=norm, decay=0.9)
+    prev = torch.cat([torch.zeros(8, a), base[:8]])  # its unexecuted half (steps 8..15) is candidate 1's first half
+    td = TensorDict({"cond": torch.zeros(3, 5), keys.ACTION_CHUNK: 2 * prev.expand(3, h, a),
+                     keys.CHUNK_COUNTER: torch.tensor([[8], [8], [16]], dtype=torch.int32),
+                     keys.IS_INIT: torch.tensor([[False], [True], [False]])}, batch_size=[3])
+    out = stage(td)
+    chosen = out.get(keys.ACTION_CHUNK_NORM)
+    torch.testing.assert_close(chosen[0], cands[1])  # continues the executed chunk
+    torch.testing.assert_close(chosen[1], cands[0])  # a new episode: the cache is the last episode's
+    torch.testing.assert_close(chosen[2], cands[0])  # nothing left unexecuted to continue
+    assert out.get(keys.LATENT).shape == (3, 2, h * a // 2) and gen.calls == 1  # all candidates in one call
+    # the weights decide between a candidate near on the next steps and one near later on
+    near_now = torch.cat([base[:4], base[4:8] + 1.0, base[8:]])  # off by 1 on the 4 later overlapping steps
+    near_later = torch.cat([base[:4] + 1.0, base[4:8], base[8:]])  # off by 1 on the 4 nearest
+    s = stage.coherence(torch.stack([near_now, near_later])[None], prev[None], torch.tensor([8]))
+    assert s[0, 0] < s[0, 1]
+    flat = ChunkSelect(stage.generate, 4, norm, decay=1.0).coherence(
+        torch.stack([near_now, near_later])[None], prev[None], torch.tensor([8]))
+    torch.testing.assert_close(flat[0, 0], flat[0, 1])
+    torch.testing.assert_close(flat[0, 0], torch.tensor(0.5 * 2**0.5))  # a 1.0 offset on both dims for 4 of 8 steps
+    alone = stage(TensorDict({"cond": torch.zeros(2, 5)}, batch_size=[2]))  # a single call, no executor cache
+    torch.testing.assert_close(alone.get(keys.ACTION_CHUNK_NORM), cands[[0, 0]])
+    # mode: the medoid of the samples (candidate 1 sits between 0 and 2), on any call
+    medoid = ChunkSelect(stage.generate, 4, norm, 0.9, *ChunkSelect.SELECTS["mode"])
+    torch.testing.assert_close(medoid(td.clone()).get(keys.ACTION_CHUNK_NORM), cands[[1, 1, 1]])
+    to_flipped = (base.flip(0) - base).norm(dim=-1).mean()
+    torch.testing.assert_close(ChunkSelect.mode(cands[None])[0, 1], (2 * 0.3 * 2**0.5 + to_flipped) / 3)
+    # both: coherence where a chunk is cached, the medoid where not
+    prev_far = 2 * torch.cat([torch.zeros(8, a), base.flip(0)[:8]])  # its rest is candidate 3's first half
+    both = ChunkSelect(stage.generate, 4, norm, 0.9, *ChunkSelect.SELECTS["both"])
+    mixed = td.clone().set(keys.ACTION_CHUNK, prev_far.expand(3, h, a))
+    torch.testing.assert_close(both(mixed).get(keys.ACTION_CHUNK_NORM), cands[[3, 1, 1]])
+    with pytest.raises(ValueError, match="candidates must be a whole number >= 2"):
+        ChunkSelect(stage.generate, 1, norm)
+    with pytest.raises(ValueError, match="not both 0"):
+        ChunkSelect(stage.generate, 4, norm, coherence_weight=0.0, mode_weight=0.0)
+
+
+def test_candidates_reach_a_rollout_and_each_replan_keeps_the_most_coherent_chunk(tiny_checkpoint):
+    """Through ``load_policy`` and TorchRL's chunk executor on a real env, every re-plan after the first step sees
+    the cached chunk and its counter and keeps the candidate of lowest score."""
+    from colaflow.policies.stages import ChunkSelect
+
+    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
+    env = envs.make_env(**kwargs, episode_len=40)
+    policy = colaflow.load_policy(tiny_checkpoint, env=env, seed=0, sample_steps=2, sampler="euler", candidates=6)
+    stage = next(m for m in policy.modules() if isinstance(m, ChunkSelect))
+    seen = []
+    coherence = stage.coherence
+
+    def record(cand, prev, taken):
+        s = coherence(cand, prev, taken)
+        seen.append((taken.clone(), s, cand))
+        return s
+
+    stage.coherence = record
+    env.set_seed(0)
+    with torch.no_grad():
+        td = env.rollout(40, policy)
+    assert len(seen) == 4  # re-plans at steps 8, 16, 24, 32; the first step has no cached chunk
+    chunks, clip, norm = td.get(keys.ACTION_CHUNK), policy.chunk_policy.module[-1], stage.normalizer
+    low, high = (norm.normalize(keys.ACTION, b) for b in (clip.low, clip.high))  # the spec's box, normalised
+    picks = []
+    for i, (taken, s, cand) in enumerate(seen):
+        assert taken.tolist() == [8]
+        executed = norm.normalize(keys.ACTION, chunks[8 * (i + 1)])  # the chunk cached at this re-plan
+        torch.testing.assert_close(executed, cand[0, int(s.argmin())].clamp(low, high))
+        picks.append(int(s.argmin()))
+    assert len(set(picks)) > 1 or picks[0] != 0  # the choice is made, not always the first sample
+    with pytest.raises(ValueError, match="candidates=0 must be a whole number >= 1"):
+        colaflow.load_policy(tiny_checkpoint, candidates=0)
+    with pytest.raises(ValueError, match="select='best' must be one of"):
+        colaflow.load_policy(tiny_checkpoint, candidates=4, select="best")
+    medoid = colaflow.load_policy(tiny_checkpoint, candidates=4, select="mode")
+    assert next(m for m in medoid.modules() if isinstance(m, ChunkSelect)).mode_weight == 1.0
+    env.close()

@@ -37,11 +37,11 @@ def global_camera(task: str) -> str | None:
 
 def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, noise_scale: float | None = None,
                        replan_every: int | None = None, sample_steps: int | None = None,
-                       sampler: str | None = None, candidates: int | None = None) -> Any:
+                       sampler: str | None = None, candidates: int | None = None, select: str | None = None) -> Any:
     from colaflow.api import load_policy
 
     return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale, replan_every=replan_every,
-                       sample_steps=sample_steps, sampler=sampler, candidates=candidates)
+                       sample_steps=sample_steps, sampler=sampler, candidates=candidates, select=select)
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -172,6 +172,7 @@ def evaluate_checkpoint(
     sample_steps: int | None = None,
     sampler: str | None = None,
     candidates: int | None = None,
+    select: str | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
@@ -183,7 +184,8 @@ def evaluate_checkpoint(
     the method labelled ``<method>+replan<n>``); ``sample_steps`` and ``sampler`` replace a latent-flow
     checkpoint's flow evaluations per chunk and how they are taken (recorded in ``config.method``, the method
     labelled ``+euler10``, ``+steps10`` without a sampler, ``+euler`` with the checkpoint's steps); ``candidates``
-    replaces the chunks sampled per re-plan (``config.method.candidates``, the method labelled ``+select<n>``)."""
+    replaces the chunks sampled per re-plan and ``select`` how one is kept (``config.method``, the method labelled
+    ``+select<n>`` for the checkpoint's or the default coherence, ``+select<n><select>`` otherwise)."""
     from colaflow.api import policy_env_kwargs
     from colaflow.io.checkpoint import read_config, read_meta
 
@@ -197,7 +199,7 @@ def evaluate_checkpoint(
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
     options = {"noise_scale": noise_scale, "replan_every": replan_every, "sample_steps": sample_steps, "sampler": sampler,
-               "candidates": candidates}
+               "candidates": candidates, "select": select}
     if any(v is not None for v in options.values()):  # a method without an option, or a bad value, fails here, once
         _checkpoint_policy(ckpt, None, **options)
     if noise_scale is not None:
@@ -214,9 +216,14 @@ def evaluate_checkpoint(
             method_cfg["sampler"] = sampler
         cfg = {**cfg, "method": method_cfg}
         label += f"+{sampler or 'steps'}{'' if sample_steps is None else int(sample_steps)}"
-    if candidates is not None:
-        cfg = {**cfg, "method": {**cfg.get("method", {}), "candidates": int(candidates)}}
-        label += f"+select{int(candidates)}"
+    if candidates is not None or select is not None:
+        method_cfg = dict(cfg.get("method", {}))
+        if candidates is not None:
+            method_cfg["candidates"] = int(candidates)
+        if select is not None:
+            method_cfg["select"] = select
+        cfg = {**cfg, "method": method_cfg}
+        label += f"+select{'' if candidates is None else int(candidates)}{'' if select in (None, 'coherence') else select}"
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,

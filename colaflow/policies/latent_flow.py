@@ -29,7 +29,7 @@ from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta
 from colaflow.policies.stages import (
-    CoherentSelect,
+    ChunkSelect,
     ConsistencyFlowSample,
     FiLMDecode,
     Normalize,
@@ -74,8 +74,9 @@ class LatentFlowConfig:
     alpha: float = 1e-5
     sample_steps: int = 1
     noise_scale: float = 1.0  # base noise N(0, noise_scale^2 I) at inference; 0: the noise's mean (deterministic)
-    candidates: int = 1  # chunks sampled per re-plan; > 1: keep the one continuing the executed chunk (CoherentSelect)
-    coherence_decay: float = 0.9  # CoherentSelect's weight ratio of consecutive overlapping steps (ours)
+    candidates: int = 1  # chunks sampled per re-plan; > 1: keep one of them (ChunkSelect; 1: the paper)
+    select: str = "coherence"  # which: coherence (continues the executed chunk) | mode (the medoid) | both
+    coherence_decay: float = 0.9  # ChunkSelect's weight ratio of consecutive overlapping steps (ours)
     latent_min_std: float = 1e-3  # floor of the fitted latent std
     seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
     # switches of the flow diagnosis (docs/flow_diagnosis.md); these defaults are the paper's design,
@@ -108,6 +109,8 @@ class LatentFlowConfig:
         if int(self.candidates) != self.candidates or self.candidates < 1:
             raise ValueError(f"{name}: candidates must be a whole number >= 1 (chunks sampled per re-plan), "
                              f"got {self.candidates}")
+        if self.select not in ChunkSelect.SELECTS:
+            raise ValueError(f"{name}: select must be one of {tuple(ChunkSelect.SELECTS)}, got {self.select!r}")
         if not 0.0 < self.coherence_decay <= 1.0:
             raise ValueError(f"{name}: coherence_decay must lie in (0, 1], got {self.coherence_decay}")
         if self.latent_scale not in ("per_dim", "global"):
@@ -247,7 +250,7 @@ class LatentFlowMethod(PolicyMethod):
 
         ``seed`` (default ``config.seed``) seeds the base noise; ``steps`` (default ``config.sample_steps``)
         is the number of flow evaluations. With ``config.candidates > 1`` the sampler and decoder run in a
-        ``CoherentSelect`` stage. The stages share this method's networks.
+        ``ChunkSelect`` stage (``config.select``). The stages share this method's networks.
         """
         c = self.config
         sampler = ConsistencyFlowSample(self.flow, self.latent_shape, COND_KEYS, self.standardizer,
@@ -255,8 +258,8 @@ class LatentFlowMethod(PolicyMethod):
                                         noise_scale=c.noise_scale)
         generate = [sampler, *self.latent_post_stages(), FiLMDecode(self.decoder, keys.WRIST_FEATURE if c.wrist else None)]
         if c.candidates > 1:
-            generate = [CoherentSelect(TensorDictSequential(*generate), c.candidates, self.normalizer,
-                                       c.coherence_decay)]
+            generate = [ChunkSelect(TensorDictSequential(*generate), c.candidates, self.normalizer,
+                                    c.coherence_decay, *ChunkSelect.SELECTS[c.select])]
         stages = [
             *self._obs_stages(),
             *generate,

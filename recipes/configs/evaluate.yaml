@@ -16,7 +16,8 @@ device: auto               # auto | cpu | cuda: where the policy computes (auto:
 noise_scale: null          # latent-flow methods: base-noise scale at inference (0: deterministic); null: the checkpoint's
 sample_steps: null         # latent-flow methods: flow evaluations per chunk; null: the checkpoint's (1)
 sampler: null              # euler | consistency: how sample_steps > 1 are taken; null: the checkpoint's
-candidates: null           # latent-flow methods: chunks sampled per re-plan, the one continuing the executed chunk kept; null: the checkpoint's (1)
+candidates: null           # latent-flow methods: chunks sampled per re-plan, one of them kept; null: the checkpoint's (1)
+select: null               # coherence (continues the executed chunk) | mode (the medoid) | both; null: the checkpoint's (coherence)
 replan_every: null         # actions of each chunk executed before replanning (1-16); null: the checkpoint's n_action_steps (8)
 out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
 
