@@ -47,31 +47,10 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     method, cfg, meta = load_checkpoint(checkpoint_dir)
     if env is not None:
         check_cloud_crop(checkpoint_dir, meta, method, env)
-    if noise_scale is not None:
-        if not hasattr(method.config, "noise_scale"):
-            raise ValueError(f"method {meta['method']!r} has no noise_scale option (only the latent-flow methods "
-                             "scale their base noise); leave noise_scale unset")
-        method.config.noise_scale = float(noise_scale)  # ConsistencyFlowSample refuses a negative one
     if sample_steps is not None and int(sample_steps) < 1:
         raise ValueError(f"sample_steps={sample_steps} must be >= 1 (flow evaluations per chunk)")
-    if sampler is not None:
-        _set_sampler(method, meta["method"], sampler)
-    if candidates is not None:
-        if not hasattr(method.config, "candidates"):
-            raise ValueError(f"method {meta['method']!r} has no candidates option (only the latent-flow methods "
-                             "choose among sampled chunks); leave candidates unset")
-        if int(candidates) != candidates or candidates < 1:
-            raise ValueError(f"candidates={candidates} must be a whole number >= 1 (chunks sampled per re-plan)")
-        method.config.candidates = int(candidates)
-    if select is not None:
-        from colaflow.policies.stages import ChunkSelect
-
-        if not hasattr(method.config, "select"):
-            raise ValueError(f"method {meta['method']!r} has no select option (only the latent-flow methods "
-                             "choose among sampled chunks); leave select unset")
-        if select not in ChunkSelect.SELECTS:
-            raise ValueError(f"select={select!r} must be one of {tuple(ChunkSelect.SELECTS)}")
-        method.config.select = select
+    _set_flow_options(method, meta["method"], noise_scale=noise_scale, sampler=sampler, candidates=candidates,
+                      select=select)
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     dev = resolve_device(device)
     if dev.type != "cpu":
@@ -92,15 +71,22 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=steps)
 
 
-def _set_sampler(method, method_id: str, sampler: str) -> None:
-    """Make a latent-flow method take its steps > 1 with ``sampler`` (the flow reads it at sampling time)."""
-    flow = getattr(method, "flow", None)
-    if not hasattr(flow, "SAMPLERS"):
-        raise ValueError(f"method {method_id!r} has no sampler option (only the latent-flow methods have one); "
-                         "leave sampler unset")
-    if sampler not in flow.SAMPLERS:
-        raise ValueError(f"sampler={sampler!r} must be one of {flow.SAMPLERS}")
-    flow.sampler = method.config.sampler = sampler
+def _set_flow_options(method, method_id: str, **options) -> None:
+    """Set the latent-flow sampling options that are not None on ``method``'s config, checked by the config's own
+    ``validate_flow`` (the flow reads its sampler, the chunk policy the rest, when it is built)."""
+    given = {k: v for k, v in options.items() if v is not None}
+    if not given:
+        return
+    if not hasattr(method.config, "validate_flow"):
+        raise ValueError(f"method {method_id!r} has no {'/'.join(given)} option (only the latent-flow methods sample "
+                         "a flow); leave it unset")
+    for name, value in given.items():
+        setattr(method.config, name, value)
+    method.config.validate_flow(method_id)
+    if "sampler" in given:
+        method.flow.sampler = method.config.sampler
+    if "candidates" in given:
+        method.config.candidates = int(method.config.candidates)
 
 
 def check_cloud_crop(checkpoint_dir: str | Path, meta: dict, method, env) -> None:

@@ -81,7 +81,7 @@ def test_sampler_reaches_the_flow_and_only_changes_multi_step_chunks(tiny_checkp
     assert torch.equal(chunk(sample_steps=1, sampler="euler"), chunk(sample_steps=1, sampler="consistency"))
     euler, renoise = chunk(sample_steps=3, sampler="euler"), chunk(sample_steps=3, sampler="consistency")
     assert torch.isfinite(euler).all() and not torch.allclose(euler, renoise)
-    with pytest.raises(ValueError, match="sampler='heun' must be one of"):
+    with pytest.raises(ValueError, match="sampler must be one of"):
         colaflow.load_policy(tiny_checkpoint, sampler="heun")
     with pytest.raises(ValueError, match="sample_steps=0 must be >= 1"):
         colaflow.load_policy(tiny_checkpoint, sample_steps=0)
@@ -239,9 +239,9 @@ def test_candidates_reach_a_rollout_and_each_replan_keeps_the_most_coherent_chun
         torch.testing.assert_close(executed, cand[0, int(s.argmin())].clamp(low, high))
         picks.append(int(s.argmin()))
     assert len(set(picks)) > 1 or picks[0] != 0  # the choice is made, not always the first sample
-    with pytest.raises(ValueError, match="candidates=0 must be a whole number >= 1"):
+    with pytest.raises(ValueError, match="candidates must be a whole number >= 1"):
         colaflow.load_policy(tiny_checkpoint, candidates=0)
-    with pytest.raises(ValueError, match="select='best' must be one of"):
+    with pytest.raises(ValueError, match="select must be one of"):
         colaflow.load_policy(tiny_checkpoint, candidates=4, select="best")
     medoid = colaflow.load_policy(tiny_checkpoint, candidates=4, select="mode")
     assert next(m for m in medoid.modules() if isinstance(m, ChunkSelect)).mode_weight == 1.0
