@@ -162,7 +162,7 @@ def test_coherent_select_keeps_the_candidate_that_continues_the_executed_chunk()
     from tensordict.nn import TensorDictModule
 
     from colaflow.modules.normalizer import MinMaxNormalizer
-    from colaflow.policies.stages import ChunkSelect
+    from colaflow.policies.chunk_select import ChunkSelect
 
     h, a = 16, 2
     norm = MinMaxNormalizer({keys.ACTION: (torch.full((a,), -2.0), torch.full((a,), 2.0))})  # unnormalised = 2 x normalised
@@ -211,7 +211,7 @@ def test_coherent_select_keeps_the_candidate_that_continues_the_executed_chunk()
 def test_candidates_reach_a_rollout_and_each_replan_keeps_the_most_coherent_chunk(tiny_checkpoint):
     """Through ``load_policy`` and TorchRL's chunk executor on a real env, every re-plan after the first step sees
     the cached chunk and its counter and keeps the candidate of lowest score."""
-    from colaflow.policies.stages import ChunkSelect
+    from colaflow.policies.chunk_select import ChunkSelect
 
     kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
     env = envs.make_env(**kwargs, episode_len=40)

@@ -202,27 +202,19 @@ def evaluate_checkpoint(
                "candidates": candidates, "select": select}
     if any(v is not None for v in options.values()):  # a method without an option, or a bad value, fails here, once
         _checkpoint_policy(ckpt, None, **options)
-    if noise_scale is not None:
-        cfg = {**cfg, "method": {**cfg.get("method", {}), "noise_scale": float(noise_scale)}}
+    recorded = {"noise_scale": None if noise_scale is None else float(noise_scale),
+                "sample_steps": None if sample_steps is None else int(sample_steps), "sampler": sampler,
+                "candidates": None if candidates is None else int(candidates), "select": select}
+    recorded = {k: v for k, v in recorded.items() if v is not None}
+    if recorded:  # the sampling options the evaluation replaced, as the method config it ran with
+        cfg = {**cfg, "method": {**cfg.get("method", {}), **recorded}}
     label = str(meta["method"]) + ("" if noise_scale is None else f"+noise{noise_scale:g}")
     if replan_every is not None:
         cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
         label += f"+replan{int(replan_every)}"
     if sample_steps is not None or sampler is not None:
-        method_cfg = dict(cfg.get("method", {}))
-        if sample_steps is not None:
-            method_cfg["sample_steps"] = int(sample_steps)
-        if sampler is not None:
-            method_cfg["sampler"] = sampler
-        cfg = {**cfg, "method": method_cfg}
         label += f"+{sampler or 'steps'}{'' if sample_steps is None else int(sample_steps)}"
     if candidates is not None or select is not None:
-        method_cfg = dict(cfg.get("method", {}))
-        if candidates is not None:
-            method_cfg["candidates"] = int(candidates)
-        if select is not None:
-            method_cfg["select"] = select
-        cfg = {**cfg, "method": method_cfg}
         label += f"+select{'' if candidates is None else int(candidates)}{'' if select in (None, 'coherence') else select}"
     return run_evaluation(
         task=task or ckpt_task,

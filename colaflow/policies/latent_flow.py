@@ -28,8 +28,8 @@ from colaflow.modules.velocity_net import LatentVelocityNet
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta
+from colaflow.policies.chunk_select import ChunkSelect
 from colaflow.policies.stages import (
-    ChunkSelect,
     ConsistencyFlowSample,
     FiLMDecode,
     Normalize,
