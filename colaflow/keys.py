@@ -30,11 +30,12 @@ OBS_FEATURE = "obs_feature"  # [F] global conditioning vector for baselines (DP3
 # Intermediate keys of the CoLA-Flow chunk policy (colaflow/policies/stages.py)
 AGENT_POS_NORM = "agent_pos_norm"  # [To, S] agent_pos min-max normalised to [-1, 1]
 ACTION_CHUNK_NORM = "action_chunk_norm"  # [16, A] normalised chunk (decoder output / VAE target)
-# written by TorchRL's MultiStepActorWrapper (the ChunkExecutor) and read back by a policy that re-plans
-CHUNK_COUNTER = "counter"  # [1] int32 actions of the cached chunk taken so far
-IS_INIT = "is_init"  # [1] bool InitTracker's flag: the first step of an episode
 LATENT_MEAN = "latent_mean"  # [K, Dz] posterior mean of the latent action encoder
 LATENT_STD = "latent_std"  # [K, Dz] posterior std
+
+# Written by TorchRL's MultiStepActorWrapper (the ChunkExecutor) and read back by a policy that re-plans
+CHUNK_COUNTER = "counter"  # [1] int32 actions of the cached chunk taken so far
+IS_INIT = "is_init"  # [1] bool InitTracker's flag: the first step of an episode
 
 # Inputs of the loss modules (colaflow/objectives/, docs/architecture.md "Keys")
 ACTION_CHUNK_RECON = "action_chunk_recon"  # [16, A] decoded (normalised) chunk in autoencoder training

@@ -74,7 +74,8 @@ class ChunkSelect(TensorDictModuleBase):
         names = td.keys()
         if self.chunk_key not in names or self.counter_key not in names:
             return None
-        prev = self.normalizer.normalize(keys.ACTION, td.get(self.chunk_key).reshape(b, *td.get(self.chunk_key).shape[-2:]))
+        cached = td.get(self.chunk_key)
+        prev = self.normalizer.normalize(keys.ACTION, cached.reshape(b, *cached.shape[-2:]))
         taken = td.get(self.counter_key).reshape(b).long()
         if self.init_key in names:  # a new episode: the cache belongs to the last one
             taken = taken.masked_fill(td.get(self.init_key).reshape(b), prev.shape[1])
@@ -85,9 +86,9 @@ class ChunkSelect(TensorDictModuleBase):
         (0 where nothing is left unexecuted)."""
         h = cand.shape[2]
         t = torch.arange(h, device=cand.device)
-        src = (taken[:, None] + t[None, :]).clamp(max=h - 1)  # [b, H]: the previous chunk's step under step t
-        rest = prev.gather(1, src[..., None].expand(-1, -1, prev.shape[-1]))  # [b, H, A]
-        valid = (taken[:, None] + t[None, :]) < h  # steps the previous chunk still covers
+        src = taken[:, None] + t[None, :]  # [b, H]: the previous chunk's step under step t
+        valid = src < h  # steps the previous chunk still covers
+        rest = prev.gather(1, src.clamp(max=h - 1)[..., None].expand(-1, -1, prev.shape[-1]))  # [b, H, A]
         w = self.decay ** t.to(cand.dtype) * valid.to(cand.dtype)  # [b, H]
         dist = (cand - rest[:, None]).norm(dim=-1)  # [b, N, H]
         return (dist * w[:, None]).sum(-1) / w.sum(-1, keepdim=True).clamp(min=1e-12)

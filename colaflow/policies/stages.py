@@ -7,6 +7,7 @@ CoLA-Flow's chunk policy (docs/architecture.md "Pipeline") is the ``TensorDictSe
 
 With ``candidates > 1`` the sampler and decoder run inside ``ChunkSelect`` (``chunk_select.py``), which keeps one
 of several sampled chunks.
+
 Every stage works on TensorDicts of any batch size (``[B]`` or ``[]``): observation keys carry
 the batch dims first, then the ``n_obs_steps`` history dim. ``ObservationCheck`` is shared by all
 methods. ``LatentEncode`` is used in training (action chunk -> posterior).
@@ -284,4 +285,3 @@ class ConsistencyFlowSample(TensorDictModuleBase):
             z = self.standardizer.unscale(z)
         td.set(self.out_keys[0], z.reshape(*td.batch_size, *self.latent_shape))
         return td
-
