@@ -6,6 +6,10 @@ sinusoidal time embedding, then applies a chain of FiLM stages in the order of `
 CoLA-Flow ``{"local": f_l, "center": f_c, "state": s}`` — the paper's hierarchical geometric FiLM
 (local first, then center), then the proprioceptive state. ``cond_input=True`` also adds a projection
 of all conditions to every token's input embedding (a direct path that does not wait for the FiLM heads).
+
+``LatentUnetVelocity`` is the other form (the flow's ``velocity_net: unet`` switch): Diffusion Policy's
+temporal UNet, which DP3 and Flow Policy run over actions, here over the K latent tokens, with the
+conditions concatenated into one global vector that FiLMs every residual block (one FiLM, not two stages).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from colaflow.modules.film import HierarchicalFiLM
+from colaflow.modules.unet1d import ConditionalUnet1D
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -77,6 +82,23 @@ class _Block(nn.Module):
         return h + self.out(self.act(y))
 
 
+def ordered_conds(names: list[str], cond: Tensor | Mapping[str, Tensor], owner: str) -> list[Tensor]:
+    """The conditions of ``cond`` in the order ``names`` (a plain tensor when there is one condition)."""
+    if isinstance(cond, Tensor):
+        if len(names) != 1:
+            raise ValueError(f"pass a dict with conditions {names}, not a single tensor")
+        return [cond]
+    missing = [n for n in names if n not in cond]
+    if missing:
+        raise KeyError(f"{owner}: missing conditions {missing} (expects {names})")
+    return [cond[n] for n in names]
+
+
+def check_tokens(x: Tensor, n_tokens: int, latent_dim: int) -> None:
+    if x.dim() != 3 or tuple(x.shape[1:]) != (n_tokens, latent_dim):
+        raise ValueError(f"x must be [B, {n_tokens}, {latent_dim}], got {tuple(x.shape)}")
+
+
 class LatentVelocityNet(nn.Module):
     """``forward(x [B, K, Dz], tau [B], cond) -> [B, K, Dz]``.
 
@@ -110,20 +132,9 @@ class LatentVelocityNet(nn.Module):
         self.cond_in = nn.Linear(sum(dims), hidden_dim) if cond_input else None
         self.out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, latent_dim))
 
-    def _conds(self, cond: Tensor | Mapping[str, Tensor]) -> list[Tensor]:
-        if isinstance(cond, Tensor):
-            if len(self.cond_names) != 1:
-                raise ValueError(f"pass a dict with conditions {self.cond_names}, not a single tensor")
-            return [cond]
-        missing = [n for n in self.cond_names if n not in cond]
-        if missing:
-            raise KeyError(f"LatentVelocityNet: missing conditions {missing} (expects {self.cond_names})")
-        return [cond[n] for n in self.cond_names]
-
     def forward(self, x: Tensor, tau: Tensor, cond: Tensor | Mapping[str, Tensor]) -> Tensor:
-        if x.dim() != 3 or tuple(x.shape[1:]) != (self.n_tokens, self.latent_dim):
-            raise ValueError(f"x must be [B, {self.n_tokens}, {self.latent_dim}], got {tuple(x.shape)}")
-        conds = self._conds(cond)
+        check_tokens(x, self.n_tokens, self.latent_dim)
+        conds = ordered_conds(self.cond_names, cond, "LatentVelocityNet")
         h = self.inp(x) + self.pos
         if self.cond_in is not None:
             h = h + self.cond_in(torch.cat(conds, dim=-1))[:, None]
@@ -131,3 +142,40 @@ class LatentVelocityNet(nn.Module):
         for block in self.blocks:
             h = block(h, t_emb, conds)
         return self.out(h)
+
+
+class LatentUnetVelocity(nn.Module):
+    """``forward(x [B, K, Dz], tau [B], cond) -> [B, K, Dz]`` by a ``ConditionalUnet1D`` over the K tokens.
+
+    Args:
+        latent_dim: Dz (the UNet's channels in and out); n_tokens: K, divisible by ``2 ** (len(down_dims) - 1)``.
+        cond_dims: ordered ``{name: size}``; the conditions are concatenated in this order.
+        down_dims: channels per UNet level (each a multiple of ``n_groups``); kernel_size: temporal kernel.
+        time_dim: step-embedding width; time_scale: the flow time enters as ``time_scale * tau``
+            (Flow Policy's 99, so the embedding sees the range a 100-step diffusion schedule would).
+    """
+
+    def __init__(self, latent_dim: int, n_tokens: int, cond_dims: Mapping[str, int],
+                 down_dims: tuple[int, ...] = (128, 256), kernel_size: int = 3, time_dim: int = 64,
+                 time_scale: float = 99.0, n_groups: int = 8):
+        super().__init__()
+        if not cond_dims:
+            raise ValueError("LatentUnetVelocity needs at least one conditioning feature in cond_dims")
+        stride = 2 ** (len(down_dims) - 1)
+        if n_tokens % stride:
+            raise ValueError(f"a UNet of {len(down_dims)} levels (down_dims={tuple(down_dims)}) halves the latent "
+                             f"tokens {len(down_dims) - 1} times, so n_segments must be divisible by {stride}, "
+                             f"got {n_tokens}: use fewer levels or more segments")
+        bad = [d for d in down_dims if d % n_groups]
+        if bad:
+            raise ValueError(f"UNet widths must be multiples of {n_groups} (GroupNorm groups), got {tuple(down_dims)}")
+        self.latent_dim, self.n_tokens, self.time_scale = latent_dim, n_tokens, time_scale
+        self.cond_names = list(cond_dims)
+        self.unet = ConditionalUnet1D(latent_dim, sum(int(cond_dims[n]) for n in self.cond_names), time_dim,
+                                      down_dims, kernel_size, n_groups)
+
+    def forward(self, x: Tensor, tau: Tensor, cond: Tensor | Mapping[str, Tensor]) -> Tensor:
+        check_tokens(x, self.n_tokens, self.latent_dim)
+        conds = ordered_conds(self.cond_names, cond, "LatentUnetVelocity")
+        tau = tau.expand(x.shape[0]) if tau.dim() == 0 else tau
+        return self.unet(x, self.time_scale * tau, torch.cat(conds, dim=-1))

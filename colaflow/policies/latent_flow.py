@@ -24,10 +24,10 @@ from colaflow.modules.consistency_flow import ConsistencyFlow
 from colaflow.modules.latent_vae import LatentStandardizer
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.pointcloud_encoder import PointCloudEncoder
-from colaflow.modules.velocity_net import LatentVelocityNet
+from colaflow.modules.velocity_net import LatentUnetVelocity, LatentVelocityNet
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.loss_module import loss_input
-from colaflow.policies.base import PolicyMethod, ShapeMeta
+from colaflow.policies.base import PolicyMethod, ShapeMeta, check_positive
 from colaflow.policies.chunk_select import ChunkSelect
 from colaflow.policies.stages import (
     ConsistencyFlowSample,
@@ -41,6 +41,7 @@ from colaflow.policies.stages import (
 )
 
 COND_KEYS = {"local": keys.LOCAL_FEATURE, "center": keys.CENTER_FEATURE, "state": keys.AGENT_POS_NORM}
+VELOCITY_NETS = ("tokens", "unet")
 
 
 @dataclass
@@ -66,8 +67,11 @@ class LatentFlowConfig:
     pcd_channels: int = 64
     pcd_blocks: int = 1
     # velocity network and consistency flow
-    vel_hidden_dim: int = 256
-    vel_blocks: int = 3
+    velocity_net: str = "tokens"  # tokens (residual token-conv + two-stage FiLM, ours) | unet (DP's UNet, one FiLM)
+    vel_hidden_dim: int = 256  # tokens: width
+    vel_blocks: int = 3  # tokens: residual blocks
+    vel_down_dims: tuple[int, ...] = (128, 256)  # unet: channels per level (K = 4 tokens allow 3 levels)
+    vel_kernel: int = 3  # unet: temporal kernel over the tokens
     time_dim: int = 64
     film_hidden: int | None = None
     delta: float = 0.01
@@ -113,6 +117,9 @@ class LatentFlowConfig:
             raise ValueError(f"{name}: select must be one of {tuple(ChunkSelect.SELECTS)}, got {self.select!r}")
         if not 0.0 < self.coherence_decay <= 1.0:
             raise ValueError(f"{name}: coherence_decay must lie in (0, 1], got {self.coherence_decay}")
+        if self.velocity_net not in VELOCITY_NETS:
+            raise ValueError(f"{name}: velocity_net must be one of {VELOCITY_NETS}, got {self.velocity_net!r}")
+        check_positive(self, "vel_down_dims", "vel_kernel")
         if self.latent_scale not in ("per_dim", "global"):
             raise ValueError(f"{name}: latent_scale must be 'per_dim' or 'global', got {self.latent_scale!r}")
 
@@ -174,8 +181,12 @@ def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = No
         pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)
         center_dim = c.local_dim
     cond_dims = {"local": c.local_dim, "center": center_dim, "state": sm.n_obs_steps * sm.agent_pos_dim}
-    velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
-                                 c.time_dim, c.film_hidden, c.film_zero_init, c.cond_input)
+    if c.velocity_net == "unet":
+        velocity = LatentUnetVelocity(c.latent_dim, c.n_segments, cond_dims, tuple(c.vel_down_dims), c.vel_kernel,
+                                      c.time_dim)
+    else:
+        velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
+                                     c.time_dim, c.film_hidden, c.film_zero_init, c.cond_input)
     return pcd_encoder, ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha, objective=c.objective,
                                         fm_weight=c.fm_weight, sampler=c.sampler, tau_dist=c.tau_dist,
                                         noise_draws=c.noise_draws)
