@@ -76,10 +76,10 @@ def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale:
     from colaflow.eval.recipe import evaluate_checkpoint
 
     settings = EvalConfig(episodes=len(seeds), seed0=int(seeds[0]), num_envs=1, progress=False, plots=False)
-    return evaluate_checkpoint(run / "checkpoint", settings, out_dir=out, sample_steps=steps, sampler="euler",
-                               noise_scale=None if noise_scale == 1.0 else noise_scale,
-                               candidates=None if candidates == 1 else candidates,
-                               select=None if candidates == 1 or select == "coherence" else select, verbose=False)
+    sampling = {"sample_steps": steps, "sampler": "euler", "noise_scale": None if noise_scale == 1.0 else noise_scale,
+                "candidates": None if candidates == 1 else candidates,
+                "select": None if candidates == 1 or select == "coherence" else select}
+    return evaluate_checkpoint(run / "checkpoint", settings, out_dir=out, sampling=sampling, verbose=False)
 
 
 def row_values(doc: dict) -> tuple[float, float]:

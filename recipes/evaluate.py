@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from colaflow.errors import ConfigError, report_user_errors
 from colaflow.eval.config import EvalConfig
-from colaflow.eval.recipe import evaluate_checkpoint, evaluate_expert
+from colaflow.eval.recipe import SAMPLING_OPTIONS, evaluate_checkpoint, evaluate_expert
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.training.run_config import check_task
 
@@ -55,9 +55,8 @@ def run(cfg: DictConfig) -> dict:
     out = cfg.out_dir or Path(cfg.checkpoint).resolve().parent / "eval"
     return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, settings, out_dir=out, task=cfg.task,
                                                      env_overrides=env_overrides, device=cfg.device,
-                                                     noise_scale=cfg.noise_scale, replan_every=cfg.replan_every,
-                                                     sample_steps=cfg.sample_steps, sampler=cfg.sampler,
-                                                     candidates=cfg.candidates, select=cfg.select))
+                                                     replan_every=cfg.replan_every,
+                                                     sampling={k: cfg[k] for k in SAMPLING_OPTIONS}))
 
 
 def log_results(cfg: DictConfig, out: str | Path, results: dict) -> dict:

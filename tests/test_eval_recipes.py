@@ -147,11 +147,11 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     for e in doc["per_episode"]:
         assert e["steps"] == 16 and len(e["chunk_latency_ms"]) == 2  # replans every 8 steps
 
-    def variant(name: str, episodes: int, **option) -> dict:
+    def variant(name: str, episodes: int, replan_every: int | None = None, **sampling) -> dict:
         """The same checkpoint evaluated with one evaluation option, into its own folder."""
         cfg = EvalConfig(episodes=episodes, latency_calls=3, pcd_steps=3, progress=False, plots=False)
         return evaluate_checkpoint(ckpt, cfg, out_dir=tmp_path / name, env_overrides={"episode_len": 16},
-                                   verbose=False, **option)
+                                   verbose=False, replan_every=replan_every, sampling=sampling)
 
     # deterministic sampling: labelled apart from its own sampling, the option recorded
     det = variant("noise0", 2, noise_scale=0.0)
@@ -169,3 +169,7 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
         evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), out_dir=tmp_path / "replan17",
                             verbose=False, replan_every=17)
     assert not (tmp_path / "replan17").exists()
+    with pytest.raises(ValueError, match=r"unknown sampling option\(s\) \['steps'\]"):
+        evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), out_dir=tmp_path / "typo",
+                            verbose=False, sampling={"steps": 4})
+    assert not (tmp_path / "typo").exists()

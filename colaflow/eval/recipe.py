@@ -35,13 +35,25 @@ def global_camera(task: str) -> str | None:
     return getattr(importlib.import_module(where[0]), where[1], None) if where else None
 
 
-def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, noise_scale: float | None = None,
-                       replan_every: int | None = None, sample_steps: int | None = None,
-                       sampler: str | None = None, candidates: int | None = None, select: str | None = None) -> Any:
+SAMPLING_OPTIONS = ("noise_scale", "sample_steps", "sampler", "candidates", "select")
+"""The latent-flow sampling options an evaluation may replace: ``load_policy``'s keywords of the same names,
+the method-config fields they set."""
+
+
+def sampling_options(sampling: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The options of ``sampling`` that are set (not None); an unknown name raises ``ValueError``."""
+    given = {k: v for k, v in (sampling or {}).items() if v is not None}
+    unknown = sorted(set(given) - set(SAMPLING_OPTIONS))
+    if unknown:
+        raise ValueError(f"unknown sampling option(s) {unknown}: an evaluation may replace {SAMPLING_OPTIONS}")
+    return given
+
+
+def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, replan_every: int | None = None,
+                       sampling: Mapping[str, Any] | None = None) -> Any:
     from colaflow.api import load_policy
 
-    return load_policy(checkpoint, env=env, device=device, noise_scale=noise_scale, replan_every=replan_every,
-                       sample_steps=sample_steps, sampler=sampler, candidates=candidates, select=select)
+    return load_policy(checkpoint, env=env, device=device, replan_every=replan_every, **(sampling or {}))
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -167,25 +179,20 @@ def evaluate_checkpoint(
     env_overrides: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
     device: str | None = None,
-    noise_scale: float | None = None,
     replan_every: int | None = None,
-    sample_steps: int | None = None,
-    sampler: str | None = None,
-    candidates: int | None = None,
-    select: str | None = None,
+    sampling: Mapping[str, Any] | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
     to ``out_dir`` (default: ``eval/`` beside the checkpoint). The policy computes on ``device``
-    (auto, cpu, cuda; default CPU) in every worker; ``noise_scale`` replaces a latent-flow checkpoint's
-    scale of the base noise (recorded in the results' ``config.method``; the method is then labelled
-    ``<method>+noise<scale>``, so a report keeps it apart from the checkpoint's own sampling);
-    ``replan_every`` replaces its ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``,
-    the method labelled ``<method>+replan<n>``); ``sample_steps`` and ``sampler`` replace a latent-flow
-    checkpoint's flow evaluations per chunk and how they are taken (recorded in ``config.method``, the method
-    labelled ``+euler10``, ``+steps10`` without a sampler, ``+euler`` with the checkpoint's steps); ``candidates``
-    replaces the chunks sampled per re-plan and ``select`` how one is kept (``config.method``, the method labelled
-    ``+select<n>`` for the checkpoint's or the default coherence, ``+select<n><select>`` otherwise)."""
+    (auto, cpu, cuda; default CPU) in every worker. ``replan_every`` replaces the checkpoint's
+    ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``, the method labelled
+    ``<method>+replan<n>``). ``sampling`` replaces a latent-flow checkpoint's sampling options
+    (``SAMPLING_OPTIONS``, ``load_policy``'s keywords), recorded in the results' ``config.method`` and named in
+    the method's label, so a report keeps each variant apart from the checkpoint's own sampling: ``noise_scale``
+    ``+noise<scale>``; ``sample_steps`` / ``sampler`` ``+euler10`` (``+steps10`` without a sampler, ``+euler``
+    with the checkpoint's steps); ``candidates`` / ``select`` ``+select<n>`` for coherence, ``+select<n><select>``
+    otherwise."""
     from colaflow.api import policy_env_kwargs
     from colaflow.io.checkpoint import read_config, read_meta
 
@@ -198,28 +205,28 @@ def evaluate_checkpoint(
     if train_env.get("episode_len") is not None:  # None: the task's default
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
-    options = {"noise_scale": noise_scale, "replan_every": replan_every, "sample_steps": sample_steps, "sampler": sampler,
-               "candidates": candidates, "select": select}
-    if any(v is not None for v in options.values()):  # a method without an option, or a bad value, fails here, once
-        _checkpoint_policy(ckpt, None, **options)
-    recorded = {"noise_scale": None if noise_scale is None else float(noise_scale),
-                "sample_steps": None if sample_steps is None else int(sample_steps), "sampler": sampler,
-                "candidates": None if candidates is None else int(candidates), "select": select}
-    recorded = {k: v for k, v in recorded.items() if v is not None}
+    given = sampling_options(sampling)
+    if given or replan_every is not None:  # a method without an option, or a bad value, fails here, once
+        _checkpoint_policy(ckpt, None, replan_every=replan_every, sampling=given)
+    casts = {"noise_scale": float, "sample_steps": int, "candidates": int}
+    recorded = {k: casts.get(k, str)(v) for k, v in given.items()}
     if recorded:  # the sampling options the evaluation replaced, as the method config it ran with
         cfg = {**cfg, "method": {**cfg.get("method", {}), **recorded}}
-    label = str(meta["method"]) + ("" if noise_scale is None else f"+noise{noise_scale:g}")
+    label = str(meta["method"]) + ("+noise{:g}".format(recorded["noise_scale"]) if "noise_scale" in recorded else "")
     if replan_every is not None:
         cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
         label += f"+replan{int(replan_every)}"
-    if sample_steps is not None or sampler is not None:
-        label += f"+{sampler or 'steps'}{'' if sample_steps is None else int(sample_steps)}"
-    if candidates is not None or select is not None:
-        label += f"+select{'' if candidates is None else int(candidates)}{'' if select in (None, 'coherence') else select}"
+    steps, sampler = recorded.get("sample_steps", ""), recorded.get("sampler")
+    if "sample_steps" in recorded or sampler is not None:
+        label += f"+{sampler or 'steps'}{steps}"
+    select = recorded.get("select")
+    if "candidates" in recorded or select is not None:
+        label += f"+select{recorded.get('candidates', '')}{'' if select in (None, 'coherence') else select}"
     return run_evaluation(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,
-        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, **options),
+        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, replan_every=replan_every,
+                                         sampling=given),
         method=label,
         seed=cfg.get("seed"),
         checkpoint=ckpt,
