@@ -108,6 +108,7 @@ class ConditionalUnet1D(nn.Module):
         cond_dim = dsed + global_cond_dim
         self.global_cond_dim = global_cond_dim
         self.n_levels = len(down_dims)
+        self.length_multiple = 2 ** (self.n_levels - 1)  # the sequence is halved between levels
 
         def block(i: int, o: int) -> ConditionalResidualBlock1D:
             return ConditionalResidualBlock1D(i, o, cond_dim, kernel_size, n_groups, cond_predict_scale)
@@ -136,9 +137,8 @@ class ConditionalUnet1D(nn.Module):
     def forward(self, sample: Tensor, timestep: Tensor | float, global_cond: Tensor | None = None) -> Tensor:
         """``sample [B, T, C]``, ``timestep`` scalar or ``[B]``, ``global_cond [B, G]`` -> ``[B, T, C]``."""
         b, t, _ = sample.shape
-        stride = 2 ** (self.n_levels - 1)
-        if t % stride:
-            raise ValueError(f"sequence length {t} must be divisible by {stride} for {self.n_levels} UNet levels; "
+        if t % self.length_multiple:
+            raise ValueError(f"sequence length {t} must be divisible by {self.length_multiple} for {self.n_levels} UNet levels; "
                              "change the horizon or use fewer down_dims")
         step = torch.as_tensor(timestep, device=sample.device)
         step = step.reshape(-1).expand(b) if step.numel() == 1 else step.reshape(b)

@@ -95,6 +95,7 @@ def ordered_conds(names: list[str], cond: Tensor | Mapping[str, Tensor], owner: 
 
 
 def check_tokens(x: Tensor, n_tokens: int, latent_dim: int) -> None:
+    """Raise ``ValueError`` unless ``x`` is ``[B, n_tokens, latent_dim]``."""
     if x.dim() != 3 or tuple(x.shape[1:]) != (n_tokens, latent_dim):
         raise ValueError(f"x must be [B, {n_tokens}, {latent_dim}], got {tuple(x.shape)}")
 
@@ -161,18 +162,17 @@ class LatentUnetVelocity(nn.Module):
         super().__init__()
         if not cond_dims:
             raise ValueError("LatentUnetVelocity needs at least one conditioning feature in cond_dims")
-        stride = 2 ** (len(down_dims) - 1)
-        if n_tokens % stride:
-            raise ValueError(f"a UNet of {len(down_dims)} levels (down_dims={tuple(down_dims)}) halves the latent "
-                             f"tokens {len(down_dims) - 1} times, so n_segments must be divisible by {stride}, "
-                             f"got {n_tokens}: use fewer levels or more segments")
-        bad = [d for d in down_dims if d % n_groups]
-        if bad:
+        if any(d % n_groups for d in down_dims):
             raise ValueError(f"UNet widths must be multiples of {n_groups} (GroupNorm groups), got {tuple(down_dims)}")
         self.latent_dim, self.n_tokens, self.time_scale = latent_dim, n_tokens, time_scale
         self.cond_names = list(cond_dims)
         self.unet = ConditionalUnet1D(latent_dim, sum(int(cond_dims[n]) for n in self.cond_names), time_dim,
                                       down_dims, kernel_size, n_groups)
+        multiple = self.unet.length_multiple
+        if n_tokens % multiple:  # the UNet itself would only refuse at the first forward
+            raise ValueError(f"a UNet of {len(down_dims)} levels (down_dims={tuple(down_dims)}) halves the latent "
+                             f"tokens {len(down_dims) - 1} times, so n_segments must be divisible by {multiple}, "
+                             f"got {n_tokens}: use fewer levels or more segments")
 
     def forward(self, x: Tensor, tau: Tensor, cond: Tensor | Mapping[str, Tensor]) -> Tensor:
         check_tokens(x, self.n_tokens, self.latent_dim)
