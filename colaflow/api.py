@@ -8,12 +8,15 @@ from colaflow.device import OnDevice, resolve_device
 from colaflow.io.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
 from colaflow.policies.action_clip import ActionClip, with_action_clip
 from colaflow.policies.executor import ChunkExecutor
+from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
                 device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None,
-                sampler: str | None = None, candidates: int | None = None, select: str | None = None):
-    """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder.
+                sampler: str | None = None, candidates: int | None = None, select: str | None = None,
+                ensemble: float | None = None):
+    """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder; with ``ensemble``, a
+    ``TemporalEnsembleExecutor``.
 
     ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
     it reads and writes CPU TensorDicts (``colaflow.device.OnDevice``), so the env stays as it is.
@@ -32,6 +35,10 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
 
     ``replan_every`` replaces the checkpoint's ``n_action_steps`` (actions of each chunk executed before
     the next chunk is predicted; 1 to the chunk's horizon).
+
+    ``ensemble`` (any method) executes the weighted mean of every chunk that covers the current step instead of
+    one chunk open loop (ACT's temporal ensembling; a prediction made ``a`` steps ago weighs ``exp(ensemble * a)``,
+    0 the plain mean), re-planning every ``replan_every`` steps (ACT: 1; docs/evaluation.md).
 
     ``sample_steps`` (latent-flow methods) replaces the checkpoint's number of flow evaluations per chunk and
     ``sampler`` how steps > 1 are taken (``euler``: integrate the learned velocity; ``consistency``: predict the
@@ -68,6 +75,8 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         clip = ActionClip.from_spec(_task_action_spec(meta["task"]), count_steps=steps)
     if clip.bounded:
         chunk = with_action_clip(chunk, clip)
+    if ensemble is not None:
+        return TemporalEnsembleExecutor(chunk, n_steps=sm.horizon, replan_interval=steps, coeff=float(ensemble))
     return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=steps)
 
 

@@ -4,6 +4,7 @@
     python recipes/evaluate.py checkpoint=DIR eval.num_envs=2 eval.video_episodes=3
     python recipes/evaluate.py checkpoint=DIR noise_scale=0   # latent-flow methods: deterministic sampling
     python recipes/evaluate.py checkpoint=DIR replan_every=4  # execute 4 actions per chunk (the checkpoint's: 8)
+    python recipes/evaluate.py checkpoint=DIR replan_every=1 ensemble=0  # ACT's temporal ensemble of the chunks
     python recipes/evaluate.py checkpoint=DIR sample_steps=10 sampler=euler  # latent-flow methods: 10 Euler steps
     python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16  # keep the chunk continuing the last
     python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16 select=mode  # the samples' medoid
@@ -55,7 +56,7 @@ def run(cfg: DictConfig) -> dict:
     out = cfg.out_dir or Path(cfg.checkpoint).resolve().parent / "eval"
     return log_results(cfg, out, evaluate_checkpoint(cfg.checkpoint, settings, out_dir=out, task=cfg.task,
                                                      env_overrides=env_overrides, device=cfg.device,
-                                                     replan_every=cfg.replan_every,
+                                                     replan_every=cfg.replan_every, ensemble=cfg.ensemble,
                                                      sampling={k: cfg[k] for k in SAMPLING_OPTIONS}))
 
 

@@ -50,10 +50,11 @@ def sampling_options(sampling: Mapping[str, Any] | None) -> dict[str, Any]:
 
 
 def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, replan_every: int | None = None,
-                       sampling: Mapping[str, Any] | None = None) -> Any:
+                       sampling: Mapping[str, Any] | None = None, ensemble: float | None = None) -> Any:
     from colaflow.api import load_policy
 
-    return load_policy(checkpoint, env=env, device=device, replan_every=replan_every, **(sampling or {}))
+    return load_policy(checkpoint, env=env, device=device, replan_every=replan_every, ensemble=ensemble,
+                       **(sampling or {}))
 
 
 def _expert_policy(task: str, env: Any) -> Any:
@@ -181,13 +182,15 @@ def evaluate_checkpoint(
     device: str | None = None,
     replan_every: int | None = None,
     sampling: Mapping[str, Any] | None = None,
+    ensemble: float | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
     to ``out_dir`` (default: ``eval/`` beside the checkpoint). The policy computes on ``device``
     (auto, cpu, cuda; default CPU) in every worker. ``replan_every`` replaces the checkpoint's
     ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``, the method labelled
-    ``<method>+replan<n>``). ``sampling`` replaces a latent-flow checkpoint's sampling options
+    ``<method>+replan<n>``). ``ensemble`` executes the temporal ensemble of the chunks with that coefficient
+    (``load_policy``; recorded as ``config.env.temporal_ensemble``, labelled ``+ens<coeff>``). ``sampling`` replaces a latent-flow checkpoint's sampling options
     (``SAMPLING_OPTIONS``, ``load_policy``'s keywords), recorded in the results' ``config.method`` and named in
     the method's label, so a report keeps each variant apart from the checkpoint's own sampling: ``noise_scale``
     ``+noise<scale>``; ``sample_steps`` / ``sampler`` ``+euler10`` (``+steps10`` without a sampler, ``+euler``
@@ -206,8 +209,8 @@ def evaluate_checkpoint(
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
     given = sampling_options(sampling)
-    if given or replan_every is not None:  # a method without an option, or a bad value, fails here, once
-        _checkpoint_policy(ckpt, None, replan_every=replan_every, sampling=given)
+    if given or replan_every is not None or ensemble is not None:  # a bad value fails here, once
+        _checkpoint_policy(ckpt, None, replan_every=replan_every, sampling=given, ensemble=ensemble)
     casts = {"noise_scale": float, "sample_steps": int, "candidates": int}
     recorded = {k: casts.get(k, str)(v) for k, v in given.items()}
     if recorded:  # the sampling options the evaluation replaced, as the method config it ran with
@@ -216,6 +219,9 @@ def evaluate_checkpoint(
     if replan_every is not None:
         cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
         label += f"+replan{int(replan_every)}"
+    if ensemble is not None:
+        cfg = {**cfg, "env": {**(cfg.get("env") or {}), "temporal_ensemble": float(ensemble)}}
+        label += f"+ens{float(ensemble):g}"
     steps, sampler = recorded.get("sample_steps", ""), recorded.get("sampler")
     if "sample_steps" in recorded or sampler is not None:
         label += f"+{sampler or 'steps'}{steps}"
@@ -226,7 +232,7 @@ def evaluate_checkpoint(
         task=task or ckpt_task,
         env_kwargs=env_kwargs,
         policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, replan_every=replan_every,
-                                         sampling=given),
+                                         sampling=given, ensemble=ensemble),
         method=label,
         seed=cfg.get("seed"),
         checkpoint=ckpt,

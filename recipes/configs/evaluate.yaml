@@ -19,6 +19,7 @@ sampler: null              # euler | consistency: how sample_steps > 1 are taken
 candidates: null           # latent-flow methods: chunks sampled per re-plan, one of them kept; null: the checkpoint's (1)
 select: null               # coherence (continues the executed chunk) | mode (the medoid) | both; null: the checkpoint's (coherence)
 replan_every: null         # actions of each chunk executed before replanning (1-16); null: the checkpoint's n_action_steps (8)
+ensemble: null             # execute the weighted mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(ensemble*a), 0: plain mean); null: one chunk
 out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
 
 env:                       # envs.EnvConfig overrides; null keeps the checkpoint's / the default

@@ -1,0 +1,109 @@
+"""Temporal ensembling of overlapping chunks (ACT, Zhao et al. 2023): each executed action is the weighted
+mean of every stored chunk's prediction for the current step (docs/architecture.md "Choices").
+
+The chunk policy is queried every ``replan_interval`` steps (1 in ACT; 8 is the paper's schedule, where
+each step is covered by two chunks) and at every reset (``is_init``). A chunk made ``a`` steps ago predicts
+the current step with its entry ``a``; chunks older than the horizon drop out. The weight of a prediction
+made ``a`` steps ago is ``exp(coeff * a)``: ``coeff = 0`` is the plain mean, ACT's ``k = 0.01`` leans towards
+the older predictions, a negative ``coeff`` towards the newest. Where ``ChunkExecutor`` executes one chunk
+open loop, this executor re-reads the scene each re-plan and smooths what it executes over the chunks.
+
+State (stored chunks, their ages) is kept per batch row in the module and cleared row by row at
+``is_init``, so partial resets of a batched env work; an unbatched TensorDict is handled as a batch of one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from colaflow import keys
+
+
+class TemporalEnsembleExecutor(TensorDictModuleBase):
+    """A TorchRL policy writing ``action`` as the weighted mean of the chunks that cover the current step.
+
+    Args:
+        chunk_policy: TensorDict module writing ``chunk_key`` [..., n_steps, A].
+        n_steps: chunk length (16); replan_interval: steps between queries (1 to n_steps).
+        coeff: the weight of a prediction made ``a`` steps ago is ``exp(coeff * a)`` (0: plain mean).
+        action_key, chunk_key, init_key: the env's action key, the chunk key, InitTracker's key.
+    """
+
+    def __init__(self, chunk_policy: TensorDictModuleBase, n_steps: int = 16, replan_interval: int = 1,
+                 coeff: float = 0.0, *, action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK,
+                 init_key: str = keys.IS_INIT):
+        super().__init__()
+        if not 1 <= int(replan_interval) <= int(n_steps):
+            raise ValueError(f"replan_interval={replan_interval} must be between 1 and the chunk's {n_steps} actions")
+        if not math.isfinite(float(coeff)):
+            raise ValueError(f"coeff={coeff} must be a finite number (0: the plain mean of the chunks)")
+        self.actor = chunk_policy
+        self._n_steps, self._replan = int(n_steps), int(replan_interval)
+        self.coeff = float(coeff)
+        self.slots = math.ceil(self._n_steps / self._replan)  # chunks that can cover one step
+        self.action_key, self.chunk_key, self.init_key = action_key, chunk_key, init_key
+        self.in_keys = list(dict.fromkeys([*chunk_policy.in_keys, init_key]))
+        self.out_keys = [action_key, chunk_key]
+        self._chunks: torch.Tensor | None = None  # [B, slots, n_steps, A], newest first
+        self._ages: torch.Tensor | None = None  # [B, slots] steps since each chunk was made (-1: empty)
+
+    @property
+    def chunk_policy(self) -> TensorDictModuleBase:
+        """The wrapped chunk policy (observations -> chunk); compile or benchmark this one."""
+        return self.actor
+
+    @property
+    def n_steps(self) -> int:
+        return self._n_steps
+
+    @property
+    def replan_interval(self) -> int:
+        return self._replan
+
+    def reset(self) -> None:
+        """Forget every stored chunk (the next call re-plans every row)."""
+        self._chunks, self._ages = None, None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.init_key not in tensordict.keys():
+            raise KeyError(
+                f"TemporalEnsembleExecutor needs {self.init_key!r} in the observation to know when an episode "
+                "starts; add torchrl.envs.InitTracker() to the env's transforms (envs.make_env does)"
+            )
+        if tensordict.batch_dims > 0:
+            return self._step(tensordict)
+        batched = self._step(tensordict.unsqueeze(0))
+        for key in self.out_keys:
+            tensordict.set(key, batched.get(key).squeeze(0))
+        return tensordict
+
+    def _step(self, td: TensorDictBase) -> TensorDictBase:
+        batch = td.batch_size[0]
+        init = td.get(self.init_key).reshape(batch, -1).any(-1)
+        if self._ages is None or self._ages.shape[0] != batch:
+            self._chunks, self._ages = None, torch.full((batch, self.slots), -1, dtype=torch.long)
+        ages = self._ages
+        ages[init] = -1  # a new episode forgets its row's chunks
+        newest = ages[:, 0]
+        replan = (newest < 0) | (newest >= self._replan)
+        if bool(replan.any()):
+            chunk = self.actor(td.clone(False)).get(self.chunk_key)
+            if self._chunks is None:
+                self._chunks = chunk.new_zeros((batch, self.slots, *chunk.shape[-2:]))
+            rows = replan.nonzero().squeeze(-1)
+            self._chunks[rows] = torch.cat([chunk[rows].unsqueeze(1), self._chunks[rows, :-1]], dim=1)
+            ages[rows] = torch.cat([torch.zeros_like(ages[rows, :1]), ages[rows, :-1]], dim=1)
+        live = (ages >= 0) & (ages < self._n_steps)  # [B, slots]: chunks that cover this step
+        index = ages.clamp(0, self._n_steps - 1)
+        chunks = self._chunks
+        picked = chunks.gather(2, index[..., None, None].expand(-1, -1, 1, chunks.shape[-1])).squeeze(2)
+        weight = torch.where(live, torch.exp(self.coeff * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
+        action = (weight.unsqueeze(-1) * picked).sum(1) / weight.sum(1, keepdim=True)
+        ages[ages >= 0] += 1
+        td.set(self.action_key, action)
+        td.set(self.chunk_key, chunks[:, 0])
+        return td
