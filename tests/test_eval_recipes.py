@@ -147,11 +147,12 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     for e in doc["per_episode"]:
         assert e["steps"] == 16 and len(e["chunk_latency_ms"]) == 2  # replans every 8 steps
 
-    def variant(name: str, episodes: int, replan_every: int | None = None, **sampling) -> dict:
+    def variant(name: str, episodes: int, replan_every: int | None = None, ensemble: float | None = None,
+                **sampling) -> dict:
         """The same checkpoint evaluated with one evaluation option, into its own folder."""
         cfg = EvalConfig(episodes=episodes, latency_calls=3, pcd_steps=3, progress=False, plots=False)
         return evaluate_checkpoint(ckpt, cfg, out_dir=tmp_path / name, env_overrides={"episode_len": 16},
-                                   verbose=False, replan_every=replan_every, sampling=sampling)
+                                   verbose=False, replan_every=replan_every, ensemble=ensemble, sampling=sampling)
 
     # deterministic sampling: labelled apart from its own sampling, the option recorded
     det = variant("noise0", 2, noise_scale=0.0)
@@ -165,6 +166,14 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     short = variant("replan4", 1, replan_every=4)
     assert short["method"] == "colaflow_nowrist+replan4" and short["config"]["env"]["n_action_steps"] == 4
     assert len(short["per_episode"][0]["chunk_latency_ms"]) == 4
+    # the temporal ensemble, re-planning every step: one chunk call per step, labelled and recorded
+    ens = variant("ens", 1, replan_every=1, ensemble=0.0)
+    assert ens["method"] == "colaflow_nowrist+replan1+ens0" and ens["config"]["env"]["temporal_ensemble"] == 0.0
+    assert len(ens["per_episode"][0]["chunk_latency_ms"]) == 16
+    with pytest.raises(ValueError, match="coeff=inf must be a finite number"):
+        evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), out_dir=tmp_path / "ens_inf",
+                            verbose=False, ensemble=float("inf"))
+    assert not (tmp_path / "ens_inf").exists()
     with pytest.raises(ValueError, match="replan_every=17 must be between 1 and the chunk's 16 actions"):
         evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), out_dir=tmp_path / "replan17",
                             verbose=False, replan_every=17)

@@ -11,6 +11,7 @@ import colaflow
 import envs
 from colaflow import keys
 from colaflow.io.checkpoint import CheckpointError
+from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 
 
 def test_load_policy_works_with_env_rollout(tiny_checkpoint):
@@ -139,6 +140,9 @@ def test_a_checkpoint_executes_the_actions_per_chunk_it_was_trained_with(tiny_da
         progress=False)
     assert colaflow.load_policy(ckpt).replan_interval == 4
     assert colaflow.load_policy(ckpt, replan_every=16).replan_interval == 16
+    ens = colaflow.load_policy(ckpt, replan_every=1, ensemble=0.01)  # ACT's temporal ensemble
+    assert isinstance(ens, TemporalEnsembleExecutor) and ens.replan_interval == 1 and ens.coeff == 0.01
+    assert colaflow.load_policy(ckpt, ensemble=0).replan_interval == 4  # the checkpoint's schedule
     with pytest.raises(ValueError, match="replan_every=0 must be between 1 and the chunk's 16 actions"):
         colaflow.load_policy(ckpt, replan_every=0)
 
