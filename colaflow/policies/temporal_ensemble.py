@@ -1,5 +1,5 @@
 """Temporal ensembling of overlapping chunks (ACT, Zhao et al. 2023): each executed action is the weighted
-mean of every stored chunk's prediction for the current step (docs/architecture.md "Choices").
+mean of every stored chunk's prediction for the current step (docs/evaluation.md, "Commands").
 
 The chunk policy is queried every ``replan_interval`` steps (1 in ACT; 8 is the paper's schedule, where
 each step is covered by two chunks) and at every reset (``is_init``). A chunk made ``a`` steps ago predicts
