@@ -7,8 +7,7 @@ from pathlib import Path
 from colaflow.device import OnDevice, resolve_device
 from colaflow.io.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
 from colaflow.policies.action_clip import ActionClip, with_action_clip
-from colaflow.policies.executor import ChunkExecutor
-from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+from colaflow.policies.executor import chunk_executor
 
 
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
@@ -38,7 +37,8 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
 
     ``ensemble`` (any method) executes the weighted mean of every chunk that covers the current step instead of
     one chunk open loop (ACT's temporal ensembling; a prediction made ``a`` steps ago weighs ``exp(ensemble * a)``,
-    0 the plain mean), re-planning every ``replan_every`` steps (ACT: 1; docs/evaluation.md).
+    0 the plain mean), re-planning every ``replan_every`` steps (ACT: 1; docs/evaluation.md). Default: the
+    checkpoint's ``env.temporal_ensemble`` (none unless it was trained with one).
 
     ``sample_steps`` (latent-flow methods) replaces the checkpoint's number of flow evaluations per chunk and
     ``sampler`` how steps > 1 are taken (``euler``: integrate the learned velocity; ``consistency``: predict the
@@ -75,9 +75,7 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         clip = ActionClip.from_spec(_task_action_spec(meta["task"]), count_steps=steps)
     if clip.bounded:
         chunk = with_action_clip(chunk, clip)
-    if ensemble is not None:
-        return TemporalEnsembleExecutor(chunk, n_steps=sm.horizon, replan_interval=steps, coeff=float(ensemble))
-    return ChunkExecutor(chunk, n_steps=sm.horizon, replan_interval=steps)
+    return chunk_executor(chunk, sm.horizon, steps, sm.temporal_ensemble if ensemble is None else ensemble)
 
 
 def _set_flow_options(method, method_id: str, **options) -> None:

@@ -40,6 +40,7 @@ class ExportedPolicy:
         self.inputs = self.spec["inputs"]
         self.horizon, self.action_dim = int(self.spec["horizon"]), int(self.spec["action_dim"])
         self.n_action_steps = int(self.spec["n_action_steps"])
+        self.temporal_ensemble = self.spec.get("temporal_ensemble")  # None: one chunk executed open loop
         self.n_obs_steps = int(self.spec["n_obs_steps"])
 
     @property

@@ -129,6 +129,7 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
         "action_dim": sm.action_dim,
         "horizon": sm.horizon,
         "n_action_steps": sm.n_action_steps,
+        "temporal_ensemble": sm.temporal_ensemble,
         "n_obs_steps": sm.n_obs_steps,
         "torch": torch.__version__,
         **(meta or {}),

@@ -160,7 +160,8 @@ def _run(cfg: DictConfig, device, eval_cfg: EvalConfig) -> dict:
     t_start = time.perf_counter()
     run_cfg = OmegaConf.to_container(cfg, resolve=True)
     tr = build_run(run_cfg["method"], ensure_demos(cfg), n_obs_steps=cfg.env.n_obs_steps,
-                   val_fraction=cfg.data.val_fraction, seed=cfg.seed, n_action_steps=cfg.env.n_action_steps)
+                   val_fraction=cfg.data.val_fraction, seed=cfg.seed, n_action_steps=cfg.env.n_action_steps,
+                   temporal_ensemble=cfg.env.temporal_ensemble)
     tr.meta["action_spec"] = action_bounds(cfg.task)
     tcfg = train_config(OmegaConf.to_container(cfg.train, resolve=True), cfg.seed)
     place(device, tr.method, tr.train, tr.val)  # nothing moves on the CPU

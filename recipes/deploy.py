@@ -27,7 +27,8 @@ import colaflow
 from colaflow import keys
 from colaflow.io.checkpoint import check_compatible, read_meta
 from colaflow.loggers import close_logger, log_scalars, make_logger
-from colaflow.policies.executor import ChunkExecutor
+from colaflow.policies.executor import ChunkExecutor, chunk_executor
+from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 from colaflow.robot.control import EpisodeRecorder, LoopConfig, run_episode
 from colaflow.robot.observation import ObservationBuilder
 
@@ -45,7 +46,7 @@ class ExportedChunk(torch.nn.Module):
         return self.program(dict(zip(self.program.input_keys, inputs, strict=True)))
 
 
-def make_policy(cfg: DictConfig, meta: dict) -> ChunkExecutor:
+def make_policy(cfg: DictConfig, meta: dict) -> ChunkExecutor | TemporalEnsembleExecutor:
     """The chunk-executing policy: eager from the checkpoint, or the exported program."""
     if not cfg.exported:
         return colaflow.load_policy(cfg.checkpoint)
@@ -54,7 +55,7 @@ def make_policy(cfg: DictConfig, meta: dict) -> ChunkExecutor:
         raise ValueError(f"exported={cfg.exported} predicts {chunk.program.action_dim}-dim actions, "
                          f"checkpoint {cfg.checkpoint} {meta['shape_meta']['action_dim']}; export this checkpoint")
     module = TensorDictModule(chunk, in_keys=chunk.program.input_keys, out_keys=[keys.ACTION_CHUNK])
-    return ChunkExecutor(module, n_steps=chunk.program.horizon, replan_interval=chunk.program.n_action_steps)
+    return chunk_executor(module, chunk.program.horizon, chunk.program.n_action_steps, chunk.program.temporal_ensemble)
 
 
 def make_robot(cfg: DictConfig, task: str):

@@ -42,6 +42,7 @@ def test_exported_policy_equals_eager_on_a_real_observation_in_a_fresh_process(t
     spec = json.loads((exported / "policy.json").read_text())
     assert [i["key"] for i in spec["inputs"]] == [keys.AGENT_POS, keys.POINT_CLOUD]
     assert spec["horizon"] == 16 and spec["n_action_steps"] == 8 and spec["action_dim"] == 4
+    assert spec["temporal_ensemble"] is None  # trained without: the deployed executor runs one chunk open loop
     assert spec["check_max_abs_diff"] == 0.0
     env = envs.make_env(**colaflow.policy_env_kwargs(tiny_checkpoint), seed=3)
     td = env.reset().unsqueeze(0)

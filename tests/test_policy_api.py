@@ -143,6 +143,16 @@ def test_a_checkpoint_executes_the_actions_per_chunk_it_was_trained_with(tiny_da
     ens = colaflow.load_policy(ckpt, replan_every=1, ensemble=0.01)  # ACT's temporal ensemble
     assert isinstance(ens, TemporalEnsembleExecutor) and ens.replan_interval == 1 and ens.coeff == 0.01
     assert colaflow.load_policy(ckpt, ensemble=0).replan_interval == 4  # the checkpoint's schedule
+    # a run trained with env.temporal_ensemble records it: the loaded policy ensembles unless told otherwise
+    run = build_run(TINY_COLAFLOW, tiny_dataset, n_obs_steps=2, n_action_steps=1, temporal_ensemble=0.0)
+    ens_ckpt = tmp_path / "ens" / "checkpoint"
+    fit(run.method, run.train, TrainConfig(steps={s: 1 for s in run.method.stages}, batch_size=4), ens_ckpt,
+        {"task": TASK, "method": TINY_COLAFLOW, "seed": 0,
+         "env": {"n_obs_steps": 2, "n_action_steps": 1, "temporal_ensemble": 0.0}}, run.meta, progress=False)
+    loaded = colaflow.load_policy(ens_ckpt)
+    assert isinstance(loaded, TemporalEnsembleExecutor) and loaded.replan_interval == 1 and loaded.coeff == 0.0
+    assert colaflow.load_policy(ens_ckpt, ensemble=-0.1).coeff == -0.1
+    assert not isinstance(colaflow.load_policy(ckpt), TemporalEnsembleExecutor)  # trained without: one chunk
     with pytest.raises(ValueError, match="replan_every=0 must be between 1 and the chunk's 16 actions"):
         colaflow.load_policy(ckpt, replan_every=0)
 

@@ -202,3 +202,9 @@ def test_recipe_applies_scene_shift_only_where_the_actions_allow_it(capsys):
     root["env"]["n_action_steps"] = 17
     with pytest.raises(ConfigError, match=r"env.n_action_steps=17 must be at most the chunk's 16 actions"):
         validate_run_config(root)
+    root["env"]["n_action_steps"] = 8
+    root["env"]["temporal_ensemble"] = "act"
+    with pytest.raises(ConfigError, match=r"env.temporal_ensemble='act' must be a finite number \(ACT's coefficient"):
+        validate_run_config(root)
+    root["env"]["temporal_ensemble"] = 0.01
+    validate_run_config(root)

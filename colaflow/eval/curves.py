@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase
 from colaflow.data.windows import WindowIndex
 from colaflow.eval.runner import EpisodeRunner, latency_target
 from colaflow.policies.base import PolicyMethod
-from colaflow.policies.executor import ChunkExecutor
+from colaflow.policies.executor import chunk_executor
 
 
 @dataclass
@@ -78,7 +78,7 @@ class CurveProbe:
             for k in vals[0]:
                 point[f"val_{k}"] = float(np.mean([v[k] for v in vals]))
         sm = method.shape_meta
-        policy = ChunkExecutor(method.chunk_policy(seed=0), n_steps=sm.horizon, replan_interval=sm.n_action_steps)
+        policy = chunk_executor(method.chunk_policy(seed=0), sm.horizon, sm.n_action_steps, sm.temporal_ensemble)
         if self._runner is None:
             self._runner = EpisodeRunner(self.env_fn, policy, success_mode=self.success_mode)
         else:

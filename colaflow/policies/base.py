@@ -41,6 +41,7 @@ class ShapeMeta:
     n_obs_steps: int = 2
     horizon: int = 16  # predicted chunk length
     n_action_steps: int = 8  # executed before replanning
+    temporal_ensemble: float | None = None  # ACT's coefficient: execute the mean of the covering chunks (None: one chunk)
     hand_xyz: int | None = None  # start of the end effector's world xyz in agent_pos (None: joint angles, Adroit)
 
 

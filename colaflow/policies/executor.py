@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from colaflow import keys
+from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 
 
 class ChunkExecutor(TensorDictModuleBase):
@@ -81,3 +82,12 @@ class ChunkExecutor(TensorDictModuleBase):
         out = self.wrapper(td)
         self._cache = out.select(self.chunk_key, self.wrapper.counter_key).copy()
         return out
+
+
+def chunk_executor(chunk_policy: TensorDictModuleBase, horizon: int, replan_every: int,
+                   ensemble: float | None = None) -> ChunkExecutor | TemporalEnsembleExecutor:
+    """The executor of a chunk policy: ``ChunkExecutor`` (``replan_every`` actions of each chunk open loop), or with
+    ``ensemble`` (ACT's coefficient) ``TemporalEnsembleExecutor`` re-planning every ``replan_every`` steps."""
+    if ensemble is None:
+        return ChunkExecutor(chunk_policy, n_steps=horizon, replan_interval=replan_every)
+    return TemporalEnsembleExecutor(chunk_policy, n_steps=horizon, replan_interval=replan_every, coeff=float(ensemble))

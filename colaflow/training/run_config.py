@@ -8,6 +8,7 @@ be a path (``task=../../x``): it must be one of ``envs.list_tasks()`` (docs/reli
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping
 from typing import Any
@@ -72,6 +73,10 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     steps = _int(cfg, "env.n_action_steps", 1, optional=True, hint=" (actions executed per 16-step chunk)")
     if steps is not None and steps > 16:
         raise ConfigError(f"env.n_action_steps={steps} must be at most the chunk's 16 actions")
+    ens = _get(cfg, "env.temporal_ensemble")
+    if ens is not None and (isinstance(ens, bool) or not isinstance(ens, (int, float)) or not math.isfinite(ens)):
+        raise ConfigError(f"env.temporal_ensemble={ens!r} must be a finite number (ACT's coefficient; 0: the plain mean "
+                          "of the chunks covering each step) or null (one chunk executed open loop)")
     episodes = _int(cfg, "data.episodes", 1, hint=" (demonstrations to collect and train on)")
     _int(cfg, "data.seed0", 0)
     _int(cfg, "data.max_attempts", episodes, optional=True, hint=" (at least data.episodes), or null for the default")

@@ -42,11 +42,12 @@ def hand_xyz_of(task: str | None) -> int | None:
 
 
 def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: int, val_fraction: float = 0.0,
-              seed: int = 0, n_action_steps: int = 8) -> TrainingRun:
+              seed: int = 0, n_action_steps: int = 8, temporal_ensemble: float | None = None) -> TrainingRun:
     """The method of ``method_cfg`` and its train/validation windows on the dataset at ``root``.
 
     ``n_action_steps`` (actions of each 16-step chunk executed before replanning; the paper's 8) does not
-    change training: it is recorded in the checkpoint, where ``colaflow.load_policy`` reads it.
+    change training: it is recorded in the checkpoint, where ``colaflow.load_policy`` reads it; so is
+    ``temporal_ensemble`` (ACT's coefficient: execute the mean of the chunks covering each step; None: one chunk).
 
     The normaliser holds min/max of ``agent_pos``, ``action`` and (when present) ``point_cloud``
     over all frames; the method's ``frame_transforms`` run once over the frames; episodes are
@@ -61,6 +62,7 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
         n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
         n_obs_steps=n_obs_steps,
         n_action_steps=n_action_steps,
+        temporal_ensemble=None if temporal_ensemble is None else float(temporal_ensemble),
         hand_xyz=hand_xyz_of(dataset.meta.get("task")),
     )
     if method_cfg.get("normalize_point_cloud") and keys.POINT_CLOUD not in frames.keys():
