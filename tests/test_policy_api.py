@@ -41,6 +41,18 @@ def test_load_policy_works_with_a_collector_over_a_batched_env(tiny_checkpoint):
     assert torch.isfinite(batch.get(keys.ACTION)).all()
 
 
+def test_the_temporal_ensemble_runs_in_a_torchrl_collector(tiny_checkpoint):
+    """The ensembling executor is a drop-in TorchRL policy too: a Collector over a batched env with resets."""
+    kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
+    env = SerialEnv(2, lambda: envs.make_env(**kwargs, episode_len=10))
+    policy = colaflow.load_policy(tiny_checkpoint, replan_every=1, ensemble=0.01)
+    collector = Collector(env, policy, frames_per_batch=24, total_frames=24)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.get(keys.ACTION).shape == (2, 12, 4) and torch.isfinite(batch.get(keys.ACTION)).all()
+    assert (batch.get(keys.ACTION).abs() <= 1).all()  # a mean of clipped chunks stays inside the action box
+
+
 def test_load_policy_refuses_a_checkpoint_for_another_action_size(tiny_checkpoint):
     env = envs.make_env("adroit/door", modalities=(), episode_len=5)
     with pytest.raises(CheckpointError, match="4-dim actions but the env takes"):
