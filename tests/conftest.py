@@ -9,12 +9,32 @@ from types import ModuleType
 
 import pytest
 import torch
+from tensordict.nn import TensorDictModule
+
+from colaflow import keys
 
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MUJOCO_GL", "egl")
 torch.set_num_threads(1)
 
 TASK = "metaworld/door-open-v3"
+
+
+class CountingChunkPolicy(TensorDictModule):
+    """A chunk policy for executor tests: chunk [.., 16, A] from ``agent_pos``, action[0] = index in the chunk
+    / 100, action[1] = call number / 100 (so an executed action says which chunk and entry it came from)."""
+
+    def __init__(self, action_dim: int = 4):
+        self.calls = 0
+
+        def chunk(pos):
+            self.calls += 1
+            a = torch.zeros(*pos.shape[:-2], 16, action_dim)
+            a[..., 0] = torch.arange(16) / 100
+            a[..., 1] = self.calls / 100
+            return a
+
+        super().__init__(chunk, in_keys=[keys.AGENT_POS], out_keys=[keys.ACTION_CHUNK])
 
 
 def load_script(relpath: str) -> ModuleType:

@@ -8,8 +8,9 @@ import math
 
 import pytest
 import torch
+from conftest import CountingChunkPolicy
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictSequential
 from torchrl.envs import ParallelEnv, SerialEnv
 
 import envs
@@ -460,22 +461,6 @@ def test_wrist_method_conditions_the_decoder_on_the_wrist_image():
 
 
 # --- executor on a real MetaWorld env --------------------------------------------------------
-
-
-class CountingChunkPolicy(TensorDictModule):
-    """Chunk [.., 16, A]: action[0] = step index in the chunk / 100, action[1] = call number / 100."""
-
-    def __init__(self):
-        self.calls = 0
-
-        def chunk(pos):
-            self.calls += 1
-            a = torch.zeros(*pos.shape[:-2], 16, A)
-            a[..., 0] = torch.arange(16) / 100
-            a[..., 1] = self.calls / 100
-            return a
-
-        super().__init__(chunk, in_keys=[keys.AGENT_POS], out_keys=[keys.ACTION_CHUNK])
 
 
 def state_env(episode_len=40):

@@ -328,7 +328,7 @@ def test_report_compares_two_sweeps_of_one_method_seed_paired(tmp_path):
     differences only the (task, seed) runs both finished, and a wrong label fails before writing."""
     def write(sweep, task, seed, success, mse, latency):
         cfg = _compose(["suite=quick", f"sweep.dir={tmp_path / sweep}", f"task={task}", f"seed={seed}"])
-        doc = _results_doc(cfg, success=success)
+        doc = _results_doc(cfg, success=success, smooth=latency / 80)
         doc["aggregated"]["latency_ms_median"] = latency
         doc["train_summary"] = {"flow/val_chunk_mse": mse}
         Path(cfg.out).mkdir(parents=True)
@@ -348,8 +348,8 @@ def test_report_compares_two_sweeps_of_one_method_seed_paired(tmp_path):
     md = (out / "report.md").read_text()
     rows = {r.split(" | ")[1]: r for r in md.splitlines() if r.startswith("| colaflow_nowrist@last | ")}
     assert rows["metaworld/hammer-v3"] == ("| colaflow_nowrist@last | metaworld/hammer-v3 | 2 | 0: +10, 1: -20 | "
-                                           "-5.0 ± 15.0 | 0.75 | 0.75 |")
-    assert rows["adroit/door"] == "| colaflow_nowrist@last | adroit/door | 1 | 0: +20 | +20.0 | 0.50 | 0.50 |"
+                                           "-5.0 ± 15.0 | 0.75 | 0.75 | 0.75 |")
+    assert rows["adroit/door"] == "| colaflow_nowrist@last | adroit/door | 1 | 0: +20 | +20.0 | 0.50 | 0.50 | 0.50 |"
     # three pairs: +10, -20, +20 -> mean +3.3, sample std 20.8, s.e. 12.0
     assert "| **all pairs** | 3 | 2 up, 1 down, 0 equal | **+3.3** (s.e. 12.0) |" in rows["**all pairs**"]
     with pytest.raises(SystemExit, match="no runs of the baseline 'colaflow_nowrist'.*colaflow_nowrist@default"):

@@ -7,32 +7,15 @@ import math
 
 import pytest
 import torch
+from conftest import CountingChunkPolicy
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torchrl.envs import SerialEnv
 
 import envs
-from colaflow import keys
 from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 
 torch.set_num_threads(1)
 TASK, A, S, TO = "metaworld/reach-v3", 4, 9, 2
-
-
-class CountingChunkPolicy(TensorDictModule):
-    """Chunk [.., 16, A]: action[0] = call number / 100, action[1] = index in the chunk / 100."""
-
-    def __init__(self):
-        self.calls = 0
-
-        def chunk(pos):
-            self.calls += 1
-            a = torch.zeros(*pos.shape[:-2], 16, A)
-            a[..., 0] = self.calls / 100
-            a[..., 1] = torch.arange(16) / 100
-            return a
-
-        super().__init__(chunk, in_keys=[keys.AGENT_POS], out_keys=[keys.ACTION_CHUNK])
 
 
 def state_env(episode_len=40):
@@ -40,11 +23,11 @@ def state_env(episode_len=40):
 
 
 def expected(made: list[int], t: int, coeff: float = 0.0) -> tuple[float, float]:
-    """(call, index) x 100 of the weighted mean at step ``t`` of the chunks made at steps ``made`` (call i + 1)."""
+    """(index, call) x 100 of the weighted mean at step ``t`` of the chunks made at steps ``made`` (call i + 1)."""
     live = [(i + 1, t - s) for i, s in enumerate(made) if 0 <= t - s < 16]
     w = [math.exp(coeff * a) for _, a in live]
-    return (sum(wi * c for wi, (c, _) in zip(w, live, strict=True)) / sum(w),
-            sum(wi * a for wi, (_, a) in zip(w, live, strict=True)) / sum(w))
+    return (sum(wi * a for wi, (_, a) in zip(w, live, strict=True)) / sum(w),
+            sum(wi * c for wi, (c, _) in zip(w, live, strict=True)) / sum(w))
 
 
 @pytest.mark.parametrize("coeff", [0.0, 0.5, -0.3])
@@ -66,7 +49,7 @@ def test_the_papers_schedule_blends_the_two_chunks_that_cover_each_step():
     r = env.rollout(24, policy=TemporalEnsembleExecutor(pol, replan_interval=8))
     env.close()
     assert pol.calls == 3  # steps 0, 8, 16
-    idx, call = r["action"][:, 1] * 100, r["action"][:, 0] * 100
+    idx, call = r["action"][:, 0] * 100, r["action"][:, 1] * 100
     t = torch.arange(24).float()
     torch.testing.assert_close(idx, torch.cat([t[:8], t[8:16] - 4, t[16:] - 12]))  # mean of entries t-s
     torch.testing.assert_close(call, torch.tensor([1.0] * 8 + [1.5] * 8 + [2.5] * 8))
@@ -79,10 +62,10 @@ def test_a_reset_forgets_the_rows_chunks_and_other_rows_keep_theirs():
     r = benv.rollout(16, policy=ex, break_when_any_done=False)
     benv.close()
     assert r.batch_size == (2, 16) and pol.calls == 16  # one call per step for both rows
-    call = r["action"][..., 0] * 100
+    call = r["action"][..., 1] * 100
     assert call[0, 12].item() == pytest.approx(13.0)  # a new episode: only the chunk made now
-    assert call[0, 14].item() == pytest.approx(expected([12, 13, 14], 14)[0] + 12)  # calls 13-15
-    assert call[1, 14].item() == pytest.approx(expected(list(range(15)), 14)[0])  # calls 1-15: 8
+    assert call[0, 14].item() == pytest.approx(expected([12, 13, 14], 14)[1] + 12)  # calls 13-15
+    assert call[1, 14].item() == pytest.approx(expected(list(range(15)), 14)[1])  # calls 1-15: 8
     with pytest.raises(KeyError, match="InitTracker"):
         ex(TensorDict(agent_pos=torch.zeros(TO, S)))
 

@@ -487,7 +487,8 @@ def paired_table(docs: list[Mapping[str, Any]], baseline: str) -> str:
 
     Only (task, seed) pairs that both runs finished count, so a partial sweep compares like with like.
     Success Δ is in points per training seed (then mean ± std over seeds); the held-out chunk MSE and
-    the median latency are ratios of the means. The last row per method pools every pair, the
+    the median latency and the executed actions' smoothness (lower is smoother) are ratios of the means.
+    The last row per method pools every pair, the
     statistic a one-seed-per-task ablation can be read by (a seed's spread is often 10-30 points).
     """
     _check_unique(docs)
@@ -496,7 +497,7 @@ def paired_table(docs: list[Mapping[str, Any]], baseline: str) -> str:
         raise ValueError(f"no runs of the baseline {baseline!r}; methods present: "
                          f"{', '.join(sorted({d['method'] for d in docs}))}")
     lines = [f"| method | task | seeds | success Δ vs {baseline} (points, per seed) | mean Δ | "
-             "held-out chunk MSE ratio | latency ratio |", "|---|---|---|---|---:|---:|---:|"]
+             "held-out chunk MSE ratio | latency ratio | smoothness ratio |", "|---|---|---|---|---:|---:|---:|---:|"]
 
     def ratio(num: list[float | None], den: list[float | None]) -> str:
         pairs = [(a, b) for a, b in zip(num, den, strict=True) if a is not None and b]
@@ -515,11 +516,13 @@ def paired_table(docs: list[Mapping[str, Any]], baseline: str) -> str:
             mse = ratio([_heldout_mse(d) for d, _ in pairs], [_heldout_mse(b) for _, b in pairs])
             lat = ratio([d["aggregated"].get("latency_ms_median") for d, _ in pairs],
                         [b["aggregated"].get("latency_ms_median") for _, b in pairs])
+            smooth = ratio([d["aggregated"].get("smoothness_mean") for d, _ in pairs],
+                           [b["aggregated"].get("smoothness_mean") for _, b in pairs])
             lines.append(f"| {method} | {task} | {len(pairs)} | {per_seed} | "
-                         f"{_signed(deltas)} | {mse} | {lat} |")
+                         f"{_signed(deltas)} | {mse} | {lat} | {smooth} |")
         if pooled:
             up, down = sum(x > 0 for x in pooled), sum(x < 0 for x in pooled)
             se = float(np.std(pooled, ddof=1) / math.sqrt(len(pooled))) if len(pooled) > 1 else float("nan")
             lines.append(f"| {method} | **all pairs** | {len(pooled)} | {up} up, {down} down, "
-                         f"{len(pooled) - up - down} equal | **{np.mean(pooled):+.1f}** (s.e. {se:.1f}) | | |")
+                         f"{len(pooled) - up - down} equal | **{np.mean(pooled):+.1f}** (s.e. {se:.1f}) | | | |")
     return "\n".join(lines)

@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from colaflow import keys
+from colaflow.policies.stepwise import step_batched
 from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 
 
@@ -58,19 +59,8 @@ class ChunkExecutor(TensorDictModuleBase):
         return self.wrapper.replan_interval
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.init_key not in tensordict.keys():
-            raise KeyError(
-                f"ChunkExecutor needs {self.init_key!r} in the observation to know when an episode starts; "
-                "add torchrl.envs.InitTracker() to the env's transforms (envs.make_env does)"
-            )
-        if tensordict.batch_dims > 0:
-            return self._step(tensordict)
-        batched = self._step(tensordict.unsqueeze(0))
-        for key in self.out_keys:
-            value = batched.get(key, None)
-            if value is not None:
-                tensordict.set(key, value.squeeze(0))
-        return tensordict
+        return step_batched(tensordict, self._step, init_key=self.init_key, out_keys=self.out_keys,
+                            who="ChunkExecutor")
 
     def _step(self, td: TensorDictBase) -> TensorDictBase:
         # ParallelEnv rebuilds each step's TensorDict from its spec keys, dropping the wrapper's cache

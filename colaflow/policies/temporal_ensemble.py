@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from colaflow import keys
+from colaflow.policies.stepwise import step_batched
 
 
 class TemporalEnsembleExecutor(TensorDictModuleBase):
@@ -69,17 +70,8 @@ class TemporalEnsembleExecutor(TensorDictModuleBase):
         self._chunks, self._ages = None, None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.init_key not in tensordict.keys():
-            raise KeyError(
-                f"TemporalEnsembleExecutor needs {self.init_key!r} in the observation to know when an episode "
-                "starts; add torchrl.envs.InitTracker() to the env's transforms (envs.make_env does)"
-            )
-        if tensordict.batch_dims > 0:
-            return self._step(tensordict)
-        batched = self._step(tensordict.unsqueeze(0))
-        for key in self.out_keys:
-            tensordict.set(key, batched.get(key).squeeze(0))
-        return tensordict
+        return step_batched(tensordict, self._step, init_key=self.init_key, out_keys=self.out_keys,
+                            who="TemporalEnsembleExecutor")
 
     def _step(self, td: TensorDictBase) -> TensorDictBase:
         batch = td.batch_size[0]
