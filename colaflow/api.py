@@ -13,7 +13,7 @@ from colaflow.policies.executor import chunk_executor
 def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
                 device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None,
                 sampler: str | None = None, candidates: int | None = None, select: str | None = None,
-                ensemble: float | None = None):
+                ensemble: float | bool | None = None):
     """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder; with ``ensemble``, a
     ``TemporalEnsembleExecutor``.
 
@@ -37,8 +37,10 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
 
     ``ensemble`` (any method) executes the weighted mean of every chunk that covers the current step instead of
     one chunk open loop (ACT's temporal ensembling; a prediction made ``a`` steps ago weighs ``exp(ensemble * a)``,
-    0 the plain mean), re-planning every ``replan_every`` steps (ACT: 1; docs/evaluation.md). Default: the
-    checkpoint's ``env.temporal_ensemble`` (none unless it was trained with one).
+    0 the plain mean), re-planning every ``replan_every`` steps (ACT: 1; docs/evaluation.md); ``False`` executes one
+    chunk open loop (the paper's executor) even for a checkpoint trained with the ensemble. Default: the
+    checkpoint's ``env.temporal_ensemble``. Keeping a candidate by ``coherence`` (or ``both``) needs one chunk open
+    loop (it continues the chunk being executed, which the ensemble does not keep) and is refused with it.
 
     ``sample_steps`` (latent-flow methods) replaces the checkpoint's number of flow evaluations per chunk and
     ``sampler`` how steps > 1 are taken (``euler``: integrate the learned velocity; ``consistency``: predict the
@@ -75,7 +77,14 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         clip = ActionClip.from_spec(_task_action_spec(meta["task"]), count_steps=steps)
     if clip.bounded:
         chunk = with_action_clip(chunk, clip)
-    return chunk_executor(chunk, sm.horizon, steps, sm.temporal_ensemble if ensemble is None else ensemble)
+    if ensemble is True:
+        raise ValueError("ensemble=True: give ACT's coefficient (0: the plain mean of the chunks) or False (one chunk)")
+    coeff = sm.temporal_ensemble if ensemble is None else (None if ensemble is False else ensemble)
+    n_cand, how = int(getattr(method.config, "candidates", 1) or 1), getattr(method.config, "select", None)
+    if coeff is not None and n_cand > 1 and how in ("coherence", "both"):
+        raise ValueError(f"select={how!r} keeps the candidate continuing the chunk being executed, and the temporal "
+                         "ensemble executes none: pass select='mode', or ensemble=False (one chunk open loop)")
+    return chunk_executor(chunk, sm.horizon, steps, coeff)
 
 
 def _set_flow_options(method, method_id: str, **options) -> None:

@@ -3,8 +3,9 @@
     python recipes/evaluate.py checkpoint=DIR episodes=50
     python recipes/evaluate.py checkpoint=DIR eval.num_envs=2 eval.video_episodes=3
     python recipes/evaluate.py checkpoint=DIR noise_scale=0   # latent-flow methods: deterministic sampling
-    python recipes/evaluate.py checkpoint=DIR replan_every=4  # execute 4 actions per chunk (the checkpoint's: 8)
-    python recipes/evaluate.py checkpoint=DIR replan_every=1 ensemble=0  # ACT's temporal ensemble of the chunks
+    python recipes/evaluate.py checkpoint=DIR replan_every=1 ensemble=0  # ACT's temporal ensemble (the main job's default)
+    python recipes/evaluate.py checkpoint=DIR replan_every=8 ensemble=false  # the paper's: 8 actions of one chunk, re-plan
+    python recipes/evaluate.py checkpoint=DIR replan_every=4  # re-plan every 4 steps
     python recipes/evaluate.py checkpoint=DIR sample_steps=10 sampler=euler  # latent-flow methods: 10 Euler steps
     python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16  # keep the chunk continuing the last
     python recipes/evaluate.py checkpoint=DIR sample_steps=4 sampler=euler candidates=16 select=mode  # the samples' medoid

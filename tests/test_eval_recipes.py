@@ -170,6 +170,10 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     ens = variant("ens", 1, replan_every=1, ensemble=0.0)
     assert ens["method"] == "colaflow_nowrist+replan1+ens0" and ens["config"]["env"]["temporal_ensemble"] == 0.0
     assert len(ens["per_episode"][0]["chunk_latency_ms"]) == 16
+    # ensemble=False: one chunk open loop (a checkpoint trained with the ensemble runs the paper's executor)
+    off = variant("noens", 1, replan_every=8, ensemble=False)
+    assert off["method"] == "colaflow_nowrist+replan8+noens" and off["config"]["env"]["temporal_ensemble"] is None
+    assert len(off["per_episode"][0]["chunk_latency_ms"]) == 2
     with pytest.raises(ValueError, match="coeff=inf must be a finite number"):
         evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), out_dir=tmp_path / "ens_inf",
                             verbose=False, ensemble=float("inf"))

@@ -164,6 +164,15 @@ def test_a_checkpoint_executes_the_actions_per_chunk_it_was_trained_with(tiny_da
     loaded = colaflow.load_policy(ens_ckpt)
     assert isinstance(loaded, TemporalEnsembleExecutor) and loaded.replan_interval == 1 and loaded.coeff == 0.0
     assert colaflow.load_policy(ens_ckpt, ensemble=-0.1).coeff == -0.1
+    paper = colaflow.load_policy(ens_ckpt, replan_every=8, ensemble=False)  # the paper's executor, one chunk
+    assert not isinstance(paper, TemporalEnsembleExecutor) and paper.replan_interval == 8
+    with pytest.raises(ValueError, match="ensemble=True: give ACT's coefficient"):
+        colaflow.load_policy(ens_ckpt, ensemble=True)
+    # coherence continues the executed chunk, which the ensemble does not keep: refused, the medoid is not
+    with pytest.raises(ValueError, match="select='coherence' keeps the candidate continuing the chunk"):
+        colaflow.load_policy(ens_ckpt, candidates=4)
+    assert isinstance(colaflow.load_policy(ens_ckpt, candidates=4, select="mode"), TemporalEnsembleExecutor)
+    assert colaflow.load_policy(ens_ckpt, candidates=4, ensemble=False).replan_interval == 1
     assert not isinstance(colaflow.load_policy(ckpt), TemporalEnsembleExecutor)  # trained without: one chunk
     with pytest.raises(ValueError, match="replan_every=0 must be between 1 and the chunk's 16 actions"):
         colaflow.load_policy(ckpt, replan_every=0)

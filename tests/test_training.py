@@ -208,3 +208,10 @@ def test_recipe_applies_scene_shift_only_where_the_actions_allow_it(capsys):
         validate_run_config(root)
     root["env"]["temporal_ensemble"] = 0.01
     validate_run_config(root)
+    root["method"] = {**root["method"], "candidates": 16}  # coherence needs one chunk executed open loop
+    with pytest.raises(ConfigError, match=r"method.select='coherence' keeps the candidate continuing the chunk"):
+        validate_run_config(root)
+    root["method"]["select"] = "mode"
+    validate_run_config(root)
+    root["method"]["select"], root["env"]["temporal_ensemble"] = "both", None
+    validate_run_config(root)

@@ -50,7 +50,7 @@ def sampling_options(sampling: Mapping[str, Any] | None) -> dict[str, Any]:
 
 
 def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, replan_every: int | None = None,
-                       sampling: Mapping[str, Any] | None = None, ensemble: float | None = None) -> Any:
+                       sampling: Mapping[str, Any] | None = None, ensemble: float | bool | None = None) -> Any:
     from colaflow.api import load_policy
 
     return load_policy(checkpoint, env=env, device=device, replan_every=replan_every, ensemble=ensemble,
@@ -182,7 +182,7 @@ def evaluate_checkpoint(
     device: str | None = None,
     replan_every: int | None = None,
     sampling: Mapping[str, Any] | None = None,
-    ensemble: float | None = None,
+    ensemble: float | bool | None = None,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task (or ``task``) with ``eval_config``; results go
@@ -190,7 +190,8 @@ def evaluate_checkpoint(
     (auto, cpu, cuda; default CPU) in every worker. ``replan_every`` replaces the checkpoint's
     ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``, the method labelled
     ``<method>+replan<n>``). ``ensemble`` executes the temporal ensemble of the chunks with that coefficient
-    (``load_policy``; recorded as ``config.env.temporal_ensemble``, labelled ``+ens<coeff>``). ``sampling`` replaces a latent-flow checkpoint's sampling options
+    (``load_policy``; recorded as ``config.env.temporal_ensemble``, labelled ``+ens<coeff>``); ``False`` one chunk open
+    loop for a checkpoint trained with the ensemble (recorded as ``null``, labelled ``+noens``). ``sampling`` replaces a latent-flow checkpoint's sampling options
     (``SAMPLING_OPTIONS``, ``load_policy``'s keywords), recorded in the results' ``config.method`` and named in
     the method's label, so a report keeps each variant apart from the checkpoint's own sampling: ``noise_scale``
     ``+noise<scale>``; ``sample_steps`` / ``sampler`` ``+euler10`` (``+steps10`` without a sampler, ``+euler``
@@ -219,7 +220,10 @@ def evaluate_checkpoint(
     if replan_every is not None:
         cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
         label += f"+replan{int(replan_every)}"
-    if ensemble is not None:
+    if ensemble is False:
+        cfg = {**cfg, "env": {**(cfg.get("env") or {}), "temporal_ensemble": None}}
+        label += "+noens"
+    elif ensemble is not None:
         cfg = {**cfg, "env": {**(cfg.get("env") or {}), "temporal_ensemble": float(ensemble)}}
         label += f"+ens{float(ensemble):g}"
     steps, sampler = recorded.get("sample_steps", ""), recorded.get("sampler")

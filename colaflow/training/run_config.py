@@ -77,6 +77,11 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     if ens is not None and (isinstance(ens, bool) or not isinstance(ens, (int, float)) or not math.isfinite(ens)):
         raise ConfigError(f"env.temporal_ensemble={ens!r} must be a finite number (ACT's coefficient; 0: the plain mean "
                           "of the chunks covering each step) or null (one chunk executed open loop)")
+    method = _get(cfg, "method")
+    if ens is not None and int(method.get("candidates", 1) or 1) > 1 and method.get("select", "coherence") in ("coherence", "both"):
+        raise ConfigError(f"method.select={method.get('select', 'coherence')!r} keeps the candidate continuing the chunk "
+                          "being executed, and env.temporal_ensemble executes none: set method.select=mode, or "
+                          "env.temporal_ensemble=null env.n_action_steps=8 (one chunk open loop)")
     episodes = _int(cfg, "data.episodes", 1, hint=" (demonstrations to collect and train on)")
     _int(cfg, "data.seed0", 0)
     _int(cfg, "data.max_attempts", episodes, optional=True, hint=" (at least data.episodes), or null for the default")

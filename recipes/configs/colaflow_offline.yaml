@@ -18,8 +18,8 @@ logger: csv                # csv | tensorboard | wandb (offline) | none; files u
 
 env:
   n_obs_steps: 2           # paper: 12 (see +preset=paper); 2 (DP3's default) keeps the CPU budget
-  n_action_steps: 8        # actions of each 16-step chunk executed before replanning (paper: 8); recorded in the checkpoint
-  temporal_ensemble: null  # a number: execute the mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(x*a)), re-planning every n_action_steps; null: one chunk (paper)
+  n_action_steps: 1        # steps between re-plans (paper: 8 actions of each 16-step chunk, then re-plan; +preset=paper); recorded in the checkpoint
+  temporal_ensemble: 0     # execute the mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(x*a)); null: one chunk open loop (paper). Measured: docs/flow_diagnosis.md, "Temporal ensembling"
   episode_len: null        # the task's default: 200 (MetaWorld, Adroit), 750 (longhorizon/pick-place-3)
   n_points: 512            # cloud points after farthest point sampling (DP3: 512); demos, probes and evaluation use it
 

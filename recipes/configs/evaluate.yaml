@@ -18,8 +18,8 @@ sample_steps: null         # latent-flow methods: flow evaluations per chunk; nu
 sampler: null              # euler | consistency: how sample_steps > 1 are taken; null: the checkpoint's
 candidates: null           # latent-flow methods: chunks sampled per re-plan, one of them kept; null: the checkpoint's (1)
 select: null               # coherence (continues the executed chunk) | mode (the medoid) | both; null: the checkpoint's (coherence)
-replan_every: null         # actions of each chunk executed before replanning (1-16); null: the checkpoint's n_action_steps (8)
-ensemble: null             # execute the weighted mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(ensemble*a), 0: plain mean); null: one chunk
+replan_every: null         # steps between re-plans (1-16; the paper's executor: 8 with ensemble=false); null: the checkpoint's n_action_steps
+ensemble: null             # execute the weighted mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(ensemble*a), 0: plain mean); false: one chunk open loop (the paper); null: the checkpoint's
 out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
 
 env:                       # envs.EnvConfig overrides; null keeps the checkpoint's / the default
