@@ -7,6 +7,7 @@ from pathlib import Path
 from colaflow.device import OnDevice, resolve_device
 from colaflow.io.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
 from colaflow.policies.action_clip import ActionClip, with_action_clip
+from colaflow.policies.chunk_select import reads_executed_chunk
 from colaflow.policies.executor import chunk_executor
 
 
@@ -51,6 +52,8 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     ``select`` how one is kept above 1: ``coherence`` (the one continuing the chunk being executed), ``mode`` (the
     medoid of the samples) or ``both`` (``ChunkSelect``; docs/flow_diagnosis.md, "Choosing among sampled chunks").
     """
+    if ensemble is True:
+        raise ValueError("ensemble=True: give ACT's coefficient (0: the plain mean of the chunks) or False (one chunk)")
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
     method, cfg, meta = load_checkpoint(checkpoint_dir)
@@ -60,6 +63,11 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         raise ValueError(f"sample_steps={sample_steps} must be >= 1 (flow evaluations per chunk)")
     _set_flow_options(method, meta["method"], noise_scale=noise_scale, sampler=sampler, candidates=candidates,
                       select=select)
+    coeff = method.shape_meta.temporal_ensemble if ensemble is None else (None if ensemble is False else ensemble)
+    how = getattr(method.config, "select", None)
+    if coeff is not None and reads_executed_chunk(getattr(method.config, "candidates", 1), how):
+        raise ValueError(f"select={how!r} keeps the candidate continuing the chunk being executed, and the temporal "
+                         "ensemble executes none: pass select='mode', or ensemble=False (one chunk open loop)")
     chunk = method.chunk_policy(seed=seed, steps=sample_steps)
     dev = resolve_device(device)
     if dev.type != "cpu":
@@ -77,13 +85,6 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
         clip = ActionClip.from_spec(_task_action_spec(meta["task"]), count_steps=steps)
     if clip.bounded:
         chunk = with_action_clip(chunk, clip)
-    if ensemble is True:
-        raise ValueError("ensemble=True: give ACT's coefficient (0: the plain mean of the chunks) or False (one chunk)")
-    coeff = sm.temporal_ensemble if ensemble is None else (None if ensemble is False else ensemble)
-    n_cand, how = int(getattr(method.config, "candidates", 1) or 1), getattr(method.config, "select", None)
-    if coeff is not None and n_cand > 1 and how in ("coherence", "both"):
-        raise ValueError(f"select={how!r} keeps the candidate continuing the chunk being executed, and the temporal "
-                         "ensemble executes none: pass select='mode', or ensemble=False (one chunk open loop)")
     return chunk_executor(chunk, sm.horizon, steps, coeff)
 
 

@@ -77,8 +77,10 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     if ens is not None and (isinstance(ens, bool) or not isinstance(ens, (int, float)) or not math.isfinite(ens)):
         raise ConfigError(f"env.temporal_ensemble={ens!r} must be a finite number (ACT's coefficient; 0: the plain mean "
                           "of the chunks covering each step) or null (one chunk executed open loop)")
+    from colaflow.policies.chunk_select import reads_executed_chunk
+
     method = _get(cfg, "method")
-    if ens is not None and int(method.get("candidates", 1) or 1) > 1 and method.get("select", "coherence") in ("coherence", "both"):
+    if ens is not None and reads_executed_chunk(method.get("candidates"), method.get("select")):
         raise ConfigError(f"method.select={method.get('select', 'coherence')!r} keeps the candidate continuing the chunk "
                           "being executed, and env.temporal_ensemble executes none: set method.select=mode, or "
                           "env.temporal_ensemble=null env.n_action_steps=8 (one chunk open loop)")
