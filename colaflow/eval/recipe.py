@@ -217,15 +217,15 @@ def evaluate_checkpoint(
     if recorded:  # the sampling options the evaluation replaced, as the method config it ran with
         cfg = {**cfg, "method": {**cfg.get("method", {}), **recorded}}
     label = str(meta["method"]) + ("+noise{:g}".format(recorded["noise_scale"]) if "noise_scale" in recorded else "")
+    executor: dict[str, Any] = {}  # the executor options the evaluation replaced, as the env config it ran with
     if replan_every is not None:
-        cfg = {**cfg, "env": {**(cfg.get("env") or {}), "n_action_steps": int(replan_every)}}
+        executor["n_action_steps"] = int(replan_every)
         label += f"+replan{int(replan_every)}"
-    if ensemble is False:
-        cfg = {**cfg, "env": {**(cfg.get("env") or {}), "temporal_ensemble": None}}
-        label += "+noens"
-    elif ensemble is not None:
-        cfg = {**cfg, "env": {**(cfg.get("env") or {}), "temporal_ensemble": float(ensemble)}}
-        label += f"+ens{float(ensemble):g}"
+    if ensemble is not None:
+        executor["temporal_ensemble"] = None if ensemble is False else float(ensemble)
+        label += "+noens" if ensemble is False else f"+ens{float(ensemble):g}"
+    if executor:
+        cfg = {**cfg, "env": {**(cfg.get("env") or {}), **executor}}
     steps, sampler = recorded.get("sample_steps", ""), recorded.get("sampler")
     if "sample_steps" in recorded or sampler is not None:
         label += f"+{sampler or 'steps'}{steps}"
