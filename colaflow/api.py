@@ -59,6 +59,7 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     method, cfg, meta = load_checkpoint(checkpoint_dir)
     if env is not None:
         check_cloud_crop(checkpoint_dir, meta, method, env)
+        check_cloud_focus(checkpoint_dir, meta, env)
     if sample_steps is not None and int(sample_steps) < 1:
         raise ValueError(f"sample_steps={sample_steps} must be >= 1 (flow evaluations per chunk)")
     _set_flow_options(method, meta["method"], noise_scale=noise_scale, sampler=sampler, candidates=candidates,
@@ -106,6 +107,23 @@ def _set_flow_options(method, method_id: str, **options) -> None:
         method.config.candidates = int(method.config.candidates)
 
 
+def check_cloud_focus(checkpoint_dir: str | Path, meta: dict, env) -> None:
+    """Refuse an env whose clouds are sampled around the gripper otherwise than the checkpoint's training
+    clouds (``meta["point_cloud_focus"]``; absent: plain FPS), since the policy would read clouds it never saw."""
+    from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud
+
+    clouds = [t for t in getattr(env, "transform", []) if isinstance(t, DepthToPointCloud)]
+    if not clouds:
+        return
+    rec = meta.get("point_cloud_focus") or {}
+    want = (int(rec.get("points", 0)), round(float(rec.get("radius", 0.0)), 6) if rec.get("points") else None)
+    have = (clouds[0].focus_points, round(clouds[0].focus_radius, 6) if clouds[0].focus_points else None)
+    if have != want:
+        raise CheckpointError(f"{checkpoint_dir} was trained on clouds with focus (points, radius) {want}, but the env "
+                              f"samples {have}; build the env with colaflow.policy_env_kwargs(checkpoint) "
+                              "(env focus_points/focus_radius)")
+
+
 def check_cloud_crop(checkpoint_dir: str | Path, meta: dict, method, env) -> None:
     """Refuse an env whose point cloud is cropped to another box than the checkpoint's training clouds
     (``meta["point_cloud_crop"]``; a checkpoint from before it was recorded: its cloud statistics must lie
@@ -146,11 +164,14 @@ def _task_action_spec(task: str):
 
 def policy_env_kwargs(checkpoint_dir: str | Path) -> dict:
     """``envs.make_env`` keyword arguments that match a checkpoint (task, observation history, the
-    modalities it reads and the number of points in its clouds)."""
+    modalities it reads, the number of points in its clouds and their focus around the gripper)."""
     meta = read_meta(checkpoint_dir)
     kwargs = {"task": meta["task"], "n_obs_steps": meta["shape_meta"]["n_obs_steps"]}
     if "modalities" in meta:
         kwargs["modalities"] = tuple(meta["modalities"])
     if "n_points" in meta["shape_meta"] and "point_cloud" in kwargs.get("modalities", ("point_cloud",)):
         kwargs["n_points"] = int(meta["shape_meta"]["n_points"])
+    focus = meta.get("point_cloud_focus")
+    if focus and "point_cloud" in kwargs.get("modalities", ("point_cloud",)):
+        kwargs["focus_points"], kwargs["focus_radius"] = int(focus["points"]), float(focus["radius"])
     return kwargs

@@ -43,6 +43,7 @@ GYM_IDS = {
 GLOBAL_CAMERA = "top"
 GLOBAL_CAMERA_POSE = {"pos": (0.0, -0.5, 1.2), "target": (0.0, -0.05, 0.15), "fovy": 55.0}
 WRIST_CAMERA = "wrist"
+GRASP_SITE = "S_grasp"  # the palm site the point cloud's focus samples around (EnvConfig.focus_points)
 # In the palm body's frame: fingers point along +z, the palm surface faces -y.
 WRIST_CAMERA_POSE = {"pos": (0.011, -0.03, 0.0), "target": (0.011, -0.25, 0.25), "up": (0.0, 0.0, 1.0), "fovy": 90.0}
 
@@ -107,6 +108,12 @@ def _hand_qpos_reader(inner):
     return (lambda: inner.data.qpos[qadr].copy()), len(qadr)
 
 
+def _site_reader(inner, site: str):
+    """Reads the world position of one site of the hand (a copy)."""
+    sid = inner.model.site(site).id
+    return lambda: inner.data.site_xpos[sid].copy()
+
+
 def make_adroit_env(name: str, *, seed: int | None, config: EnvConfig) -> TransformedEnv:
     """TorchRL env of Adroit task `name` (keys and transforms: `envs.make_env`)."""
     if config.terminate_on_success:
@@ -126,5 +133,6 @@ def make_adroit_env(name: str, *, seed: int | None, config: EnvConfig) -> Transf
         pixels_camera=GLOBAL_CAMERA,
         crop_min=crop_min,
         crop_max=crop_max,
+        gripper=_site_reader(inner, GRASP_SITE),
     )
     return build_env(scene, config)

@@ -43,13 +43,15 @@ from envs import (
 def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = False, max_attempts: int | None = None,
             seed0: int = 100000, episode_len: int | None = None,
             modalities=("point_cloud", "wrist_image", "pixels"), n_points: int | None = None,
+            focus_points: int = 0, focus_radius: float = 0.1,
             action_noise: float = 0.0, noise_hold: int = 8, progress: bool = True) -> dict:
     """Collect ``episodes`` successful expert episodes of ``task`` into ``out``; returns the dataset meta.
 
     The task name and episode count are checked before any folder is made (docs/reliability.md).
     One collector per dataset: a second process asked for the same ``out`` (two runs of a sweep on
     one task) waits for the first, then finds the dataset complete and reuses it. ``n_points``: points
-    per cloud (None: ``EnvConfig``'s 512). ``action_noise`` > 0 collects disturbed demonstrations
+    per cloud (None: ``EnvConfig``'s 512); ``focus_points`` of them within ``focus_radius`` m of the gripper
+    (``EnvConfig.focus_points``; 0: plain FPS). ``action_noise`` > 0 collects disturbed demonstrations
     (``colaflow.data.disturb``: the env runs the expert's action plus noise of that std, in half-box units,
     held ``noise_hold`` steps; the dataset keeps the expert's action as the label).
     """
@@ -73,14 +75,14 @@ def collect(task: str, episodes: int, out: str | Path, *, overwrite: bool = Fals
     try:
         return _collect(task, episodes, out, overwrite=overwrite, max_attempts=max_attempts, seed0=seed0,
                         episode_len=episode_len, modalities=modalities, n_points=n_points,
-                        noise=(float(action_noise), int(noise_hold)), progress=progress)
+                        focus=(int(focus_points), float(focus_radius)), noise=(float(action_noise), int(noise_hold)), progress=progress)
     finally:
         release_lock(fd)
 
 
 def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attempts: int | None, seed0: int,
-             episode_len: int | None, modalities, n_points: int | None, noise: tuple[float, int],
-             progress: bool) -> dict:
+             episode_len: int | None, modalities, n_points: int | None, focus: tuple[int, float],
+             noise: tuple[float, int], progress: bool) -> dict:
     if dataset_state(out) == "complete" and not overwrite:
         meta = load_demo_meta(out)
         if meta["task"] != task or meta["n_episodes"] < episodes:
@@ -92,6 +94,10 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
         if n_points is not None and have is not None and have != int(n_points):
             raise DatasetExistsError(f"{out} holds a complete dataset with clouds of {have} points, not {n_points}; "
                                      "pass overwrite=true to replace it or choose another out=")
+        if have is not None and demo_cloud_focus(meta) != _focus_setting(*focus):
+            raise DatasetExistsError(f"{out} holds a complete dataset whose clouds focus {demo_cloud_focus(meta)} "
+                                     f"(points, radius), not {_focus_setting(*focus)}; pass overwrite=true to replace "
+                                     "it or choose another out=")
         check_demos_noise(out, meta, *noise)
         print(f"dataset {out} is complete ({meta['n_episodes']} episodes); nothing to do")
         return meta
@@ -100,6 +106,8 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
         overrides["episode_len"] = episode_len
     if n_points is not None:
         overrides["n_points"] = int(n_points)
+    if focus[0]:
+        overrides["focus_points"], overrides["focus_radius"] = focus
     env = make_env(task, n_obs_steps=1, **overrides)
     expert = disturb(make_expert(task, env), env.action_spec, *noise)
     cfg = EnvConfig().replace(**overrides)
@@ -134,14 +142,34 @@ def demo_cloud_points(meta: dict) -> int | None:
     return int(meta.get("env", {}).get("n_points", EnvConfig().n_points))
 
 
-def check_demos_points(root: str | Path, meta: dict, n_points: int | None) -> None:
+def _focus_setting(points: int, radius: float) -> tuple[int, float | None]:
+    """(points, radius) of a cloud's focus; without focus points the radius means nothing."""
+    return (int(points), round(float(radius), 6)) if points else (0, None)
+
+
+def demo_cloud_focus(meta: dict) -> tuple[int, float | None]:
+    """(points, radius) of a dataset's cloud focus (``EnvConfig.focus_points``); (0, None) for plain FPS
+    (and for a dataset whose meta predates the setting)."""
+    env = meta.get("env", {})
+    return _focus_setting(env.get("focus_points", 0), env.get("focus_radius", EnvConfig().focus_radius))
+
+
+def check_demos_points(root: str | Path, meta: dict, n_points: int | None, focus_points: int = 0,
+                       focus_radius: float = 0.1) -> None:
     """Refuse a dataset whose clouds hold another number of points than ``n_points`` asks for (None:
-    ``EnvConfig``'s default), since the policy would be evaluated on clouds unlike its training clouds."""
+    ``EnvConfig``'s default), or were sampled with another focus around the gripper, since the policy
+    would be evaluated on clouds unlike its training clouds."""
     have = demo_cloud_points(meta)
     want = EnvConfig().n_points if n_points is None else int(n_points)
     if have is not None and have != want:
         raise DatasetError(f"data.dir={root} holds clouds of {have} points, but env.n_points={want}; recollect it "
                            f"(data.overwrite=true, or a new data.dir), or set env.n_points={have}")
+    if have is not None and demo_cloud_focus(meta) != _focus_setting(focus_points, focus_radius):
+        got = demo_cloud_focus(meta)
+        raise DatasetError(f"data.dir={root} holds clouds sampled with focus (points, radius) {got}, but the run asks "
+                           f"env.focus_points={focus_points} env.focus_radius={focus_radius}; recollect it "
+                           f"(data.overwrite=true, or a new data.dir), or set env.focus_points={got[0]}"
+                           + (f" env.focus_radius={got[1]}" if got[0] else ""))
 
 
 def demos_noise(meta: dict) -> tuple[float, int]:

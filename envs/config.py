@@ -33,6 +33,8 @@ class EnvConfig:
         image_size: (H, W) of `wrist_image` and `pixels`.
         crop_min, crop_max: world-frame workspace box the point cloud is cropped to.
         n_points: points kept after farthest point sampling.
+        focus_points: how many of the ``n_points`` are sampled within ``focus_radius`` metres of the
+            gripper (docs/pointcloud.md, "Focus"); 0 (default): every point by FPS over the whole crop.
         terminate_on_success: end the episode at the first success step (MetaWorld default True;
             Adroit False, since its success is judged at the final step).
         perturbation: None (off), or the fields of `envs.perturbation.PerturbationSpec` as a mapping
@@ -52,6 +54,8 @@ class EnvConfig:
     crop_min: Vec3 | None = None
     crop_max: Vec3 | None = None
     n_points: int = 512
+    focus_points: int = 0
+    focus_radius: float = 0.1
     terminate_on_success: bool | None = None
     perturbation: Mapping[str, Any] | None = None
     protective_stop: Mapping[str, Any] | bool | None = None
@@ -64,6 +68,11 @@ class EnvConfig:
         for name in ("episode_len", "n_obs_steps", "n_points"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise ValueError(f"EnvConfig.{name} must be >= 1, got {getattr(self, name)}.")
+        if not 0 <= int(self.focus_points) <= int(self.n_points) or float(self.focus_radius) <= 0:
+            raise ValueError(f"EnvConfig.focus_points must lie in [0, n_points={self.n_points}] and focus_radius be > 0 "
+                             f"(metres), got {self.focus_points}, {self.focus_radius}.")
+        object.__setattr__(self, "focus_points", int(self.focus_points))
+        object.__setattr__(self, "focus_radius", float(self.focus_radius))
         for name in ("depth_size", "image_size"):
             size = tuple(getattr(self, name))
             if len(size) != 2 or min(size) < 1:

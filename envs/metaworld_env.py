@@ -121,7 +121,7 @@ def _agent_pos_reader(inner):
 def sawyer_scene(base: EnvBase, inner, crop: tuple[tuple[float, float, float], tuple[float, float, float]]) -> Scene:
     """The `Scene` of MetaWorld's Sawyer arm (`inner`: the unwrapped `SawyerXYZEnv`): 9-dim
     `agent_pos` (hand and both finger sites), `corner2` for the point cloud and the global view,
-    `gripperPOV` on the wrist; shared by the MT1 tasks and `longhorizon/pick-place-3`."""
+    `gripperPOV` on the wrist, the tcp centre between the finger pads as the gripper; shared by the MT1 tasks and `longhorizon/pick-place-3`."""
     return Scene(
         base_env=base,
         model_data=lambda: (inner.model, inner.data),
@@ -132,6 +132,7 @@ def sawyer_scene(base: EnvBase, inner, crop: tuple[tuple[float, float, float], t
         pixels_camera=PC_CAMERA,
         crop_min=crop[0],
         crop_max=crop[1],
+        gripper=lambda: inner.tcp_center,
     )
 
 

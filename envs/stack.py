@@ -81,7 +81,8 @@ class Scene:
     """What the shared stack needs from a suite: the base env and how to read its simulator.
 
     `pc_camera`, `wrist_camera`, `pixels_camera` and the crop box are the suite's defaults; an
-    `EnvConfig` field that is not None overrides each.
+    `EnvConfig` field that is not None overrides each. `gripper` reads the world-frame point the cloud's
+    focus samples around (`EnvConfig.focus_points`).
     """
 
     base_env: EnvBase
@@ -93,6 +94,7 @@ class Scene:
     pixels_camera: str
     crop_min: tuple[float, float, float]
     crop_max: tuple[float, float, float]
+    gripper: Callable[[], np.ndarray] | None = None
 
 
 def gym_base(gym_env: Any, info_reader: BaseInfoDictReader, *, unbounded_observation: bool = False) -> GymWrapper:
@@ -138,6 +140,9 @@ def build_env(scene: Scene, config: EnvConfig) -> TransformedEnv:
                 crop_min=config.crop_min or scene.crop_min,
                 crop_max=config.crop_max or scene.crop_max,
                 n_points=config.n_points,
+                focus=scene.gripper,
+                focus_points=config.focus_points,
+                focus_radius=config.focus_radius,
                 in_key=keys.DEPTH,
                 out_key=keys.POINT_CLOUD,
                 drop_depth=True,

@@ -47,11 +47,11 @@ def ensure_demos(cfg: DictConfig) -> Path:
     if dataset_state(root) != "complete" or cfg.data.overwrite:
         collect(cfg.task, cfg.data.episodes, root, overwrite=cfg.data.overwrite, max_attempts=cfg.data.max_attempts,
                 seed0=cfg.data.seed0, episode_len=cfg.env.episode_len, n_points=cfg.env.n_points,
-                action_noise=cfg.data.action_noise, noise_hold=cfg.data.noise_hold)
+                focus_points=cfg.env.focus_points, focus_radius=cfg.env.focus_radius, action_noise=cfg.data.action_noise, noise_hold=cfg.data.noise_hold)
     meta = load_demo_meta(root)
     check_dataset_for_run(root, meta, task=cfg.task, episodes=cfg.data.episodes)
     check_demos_crop(root, meta, cfg.task)
-    check_demos_points(root, meta, cfg.env.n_points)
+    check_demos_points(root, meta, cfg.env.n_points, cfg.env.focus_points, cfg.env.focus_radius)
     check_demos_noise(root, meta, cfg.data.action_noise, cfg.data.noise_hold)
     return root
 
@@ -79,7 +79,8 @@ def make_probe(cfg: DictConfig, modalities, val_windows):
     from colaflow.eval.curves import CurveProbe
 
     env_fn = functools.partial(envs.make_env, cfg.task, n_obs_steps=cfg.env.n_obs_steps,
-                               modalities=tuple(modalities), n_points=cfg.env.n_points)
+                               modalities=tuple(modalities), n_points=cfg.env.n_points,
+                               focus_points=cfg.env.focus_points, focus_radius=cfg.env.focus_radius)
     return CurveProbe(env_fn, [int(c.seed0) + i for i in range(int(c.episodes))], envs.success_mode(cfg.task),
                       val_windows, int(c.every_steps), float(c.every_s))
 

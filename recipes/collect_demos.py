@@ -23,7 +23,8 @@ from envs.collect import collect
 def main(cfg: DictConfig) -> None:
     meta = collect(cfg.task, cfg.episodes, cfg.out, overwrite=cfg.overwrite, max_attempts=cfg.max_attempts,
                    seed0=cfg.seed0, episode_len=cfg.episode_len, modalities=list(cfg.modalities),
-                   n_points=cfg.n_points, action_noise=cfg.action_noise, noise_hold=cfg.noise_hold,
+                   n_points=cfg.n_points, focus_points=cfg.focus_points, focus_radius=cfg.focus_radius,
+                   action_noise=cfg.action_noise, noise_hold=cfg.noise_hold,
                    progress=cfg.progress)
     if cfg.logger != "none":  # the dataset folder holds the dataset only: logs go beside it
         logger = make_logger(cfg.logger, Path(f"{cfg.out}_logs"), "collect")

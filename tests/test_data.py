@@ -213,6 +213,44 @@ def test_the_cloud_size_travels_from_collection_to_checkpoint_and_eval_env(tmp_p
         env.close()
 
 
+def test_the_cloud_focus_travels_from_collection_to_checkpoint_and_eval_env(tmp_path):
+    """``env.focus_points``: demos whose clouds gather points around the gripper train a policy whose env
+    kwargs ask for the same focus; a run, a collection or an env asking for another is refused."""
+    from conftest import TASK, train_tiny
+
+    import colaflow
+    from colaflow import policy_env_kwargs
+    from colaflow.data.dataset import DatasetExistsError
+    from colaflow.io.checkpoint import CheckpointError
+    from envs import make_env
+    from envs.collect import check_demos_points, collect, demo_cloud_focus
+
+    root = tmp_path / "focus"
+    meta = collect(TASK, 1, root, seed0=100000, modalities=("point_cloud",), focus_points=64, focus_radius=0.08,
+                   progress=False)
+    assert demo_cloud_focus(meta) == (64, 0.08)
+    assert demo_cloud_focus({"env": {"n_points": 512}}) == (0, None)  # a dataset from before the setting
+    check_demos_points(root, meta, None, 64, 0.08)
+    with pytest.raises(DatasetError, match=r"sampled with focus .*\(64, 0.08\), but the run asks env.focus_points=0"):
+        check_demos_points(root, meta, None)
+    with pytest.raises(DatasetExistsError, match=r"focus \(64, 0.08\) \(points, radius\), not \(64, 0.1\)"):
+        collect(TASK, 1, root, seed0=100000, modalities=("point_cloud",), focus_points=64, progress=False)
+    assert load_demo_meta(root)["n_frames"] == meta["n_frames"]
+
+    ckpt = train_tiny(root, tmp_path / "run" / "checkpoint")
+    kwargs = policy_env_kwargs(ckpt)
+    assert (kwargs["focus_points"], kwargs["focus_radius"]) == (64, 0.08)
+    env = make_env(**kwargs)
+    plain = make_env(**{k: v for k, v in kwargs.items() if not k.startswith("focus")})
+    try:
+        colaflow.load_policy(ckpt, env=env)
+        with pytest.raises(CheckpointError, match=r"focus \(points, radius\) \(64, 0.08\), but the env samples \(0, None\)"):
+            colaflow.load_policy(ckpt, env=plain)
+    finally:
+        env.close()
+        plain.close()
+
+
 def test_a_dataset_cropped_to_another_box_is_refused(tiny_dataset):
     from envs import point_cloud_crop
     from envs.collect import check_demos_crop

@@ -314,3 +314,45 @@ def test_mujoco_render_lazy_with_model_data(metaworld_env):
     t.close()
     with pytest.raises(ValueError, match="topview"):
         MujocoRender(lambda: (model, data), "nope", "depth", H, W)._call(TensorDict())
+
+
+def test_focus_sample_fills_the_ball_around_the_focus_and_covers_the_rest():
+    from colaflow.transforms import focus_sample
+
+    rng = np.random.default_rng(0)
+    scene = rng.uniform(-1.0, 1.0, (4000, 3)).astype(np.float32)
+    centre = np.array([0.5, 0.5, 0.5], np.float32)
+    in_ball = lambda pc: int((np.linalg.norm(pc - centre, axis=1) <= 0.4).sum())  # noqa: E731
+    plain = farthest_point_sample(scene, 256)
+    focused = focus_sample(scene, 256, centre, 64, 0.4)
+    assert focused.shape == (256, 3)
+    assert in_ball(focused) >= 64 > 4 * in_ball(plain)  # the ball holds ~3 % of the scene
+    assert np.array_equal(focused[:192], farthest_point_sample(scene, 192))  # the rest: plain FPS of the scene
+    assert np.array_equal(focused, focus_sample(scene, 256, centre, 64, 0.4))  # deterministic
+    # fewer points in the ball than asked: all of them are kept, the scene fills up to n
+    few = focus_sample(scene, 256, centre, 64, 0.2)
+    n_near = int((np.linalg.norm(scene - centre, axis=1) <= 0.2).sum())
+    assert 0 < n_near < 64 and few.shape == (256, 3)
+    assert np.array_equal(few[:256 - n_near], farthest_point_sample(scene, 256 - n_near))
+    # a focus far from every point: plain FPS
+    assert np.array_equal(focus_sample(scene, 256, centre + 10.0, 64, 0.4), plain)
+    with pytest.raises(ValueError, match="focus_points must lie in"):
+        focus_sample(scene, 256, centre, 300, 0.2)
+
+
+def test_depth_to_pointcloud_focuses_on_the_gripper_of_a_real_scene():
+    import envs
+
+    env = envs.make_env("metaworld/shelf-place-v3", seed=0, modalities=("point_cloud",), focus_points=128)
+    plain = envs.make_env("metaworld/shelf-place-v3", seed=0, modalities=("point_cloud",))
+    try:
+        cloud = [t for t in env.transform if isinstance(t, DepthToPointCloud)][0]
+        pc, ref = env.reset()["point_cloud"][-1].numpy(), plain.reset()["point_cloud"][-1].numpy()
+        near = lambda p: int((np.linalg.norm(p - cloud.focus(), axis=1) <= 0.1).sum())  # noqa: E731
+        assert pc.shape == ref.shape == (512, 3)
+        assert near(pc) >= 2 * near(ref) > 0
+    finally:
+        env.close()
+        plain.close()
+    with pytest.raises(ValueError, match="focus_points must lie in"):
+        envs.make_env("metaworld/shelf-place-v3", modalities=("point_cloud",), focus_points=600)

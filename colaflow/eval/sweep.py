@@ -32,7 +32,8 @@ IGNORED_KEYS = frozenset(
 EVAL_KEYS = ("episodes", "seed0", "latency_calls", "video_episodes")
 """Evaluation settings a results file must share with the config (``eval.num_envs`` gives the same
 episodes, ``eval.progress`` only draws a bar)."""
-ADDED_KEYS = {"device": "cpu", "train.amp": False, "train.augment.scene_shift": 0.0, "env.n_points": 512, "env.n_action_steps": 8,
+ADDED_KEYS = {"device": "cpu", "train.amp": False, "train.augment.scene_shift": 0.0, "env.n_points": 512, "env.focus_points": 0,
+              "env.focus_radius": 0.1, "env.n_action_steps": 8,
               "env.temporal_ensemble": None,
               "data.action_noise": 0.0, "data.noise_hold": 8}
 """Settings added after results files were first written, with the value that reproduces what runs

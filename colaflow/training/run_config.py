@@ -70,6 +70,14 @@ def validate_run_config(cfg: Mapping[str, Any]) -> None:
     _int(cfg, "env.n_obs_steps", 1)
     _int(cfg, "env.episode_len", 1, optional=True, hint=", or null for the task's default")
     _int(cfg, "env.n_points", 1, optional=True, hint=" (points per cloud; 512 is the default)")
+    focus = _int(cfg, "env.focus_points", 0, optional=True, hint=" (cloud points sampled around the gripper; 0: off)")
+    n_points = _get(cfg, "env.n_points")
+    if focus and isinstance(n_points, int) and focus > n_points:
+        raise ConfigError(f"env.focus_points={focus} must be at most env.n_points={n_points}")
+    radius = _get(cfg, "env.focus_radius")
+    if radius is not None and (isinstance(radius, bool) or not isinstance(radius, (int, float)) or not radius > 0):
+        raise ConfigError(f"env.focus_radius={radius!r} must be a positive number of metres (the ball around the "
+                          "gripper that env.focus_points are sampled in)")
     steps = _int(cfg, "env.n_action_steps", 1, optional=True, hint=" (actions executed per 16-step chunk)")
     if steps is not None and steps > 16:
         raise ConfigError(f"env.n_action_steps={steps} must be at most the chunk's 16 actions")

@@ -80,4 +80,7 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
             "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys)}
     if "point_cloud_crop" in dataset.meta:  # the box the training clouds were cropped to (checked at load_policy)
         meta["point_cloud_crop"] = dataset.meta["point_cloud_crop"]
+    env_meta = dataset.meta.get("env", {})
+    if keys.POINT_CLOUD in frames.keys() and env_meta.get("focus_points"):  # how the clouds were sampled
+        meta["point_cloud_focus"] = {"points": int(env_meta["focus_points"]), "radius": float(env_meta["focus_radius"])}
     return TrainingRun(method, train, val, meta)

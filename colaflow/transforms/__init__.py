@@ -6,6 +6,7 @@ from colaflow.transforms.depth_to_pointcloud import (
     DepthToPointCloud,
     crop_points,
     farthest_point_sample,
+    focus_sample,
     unproject_depth,
 )
 from colaflow.transforms.fps_group import FPSGroup, fps_group, torch_farthest_point_sample
@@ -20,6 +21,7 @@ __all__ = [
     "camera_names",
     "crop_points",
     "farthest_point_sample",
+    "focus_sample",
     "fps_group",
     "gym_model_data",
     "mujoco_camera_params",

@@ -1,5 +1,7 @@
 """Depth image -> world-frame point cloud -> workspace crop -> farthest point sampling (docs/pointcloud.md).
 
+Optionally part of the cloud is sampled around a focus point (the gripper): ``focus_sample``.
+
 The pure functions work on numpy arrays (torch tensors are accepted and read without copies);
 `DepthToPointCloud` chains them as a TorchRL transform.
 """
@@ -82,6 +84,29 @@ def farthest_point_sample(points: ArrayLike, n: int, start_idx: int = 0, h: int 
     return points[idx.astype(np.int64)]
 
 
+def focus_sample(points: ArrayLike, n: int, focus_xyz: ArrayLike, focus_points: int, radius: float,
+                 h: int = 5) -> np.ndarray:
+    """``n`` points of which up to ``focus_points`` lie within ``radius`` of ``focus_xyz``, [n, 3].
+
+    The points in the ball are farthest-point sampled to ``focus_points`` (all kept when fewer), the
+    rest of the ``n`` over the whole cloud as `farthest_point_sample` does: the cloud stays a cover of
+    the scene and gains density where the gripper meets the object (docs/pointcloud.md, "Focus").
+    Deterministic; the focus points come last.
+    """
+    points = _np(points)
+    if not 0 <= focus_points <= n or radius <= 0:
+        raise ValueError(f"focus_points must lie in [0, n={n}] and radius be > 0, got {focus_points}, {radius}")
+    centre = np.asarray(_np(focus_xyz), points.dtype).reshape(3)
+    ball = points[np.sum((points - centre) ** 2, axis=-1) <= radius * radius]
+    k = min(focus_points, len(ball))
+    if k == 0:
+        return farthest_point_sample(points, n, start_idx=0, h=h)
+    near = farthest_point_sample(ball, k, start_idx=0, h=h)
+    if k == n:
+        return near
+    return np.concatenate([farthest_point_sample(points, n - k, start_idx=0, h=h), near])
+
+
 class DepthToPointCloud(ObservationTransform):
     """``depth`` [..., H, W] -> ``point_cloud`` [..., N, 3] f32, world frame, cropped, FPS-sampled.
 
@@ -93,6 +118,9 @@ class DepthToPointCloud(ObservationTransform):
         drop_depth: remove the depth key (and its spec) after use.
         in_key, out_key: tensordict keys.
         fps_h: fpsample bucket height (``2**h`` points per bucket).
+        focus: callable returning the world-frame point to sample densely around (the gripper), read
+            on every frame; with ``focus_points`` > 0 that many of the N points come from the ball of
+            ``focus_radius`` metres around it (`focus_sample`). ``focus_points=0``: plain FPS.
 
     Fewer than N points in the box: points are repeated up to N and a warning is raised once per
     instance; no point in the box: ValueError naming the box.
@@ -108,6 +136,9 @@ class DepthToPointCloud(ObservationTransform):
         in_key: str = "depth",
         out_key: str = "point_cloud",
         fps_h: int = 5,
+        focus: Callable[[], ArrayLike] | None = None,
+        focus_points: int = 0,
+        focus_radius: float = 0.1,
     ) -> None:
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         if (crop_min is None) != (crop_max is None):
@@ -120,6 +151,12 @@ class DepthToPointCloud(ObservationTransform):
         if self.crop_min is not None:
             crop_points(np.zeros((0, 3), np.float32), self.crop_min, self.crop_max)  # validates the box
         self.n_points = int(n_points)
+        if not 0 <= focus_points <= self.n_points or focus_radius <= 0:
+            raise ValueError(f"focus_points must lie in [0, n_points={self.n_points}] and focus_radius be > 0 "
+                             f"(metres), got {focus_points}, {focus_radius}")
+        if focus_points and focus is None:
+            raise ValueError(f"focus_points={focus_points} needs a focus callable (the gripper's position)")
+        self.focus, self.focus_points, self.focus_radius = focus, int(focus_points), float(focus_radius)
         self.drop_depth = drop_depth
         self.fps_h = fps_h
         self._warned_pad = False
@@ -152,6 +189,8 @@ class DepthToPointCloud(ObservationTransform):
                 stacklevel=2,
             )
             self._warned_pad = True
+        if self.focus_points:
+            return focus_sample(points, self.n_points, self.focus(), self.focus_points, self.focus_radius, h=self.fps_h)
         return farthest_point_sample(points, self.n_points, start_idx=0, h=self.fps_h)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:

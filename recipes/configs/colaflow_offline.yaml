@@ -22,6 +22,8 @@ env:
   temporal_ensemble: 0     # execute the mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(x*a)); null: one chunk open loop (paper). Measured: docs/flow_diagnosis.md, "Temporal ensembling"
   episode_len: null        # the task's default: 200 (MetaWorld, Adroit), 750 (longhorizon/pick-place-3)
   n_points: 512            # cloud points after farthest point sampling (DP3: 512); demos, probes and evaluation use it
+  focus_points: 0          # of them, sampled within focus_radius (m) of the gripper (docs/pointcloud.md "Focus"); 0: plain FPS (DP3)
+  focus_radius: 0.1
 
 data:
   dir: data/${task}

@@ -8,6 +8,8 @@ seed0: 100000         # demo seeds seed0, seed0+1, ...; evaluation seeds start a
 episode_len: null     # default: the env's own (EnvConfig.episode_len)
 modalities: [point_cloud, wrist_image, pixels]
 n_points: 512         # cloud points after farthest point sampling (a training run's env.n_points must match)
+focus_points: 0       # of them, sampled within focus_radius (m) of the gripper (a run's env.focus_points must match)
+focus_radius: 0.1
 action_noise: 0.0     # > 0: disturbed demonstrations (DART): the env runs expert + noise (std, half-box units), the label stays the expert's
 noise_hold: 8         # steps each noise draw is held (a chunk policy errs by a bias over its executed chunk)
 progress: true
