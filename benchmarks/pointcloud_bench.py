@@ -2,9 +2,11 @@
 
 Times depth render -> unprojection -> crop -> FPS for the global camera, and the two small RGB
 renders (wrist and global), over ``--frames`` env steps with random actions; prints a markdown
-table of medians (and p90). Usage:
+table of medians (and p90). ``--focus-points K`` also times the focused sampling of the same
+frames (``focus_sample``: K of the points within ``--focus-radius`` of the gripper's tcp centre).
+Usage:
 
-    .venv/bin/python benchmarks/pointcloud_bench.py --frames 200
+    .venv/bin/python benchmarks/pointcloud_bench.py --frames 200 [--focus-points 128]
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from colaflow.transforms import (  # noqa: E402
     MujocoCameraRenderer,
     crop_points,
     farthest_point_sample,
+    focus_sample,
     gym_model_data,
     unproject_depth,
 )
@@ -38,6 +41,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128, help="depth image side")
     ap.add_argument("--n-points", type=int, default=512)
     ap.add_argument("--rgb-size", type=int, default=84)
+    ap.add_argument("--focus-points", type=int, default=0, help="also time focus_sample with this many focus points")
+    ap.add_argument("--focus-radius", type=float, default=0.1)
     ap.add_argument("--crop-min", type=float, nargs=3, default=(-0.5, 0.35, 0.005))
     ap.add_argument("--crop-max", type=float, nargs=3, default=(0.5, 1.0, 0.5))
     args = ap.parse_args()
@@ -52,7 +57,7 @@ def main() -> None:
 
     s, rs = args.size, args.rgb_size
     times: dict[str, list[float]] = {
-        k: [] for k in ("depth", "unproject", "crop", "fps", "total", "wrist", "rgb")
+        k: [] for k in ("depth", "unproject", "crop", "fps", "total", "wrist", "rgb", "focus")
     }
     n_cropped = []
     with (
@@ -76,10 +81,13 @@ def main() -> None:
             t5 = time.perf_counter()
             rgb_cam.rgb()
             t6 = time.perf_counter()
+            if args.focus_points:
+                focus_sample(pts, args.n_points, env.unwrapped.tcp_center, args.focus_points, args.focus_radius)
+            t7 = time.perf_counter()
             if i < 5:
                 continue
             for k, v in zip(
-                times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0, t5 - t4, t6 - t5), strict=True
+                times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0, t5 - t4, t6 - t5, t7 - t6), strict=True
             ):
                 v_ms = v * 1e3
                 times[k].append(v_ms)
@@ -95,6 +103,8 @@ def main() -> None:
         "wrist": f"wrist RGB {rs}x{rs} (gripperPOV)",
         "rgb": f"global RGB {rs}x{rs} (corner2)",
     }
+    if args.focus_points:
+        labels["focus"] = f"FPS to {args.n_points}, {args.focus_points} within {args.focus_radius} m of the gripper (focus_sample)"
     print(f"task {args.task}, {args.frames} frames, points in crop: median {int(np.median(n_cropped))}")
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
