@@ -108,9 +108,9 @@ def _hand_qpos_reader(inner):
     return (lambda: inner.data.qpos[qadr].copy()), len(qadr)
 
 
-def _site_reader(inner, site: str):
-    """Reads the world position of one site of the hand (a copy)."""
-    sid = inner.model.site(site).id
+def gripper_reader(inner):
+    """The palm's grasp site, where a focused cloud samples (`Scene.gripper`; a copy per call)."""
+    sid = inner.model.site(GRASP_SITE).id
     return lambda: inner.data.site_xpos[sid].copy()
 
 
@@ -133,6 +133,6 @@ def make_adroit_env(name: str, *, seed: int | None, config: EnvConfig) -> Transf
         pixels_camera=GLOBAL_CAMERA,
         crop_min=crop_min,
         crop_max=crop_max,
-        gripper=_site_reader(inner, GRASP_SITE),
+        gripper=gripper_reader(inner),
     )
     return build_env(scene, config)

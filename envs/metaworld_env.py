@@ -118,6 +118,11 @@ def _agent_pos_reader(inner):
     return read
 
 
+def gripper_reader(inner):
+    """The Sawyer's tcp centre (between the finger pads), where a focused cloud samples (`Scene.gripper`)."""
+    return lambda: inner.tcp_center.copy()
+
+
 def sawyer_scene(base: EnvBase, inner, crop: tuple[tuple[float, float, float], tuple[float, float, float]]) -> Scene:
     """The `Scene` of MetaWorld's Sawyer arm (`inner`: the unwrapped `SawyerXYZEnv`): 9-dim
     `agent_pos` (hand and both finger sites), `corner2` for the point cloud and the global view,
@@ -132,7 +137,7 @@ def sawyer_scene(base: EnvBase, inner, crop: tuple[tuple[float, float, float], t
         pixels_camera=PC_CAMERA,
         crop_min=crop[0],
         crop_max=crop[1],
-        gripper=lambda: inner.tcp_center,
+        gripper=gripper_reader(inner),
     )
 
 

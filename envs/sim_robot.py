@@ -37,6 +37,16 @@ def camera_setup(task: str) -> tuple[str, str, Box]:
     return a.GLOBAL_CAMERA, a.WRIST_CAMERA, point_cloud_crop(task)
 
 
+def gripper_reader(task: str, inner):
+    """The callable giving the task's gripper position (the envs' own ``Scene.gripper``)."""
+    suite, _ = parse_task(task)
+    if suite == "metaworld":
+        from envs.metaworld_env import gripper_reader as read
+    else:
+        from envs.adroit_env import gripper_reader as read
+    return read(inner)
+
+
 class SimRobot(Robot):
     """A MuJoCo task behind the robot interface (module docstring).
 
@@ -62,6 +72,7 @@ class SimRobot(Robot):
         self._color = MujocoCameraRenderer(model, data, pc_camera, dh, dw) if rgb else None
         self._wrist = MujocoCameraRenderer(model, data, wrist_camera, ih, iw)
         inner = self.env.base_env._env.unwrapped
+        self._gripper = gripper_reader(task, inner)
         self.control_hz = 1.0 / float(inner.dt)
         space = self.env.base_env._env.action_space
         self.action_low = np.asarray(space.low, dtype=np.float32)
@@ -86,6 +97,7 @@ class SimRobot(Robot):
         return RobotObservation(
             proprio=self._td.get(keys.AGENT_POS)[-1].numpy().copy(), timestamp=now, rgbd={"global": frame},
             wrist_rgb=self._wrist.rgb(), wrist_timestamp=now, success=bool(self._td.get(keys.SUCCESS).any()),
+            gripper_xyz=np.asarray(self._gripper(), np.float32).copy(),
         )
 
     def act(self, action: np.ndarray) -> None:

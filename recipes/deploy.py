@@ -46,6 +46,12 @@ class ExportedChunk(torch.nn.Module):
         return self.program(dict(zip(self.program.input_keys, inputs, strict=True)))
 
 
+def focus_kwargs(meta: dict) -> dict:
+    """The cloud's focus around the gripper a checkpoint was trained with (``point_cloud_focus``; none: plain FPS)."""
+    focus = meta.get("point_cloud_focus") or {}
+    return {"focus_points": int(focus.get("points", 0)), "focus_radius": float(focus.get("radius", 0.1))}
+
+
 def make_policy(cfg: DictConfig, meta: dict) -> ChunkExecutor | TemporalEnsembleExecutor:
     """The chunk-executing policy: eager from the checkpoint, or the exported program."""
     if not cfg.exported:
@@ -89,7 +95,8 @@ def run(cfg: DictConfig) -> dict:
         crop = (cfg.crop_min, cfg.crop_max) if cfg.crop_min is not None else getattr(robot, "crop", (None, None))
         obs_keys = meta.get("obs_keys") or [keys.AGENT_POS, *meta.get("modalities", [])]
         builder = ObservationBuilder(obs_keys, sm["n_obs_steps"], crop_min=crop[0], crop_max=crop[1],
-                                     n_points=sm["n_points"], image_size=sm["wrist_size"], camera=cfg.camera)
+                                     n_points=sm["n_points"], image_size=sm["wrist_size"], camera=cfg.camera,
+                                     **focus_kwargs(meta))
         loop = LoopConfig(control_hz=cfg.control_hz, max_steps=int(cfg.max_steps), realtime=bool(cfg.realtime),
                           stale_after_s=cfg.stale_after_s, action_low=cfg.action_low, action_high=cfg.action_high)
         recorder = EpisodeRecorder(out / "episodes", task=task, episodes=int(cfg.episodes), overwrite=bool(cfg.overwrite),

@@ -156,3 +156,30 @@ def test_deploy_refuses_bad_input(tiny_checkpoint):
         run(_cfg())
     with pytest.raises(ValueError, match="robot=sim or robot=module.path:ClassName"):
         run(_cfg(checkpoint=str(tiny_checkpoint), robot="franka"))
+
+
+def test_a_focused_cloud_on_the_robot_equals_the_envs_and_needs_the_gripper():
+    """``focus_points``: the robot's ObservationBuilder samples around ``gripper_xyz`` as envs.make_env samples
+    around the gripper (same cloud for the same state); a robot that reports no gripper is one clear error."""
+    import dataclasses
+
+    import envs
+    from colaflow.robot.observation import ObservationError
+
+    robot = SimRobot(TASK, episode_len=10)
+    env = envs.make_env(TASK, seed=3, n_obs_steps=1, modalities=("point_cloud",), focus_points=128)
+    try:
+        builder = ObservationBuilder([keys.AGENT_POS, keys.POINT_CLOUD], 1, crop_min=robot.crop[0],
+                                     crop_max=robot.crop[1], focus_points=128, focus_radius=0.1)
+        obs = robot.reset(seed=3)
+        got = builder.frame(obs)[keys.POINT_CLOUD]
+        ref = env.reset()[keys.POINT_CLOUD][-1]
+        plain = ObservationBuilder([keys.AGENT_POS, keys.POINT_CLOUD], 1, crop_min=robot.crop[0],
+                                   crop_max=robot.crop[1]).frame(obs)[keys.POINT_CLOUD]
+        assert torch.allclose(got, ref, atol=1e-5)
+        assert not torch.allclose(got, plain, atol=1e-3)
+        with pytest.raises(ObservationError, match="sampled around the gripper .*gripper_xyz=None"):
+            builder.frame(dataclasses.replace(obs, gripper_xyz=None))
+    finally:
+        robot.close()
+        env.close()

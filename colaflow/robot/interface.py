@@ -52,6 +52,7 @@ class RobotObservation:
     wrist_rgb: np.ndarray | None = None  # [H, W, 3] uint8
     wrist_timestamp: float | None = None
     success: bool | None = None
+    gripper_xyz: np.ndarray | None = None  # [3] tool centre in the cameras' world frame (a focused cloud samples around it)
 
     def oldest_timestamp(self) -> float:
         """Capture time of the oldest sensor reading in this observation."""

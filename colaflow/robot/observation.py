@@ -44,12 +44,14 @@ class ObservationBuilder:
         n_obs_steps: history length.
         crop_min, crop_max: world-frame workspace box of the point cloud (metres).
         n_points: points per cloud; image_size: side of ``wrist_image``/``pixels``.
+        focus_points, focus_radius: points of the cloud sampled around ``RobotObservation.gripper_xyz``
+            (a checkpoint's ``point_cloud_focus``; docs/pointcloud.md "Focus"); 0: plain FPS.
         camera: which ``RobotObservation.rgbd`` entry gives the point cloud and ``pixels``.
     """
 
     def __init__(self, obs_keys: Sequence[str], n_obs_steps: int, *, crop_min: Sequence[float] | None = None,
                  crop_max: Sequence[float] | None = None, n_points: int = 512, image_size: int = 84,
-                 camera: str = "global"):
+                 camera: str = "global", focus_points: int = 0, focus_radius: float = 0.1):
         self.obs_keys = [k for k in obs_keys if k in (keys.AGENT_POS, keys.POINT_CLOUD, keys.WRIST_IMAGE, keys.PIXELS)]
         if keys.AGENT_POS not in self.obs_keys:
             self.obs_keys.insert(0, keys.AGENT_POS)
@@ -58,7 +60,10 @@ class ObservationBuilder:
         if keys.POINT_CLOUD in self.obs_keys:
             if crop_min is None:
                 raise ValueError("the policy reads a point cloud: give the workspace crop box (crop_min, crop_max)")
-            self.to_cloud = DepthToPointCloud(lambda: None, crop_min=crop_min, crop_max=crop_max, n_points=n_points)
+            self.to_cloud = DepthToPointCloud(lambda: None, crop_min=crop_min, crop_max=crop_max, n_points=n_points,
+                                              focus=lambda: self._gripper, focus_points=focus_points,
+                                              focus_radius=focus_radius)
+        self._gripper: np.ndarray | None = None
         self._history: deque[dict[str, torch.Tensor]] = deque(maxlen=self.n_obs_steps)
 
     def reset(self) -> None:
@@ -75,6 +80,12 @@ class ObservationBuilder:
         if (self.to_cloud is not None or keys.PIXELS in self.obs_keys) and rgbd is None:
             raise ObservationError(f"the policy needs the RGB-D camera {self.camera!r}; the robot gave {list(obs.rgbd)}")
         if self.to_cloud is not None:
+            if self.to_cloud.focus_points:
+                if obs.gripper_xyz is None or not np.isfinite(np.asarray(obs.gripper_xyz, np.float64)).all():
+                    raise ObservationError("the policy's clouds are sampled around the gripper (focus_points="
+                                           f"{self.to_cloud.focus_points}); the robot gave gripper_xyz="
+                                           f"{obs.gripper_xyz}: report the tool centre in the cameras' world frame")
+                self._gripper = np.asarray(obs.gripper_xyz, np.float32).reshape(3)
             try:
                 cloud = self.to_cloud.cloud(rgbd.depth, rgbd.camera)
             except ValueError as err:  # no valid depth inside the crop box
