@@ -110,14 +110,14 @@ def _set_flow_options(method, method_id: str, **options) -> None:
 def check_cloud_focus(checkpoint_dir: str | Path, meta: dict, env) -> None:
     """Refuse an env whose clouds are sampled around the gripper otherwise than the checkpoint's training
     clouds (``meta["point_cloud_focus"]``; absent: plain FPS), since the policy would read clouds it never saw."""
-    from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud
+    from colaflow.transforms.depth_to_pointcloud import DepthToPointCloud, focus_setting
 
     clouds = [t for t in getattr(env, "transform", []) if isinstance(t, DepthToPointCloud)]
     if not clouds:
         return
     rec = meta.get("point_cloud_focus") or {}
-    want = (int(rec.get("points", 0)), round(float(rec.get("radius", 0.0)), 6) if rec.get("points") else None)
-    have = (clouds[0].focus_points, round(clouds[0].focus_radius, 6) if clouds[0].focus_points else None)
+    want = focus_setting(rec.get("points", 0), rec.get("radius", 0.0))
+    have = focus_setting(clouds[0].focus_points, clouds[0].focus_radius)
     if have != want:
         raise CheckpointError(f"{checkpoint_dir} was trained on clouds with focus (points, radius) {want}, but the env "
                               f"samples {have}; build the env with colaflow.policy_env_kwargs(checkpoint) "

@@ -28,7 +28,7 @@ from colaflow.data.disturb import disturb
 from colaflow.data.windows import episode_starts
 from colaflow.errors import ConfigError
 from colaflow.io.locks import release_lock, take_lock
-from colaflow.transforms.depth_to_pointcloud import same_box
+from colaflow.transforms.depth_to_pointcloud import focus_setting, same_box
 from envs import (
     EnvConfig,
     default_episode_len,
@@ -94,9 +94,9 @@ def _collect(task: str, episodes: int, out: Path, *, overwrite: bool, max_attemp
         if n_points is not None and have is not None and have != int(n_points):
             raise DatasetExistsError(f"{out} holds a complete dataset with clouds of {have} points, not {n_points}; "
                                      "pass overwrite=true to replace it or choose another out=")
-        if have is not None and demo_cloud_focus(meta) != _focus_setting(*focus):
+        if have is not None and demo_cloud_focus(meta) != focus_setting(*focus):
             raise DatasetExistsError(f"{out} holds a complete dataset whose clouds focus {demo_cloud_focus(meta)} "
-                                     f"(points, radius), not {_focus_setting(*focus)}; pass overwrite=true to replace "
+                                     f"(points, radius), not {focus_setting(*focus)}; pass overwrite=true to replace "
                                      "it or choose another out=")
         check_demos_noise(out, meta, *noise)
         print(f"dataset {out} is complete ({meta['n_episodes']} episodes); nothing to do")
@@ -142,16 +142,11 @@ def demo_cloud_points(meta: dict) -> int | None:
     return int(meta.get("env", {}).get("n_points", EnvConfig().n_points))
 
 
-def _focus_setting(points: int, radius: float) -> tuple[int, float | None]:
-    """(points, radius) of a cloud's focus; without focus points the radius means nothing."""
-    return (int(points), round(float(radius), 6)) if points else (0, None)
-
-
 def demo_cloud_focus(meta: dict) -> tuple[int, float | None]:
     """(points, radius) of a dataset's cloud focus (``EnvConfig.focus_points``); (0, None) for plain FPS
     (and for a dataset whose meta predates the setting)."""
     env = meta.get("env", {})
-    return _focus_setting(env.get("focus_points", 0), env.get("focus_radius", EnvConfig().focus_radius))
+    return focus_setting(env.get("focus_points", 0), env.get("focus_radius", EnvConfig().focus_radius))
 
 
 def check_demos_points(root: str | Path, meta: dict, n_points: int | None, focus_points: int = 0,
@@ -164,7 +159,7 @@ def check_demos_points(root: str | Path, meta: dict, n_points: int | None, focus
     if have is not None and have != want:
         raise DatasetError(f"data.dir={root} holds clouds of {have} points, but env.n_points={want}; recollect it "
                            f"(data.overwrite=true, or a new data.dir), or set env.n_points={have}")
-    if have is not None and demo_cloud_focus(meta) != _focus_setting(focus_points, focus_radius):
+    if have is not None and demo_cloud_focus(meta) != focus_setting(focus_points, focus_radius):
         got = demo_cloud_focus(meta)
         raise DatasetError(f"data.dir={root} holds clouds sampled with focus (points, radius) {got}, but the run asks "
                            f"env.focus_points={focus_points} env.focus_radius={focus_radius}; recollect it "

@@ -7,6 +7,7 @@ from colaflow.transforms.depth_to_pointcloud import (
     crop_points,
     farthest_point_sample,
     focus_sample,
+    focus_setting,
     unproject_depth,
 )
 from colaflow.transforms.fps_group import FPSGroup, fps_group, torch_farthest_point_sample
@@ -22,6 +23,7 @@ __all__ = [
     "crop_points",
     "farthest_point_sample",
     "focus_sample",
+    "focus_setting",
     "fps_group",
     "gym_model_data",
     "mujoco_camera_params",

@@ -84,6 +84,12 @@ def farthest_point_sample(points: ArrayLike, n: int, start_idx: int = 0, h: int 
     return points[idx.astype(np.int64)]
 
 
+def focus_setting(points: int, radius: float) -> tuple[int, float | None]:
+    """A cloud focus as compared between a dataset, a checkpoint and an env: (points, radius to 1 um),
+    (0, None) for plain FPS, whose radius means nothing."""
+    return (int(points), round(float(radius), 6)) if points else (0, None)
+
+
 def focus_sample(points: ArrayLike, n: int, focus_xyz: ArrayLike, focus_points: int, radius: float,
                  h: int = 5) -> np.ndarray:
     """``n`` points of which up to ``focus_points`` lie within ``radius`` of ``focus_xyz``, [n, 3].
