@@ -199,6 +199,13 @@ def test_recipe_applies_scene_shift_only_where_the_actions_allow_it(capsys):
     with pytest.raises(ConfigError, match=r"env.n_points=0 must be an integer >= 1 \(points per cloud"):
         validate_run_config(root)
     root["env"]["n_points"] = 512
+    root["env"]["focus_points"] = 600
+    with pytest.raises(ConfigError, match=r"env.focus_points=600 must be at most env.n_points=512"):
+        validate_run_config(root)
+    root["env"]["focus_points"], root["env"]["focus_radius"] = 128, 0
+    with pytest.raises(ConfigError, match=r"env.focus_radius=0 must be a positive number of metres"):
+        validate_run_config(root)
+    root["env"]["focus_points"], root["env"]["focus_radius"] = 0, 0.1
     root["env"]["n_action_steps"] = 17
     with pytest.raises(ConfigError, match=r"env.n_action_steps=17 must be at most the chunk's 16 actions"):
         validate_run_config(root)
