@@ -97,7 +97,7 @@ class SimRobot(Robot):
         return RobotObservation(
             proprio=self._td.get(keys.AGENT_POS)[-1].numpy().copy(), timestamp=now, rgbd={"global": frame},
             wrist_rgb=self._wrist.rgb(), wrist_timestamp=now, success=bool(self._td.get(keys.SUCCESS).any()),
-            gripper_xyz=np.asarray(self._gripper(), np.float32).copy(),
+            gripper_xyz=np.asarray(self._gripper(), np.float32),
         )
 
     def act(self, action: np.ndarray) -> None:

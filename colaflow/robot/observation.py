@@ -81,11 +81,12 @@ class ObservationBuilder:
             raise ObservationError(f"the policy needs the RGB-D camera {self.camera!r}; the robot gave {list(obs.rgbd)}")
         if self.to_cloud is not None:
             if self.to_cloud.focus_points:
-                if obs.gripper_xyz is None or not np.isfinite(np.asarray(obs.gripper_xyz, np.float64)).all():
+                gripper = None if obs.gripper_xyz is None else np.asarray(obs.gripper_xyz, np.float32).reshape(3)
+                if gripper is None or not np.isfinite(gripper).all():
                     raise ObservationError("the policy's clouds are sampled around the gripper (focus_points="
                                            f"{self.to_cloud.focus_points}); the robot gave gripper_xyz="
                                            f"{obs.gripper_xyz}: report the tool centre in the cameras' world frame")
-                self._gripper = np.asarray(obs.gripper_xyz, np.float32).reshape(3)
+                self._gripper = gripper
             try:
                 cloud = self.to_cloud.cloud(rgbd.depth, rgbd.camera)
             except ValueError as err:  # no valid depth inside the crop box
