@@ -3,7 +3,7 @@
     python recipes/colaflow_offline.py                     # default task and CPU budget
     python recipes/colaflow_offline.py method=dp3          # any method of the project
     python recipes/colaflow_offline.py +preset=paper       # the paper's full protocol
-    python recipes/colaflow_offline.py -m hydra/launcher=submitit_local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
+    python recipes/colaflow_offline.py -m hydra/launcher=local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
 
 Reads like a script, top to bottom: check every setting, lock the run folder, collect (if the
 dataset is absent) and check the dataset is this run's, build the windows and normaliser, build

@@ -186,6 +186,20 @@ def test_a_multirun_without_a_suite_writes_its_runs_under_sweep_dir(tmp_path):
     assert expected_runs(sweep) == [("colaflow_nowrist", "adroit/door", 0), ("colaflow_nowrist", "adroit/door", 1)]
 
 
+def test_local_launcher_gives_each_run_its_resources_not_the_plugins_hour():
+    """hydra/launcher=local is Submitit's local launcher with resources.timeout_min and resources.gpus; the
+    plugin's own submitit_local would stop every run after 60 minutes (and hide the GPU)."""
+    def launcher(overrides):
+        with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
+            return compose("colaflow_offline", overrides=overrides, return_hydra_config=True).hydra.launcher
+
+    plugin, ours = launcher(["hydra/launcher=submitit_local"]), launcher(["hydra/launcher=local"])
+    assert ours._target_ == plugin._target_ and plugin.timeout_min == 60
+    assert (ours.timeout_min, ours.gpus_per_node) == (720, 0)
+    moved = launcher(["hydra/launcher=local", "resources.timeout_min=1500", "resources.gpus=1"])
+    assert (moved.timeout_min, moved.gpus_per_node) == (1500, 1)
+
+
 @pytest.mark.slow
 def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_changed_config(tmp_path):
     """A real multirun through hydra-submitit-launcher: every run already has matching results, so each
@@ -197,7 +211,7 @@ def test_submitit_local_sweep_skips_finished_runs_in_batches_and_refuses_a_chang
     for i, (t, m) in enumerate((t, m) for t in tasks for m in methods):
         cfg = _compose([*common, f"task={t}", f"method={m}", "seed=0"])
         _leave_finished_run(cfg, success=10.0 * i)
-    cmd = ["recipes/colaflow_offline.py", "-m", "hydra/launcher=submitit_local", *common,
+    cmd = ["recipes/colaflow_offline.py", "-m", "hydra/launcher=local", *common,
            f"task={','.join(tasks)}", f"method={','.join(methods)}", "seed=0"]
     proc = _run(cmd, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]

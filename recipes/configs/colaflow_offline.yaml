@@ -2,7 +2,7 @@
 # Any method of the project: method=dp3 | flowpolicy | vqflow | colaflow_nowrist | ...
 # The paper's full protocol: +preset=paper
 # A sweep over a task suite (docs/benchmarks.md, "Sweeps"):
-#   python recipes/colaflow_offline.py -m hydra/launcher=submitit_local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
+#   python recipes/colaflow_offline.py -m hydra/launcher=local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
 defaults:
   - method: colaflow_nowrist   # the paper's simulation protocol uses no wrist camera (Table I); method=colaflow adds it
   - _self_
