@@ -93,9 +93,9 @@ def test_unnamed_suite_has_dp3_groups_and_no_task_of_the_quick_suite():
     assert set(tasks) <= set(envs.list_tasks())
 
 
-def _compose(overrides):
+def _compose(overrides, **kwargs):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
-        return compose("colaflow_offline", overrides=overrides)
+        return compose("colaflow_offline", overrides=overrides, **kwargs)
 
 
 def test_suite_sends_runs_into_the_sweep_folder_and_a_plain_run_stays_where_it_was():
@@ -190,8 +190,7 @@ def test_local_launcher_gives_each_run_its_resources_not_the_plugins_hour():
     """hydra/launcher=local is Submitit's local launcher with resources.timeout_min and resources.gpus; the
     plugin's own submitit_local would stop every run after 60 minutes (and hide the GPU)."""
     def launcher(overrides):
-        with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
-            return compose("colaflow_offline", overrides=overrides, return_hydra_config=True).hydra.launcher
+        return _compose(overrides, return_hydra_config=True).hydra.launcher
 
     plugin, ours = launcher(["hydra/launcher=submitit_local"]), launcher(["hydra/launcher=local"])
     assert ours._target_ == plugin._target_ and plugin.timeout_min == 60
