@@ -101,7 +101,7 @@ BUDGETS: dict[str, list[str]] = {
 
 def method_config(method: str) -> dict[str, Any]:
     """A method's config as the main job composes it."""
-    from colaflow.policies.registry import compose_method_config
+    from colaflow.training.config_schema import compose_method_config
 
     return compose_method_config(method, ROOT / "recipes" / "configs")
 
@@ -205,6 +205,7 @@ def count_stops_after_start(task: str, docs: dict[str, list[dict]], dirs: dict[s
     (a replanning step: the jump between two predicted chunks)."""
     import envs
     from colaflow.io.checkpoint import read_meta
+    from colaflow.io.recorded import executor_of
     from envs.protective_stop import ProtectiveStop, ProtectiveStopSpec, breaking_steps
 
     env = envs.make_env(task, modalities=())
@@ -219,7 +220,7 @@ def count_stops_after_start(task: str, docs: dict[str, list[dict]], dirs: dict[s
                            for a in load_actions(path.parent).values()]
             agg = doc["aggregated"]
             agg["stops_after_start"] = sum(len(b) > 0 for b in per_episode)  # a stop is the first break
-            every = int(read_meta(doc["checkpoint"])["shape_meta"]["n_action_steps"])
+            every = executor_of(read_meta(doc["checkpoint"])).replan_interval
             breaks = np.concatenate(per_episode)
             agg["limit_breaks_per_episode"] = len(breaks) / max(1, len(per_episode))
             agg["limit_breaks_at_replan_pct"] = 100.0 * float(np.mean(breaks % every == 0)) if len(breaks) else None

@@ -27,7 +27,8 @@ from colaflow.data.dataset import DemoDataset
 from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
-from colaflow.policies.registry import build_method, compose_method_config
+from colaflow.policies.registry import build_method
+from colaflow.training.config_schema import compose_method_config
 from colaflow.training.setup import gripper_dims_of
 from colaflow.training.trainer import TrainConfig, fit
 
@@ -39,6 +40,8 @@ LATENT_TINY = {"latent_dim": 4, "dec_hidden_dim": 16, "local_dim": 16, "center_d
 TINY = {
     "colaflow": {**LATENT_TINY, "enc_embed_dim": 16, "enc_hidden_dim": 16, "wrist_weights": None},
     "colaflow_nowrist": {**LATENT_TINY, "enc_embed_dim": 16, "enc_hidden_dim": 16},
+    "colaflow_paper": {**LATENT_TINY, "enc_embed_dim": 16, "enc_hidden_dim": 16, "wrist_weights": None},
+    "colaflow_nowrist_paper": {**LATENT_TINY, "enc_embed_dim": 16, "enc_hidden_dim": 16},
     "colaflow_dp3enc": {**LATENT_TINY, "enc_embed_dim": 16, "enc_hidden_dim": 16, "wrist": False},
     "vqflow": {**LATENT_TINY, "enc_hidden_dim": 16, "codebook_size": 16},
     "dp": UNET_TINY,

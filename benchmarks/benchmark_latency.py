@@ -52,7 +52,8 @@ def method_config(spec: str, widths: str) -> dict:
 
     import yaml
 
-    from colaflow.policies.registry import compose_method_config, method_class, registry_id
+    from colaflow.policies.registry import method_class, registry_id
+    from colaflow.training.config_schema import compose_method_config
 
     cfg_id, _, overrides = spec.partition(":")
     cfg = compose_method_config(cfg_id, CONFIGS.parent)

@@ -3,9 +3,9 @@
     python benchmarks/latent_oracle.py CHECKPOINT [--episodes 30] [--data DIR] [--out FILE.json] [--closed-loop]
 
 For each demonstration of the checkpoint's dataset the env is reset with that demonstration's seed and
-played with the policy's protocol (replan every ``n_action_steps``): at step ``t`` the demonstrated chunk
+played with the policy's protocol (replan every ``replan_interval``): at step ``t`` the demonstrated chunk
 ``a[t : t + horizon]`` is encoded by the checkpoint's latent encoder (posterior mean), decoded, and its
-first ``n_action_steps`` actions are executed. A second replay executes the raw demonstrated actions (the
+first ``replan_interval`` actions are executed. A second replay executes the raw demonstrated actions (the
 control: it must reproduce the expert's success, or the env is not replayable). The gap between the two
 is what the latent space costs along the recorded demonstration (open loop, and cut at the demonstration's
 length, so any delay counts as a failure).
@@ -18,7 +18,7 @@ the latent-flow methods are supported.
 Once a blurred chunk moves the scene off the demonstration, the recorded actions no longer fit it, while a
 policy re-observes. ``--closed-loop`` adds the ceiling of a policy that re-plans, over the task's evaluation
 episode length: at every replanning step the expert's own next ``horizon`` actions from the *current* state are
-encoded, decoded and their first ``n_action_steps`` executed (the flow's ideal output there). The expert's
+encoded, decoded and their first ``replan_interval`` executed (the flow's ideal output there). The expert's
 chunk is read from a shadow env reset with the episode's seed and driven through the actions executed so
 far (the expert is called at each of those steps too, so a phase-machine expert such as Adroit's follows
 the executed trajectory), then let act ``horizon`` steps; the real env only ever receives the executed
@@ -40,6 +40,7 @@ from colaflow import keys
 from colaflow.data.dataset import DemoDataset
 from colaflow.errors import report_user_errors
 from colaflow.io.checkpoint import load_checkpoint
+from colaflow.io.recorded import executor_of
 
 
 def replayed_chunks(actions: np.ndarray, horizon: int = 16, replan: int = 8) -> Iterator[tuple[int, torch.Tensor]]:
@@ -161,14 +162,15 @@ def main(argv: list[str] | None = None) -> dict:
     seeds = ds.meta["episode_seeds"]
     raw, latent, demos = [], [], []
     sm = method.shape_meta
+    every = executor_of(meta).replan_interval  # actions of each chunk executed before re-planning
     for e in range(min(args.episodes, ds.meta["n_episodes"])):
         a = act[ep == e].numpy()
         demos.append(a)
         raw.append(replay(env, a, seeds[e], mode))
-        latent.append(replay(env, a, seeds[e], mode, method, sm.horizon, sm.n_action_steps))
+        latent.append(replay(env, a, seeds[e], mode, method, sm.horizon, every))
     out = {"checkpoint": str(args.checkpoint), "task": task, "episodes": len(raw),
            "raw_replay_success": float(np.mean(raw)), "latent_replay_success": float(np.mean(latent)),
-           "recon_per_dim": chunk_errors(method, demos, sm.horizon, sm.n_action_steps)}
+           "recon_per_dim": chunk_errors(method, demos, sm.horizon, every)}
     if args.closed_loop:
         episode_len = envs.default_episode_len(task)
         shadow = envs.make_env(task, n_obs_steps=1, modalities=(), episode_len=episode_len + sm.horizon)
@@ -176,7 +178,7 @@ def main(argv: list[str] | None = None) -> dict:
         loops = {"closed_loop_raw_success": None, "closed_loop_latent_success": method}
         for name, through in loops.items():
             wins = [closed_loop_replay(env, shadow, expert, seeds[e], mode, episode_len, through, sm.horizon,
-                                       sm.n_action_steps) for e in range(len(raw))]
+                                       every) for e in range(len(raw))]
             out[name] = float(np.mean(wins))
         shadow.close()
     env.close()

@@ -2,23 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Any
 
 from colaflow.device import OnDevice, resolve_device
 from colaflow.env_transforms import env_transforms
 from colaflow.io.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
+from colaflow.io.recorded import executor_of
 from colaflow.policies.action_clip import ActionClip, with_action_clip
-from colaflow.policies.chunk_select import reads_executed_chunk
 from colaflow.policies.executor import chunk_executor
+from colaflow.policies.inference_config import check_inference, sampling_of, split_settings
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 
 
-def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | None = None, seed: int | None = None,
-                device: str | None = None, noise_scale: float | None = None, replan_every: int | None = None,
-                sampler: str | None = None, candidates: int | None = None, select: str | None = None,
-                ensemble: float | bool | None = None, task_spec: TaskSpec | None = None):
-    """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder; with ``ensemble``, a
-    ``TemporalEnsembleExecutor``.
+def load_policy(checkpoint_dir: str | Path, *, env=None, seed: int | None = None, device: str | None = None,
+                task_spec: TaskSpec | None = None, **settings: Any):
+    """A ``ChunkExecutor`` (TorchRL policy writing ``action``) from a checkpoint folder; with a temporal ensemble,
+    a ``TemporalEnsembleExecutor``.
 
     ``device`` (``auto``/``cpu``/``cuda``, default CPU) is where the chunk policy computes; on CUDA
     it reads and writes CPU TensorDicts (``colaflow.device.OnDevice``), so the env stays as it is.
@@ -34,61 +35,48 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, sample_steps: int | Non
     chunk becomes the hold chunk (``TaskSpec.delta_dims`` at 0, the rest at their last executed value;
     docs/reliability.md).
 
-    ``noise_scale`` (latent-flow methods) replaces the checkpoint's scale of the base noise at inference
-    (0: the deterministic chunk of the noise's mean; docs/findings.md, "One flow step returns the conditional mean").
-
-    ``replan_every`` replaces the checkpoint's ``n_action_steps`` (actions of each chunk executed before
-    the next chunk is predicted; 1 to the chunk's horizon).
-
-    ``ensemble`` (any method) executes the weighted mean of every chunk that covers the current step instead of
-    one chunk open loop (ACT's temporal ensembling; a prediction made ``a`` steps ago weighs ``exp(ensemble * a)``,
-    0 the plain mean), re-planning every ``replan_every`` steps (ACT: 1; docs/evaluation.md); ``False`` executes one
-    chunk open loop (the paper's executor) even for a checkpoint trained with the ensemble. Default: the
-    checkpoint's ``env.temporal_ensemble``. Keeping a candidate by ``coherence`` (or ``both``) needs one chunk open
-    loop (it continues the chunk being executed, which the ensemble does not keep) and is refused with it.
-
-    ``sample_steps`` (latent-flow methods) replaces the checkpoint's number of flow evaluations per chunk and
-    ``sampler`` how steps > 1 are taken (``euler``: integrate the learned velocity; ``consistency``: predict the
-    end point and re-noise). One step of a flow-matching field returns about the conditional mean latent;
-    Euler steps draw a sample of the learned distribution (docs/findings.md, "One flow step returns the conditional mean").
-
-    ``candidates`` (latent-flow methods) replaces the checkpoint's number of chunks sampled per re-plan and
-    ``select`` how one is kept above 1: ``coherence`` (the one continuing the chunk being executed), ``mode`` (the
-    medoid of the samples) or ``both`` (``ChunkSelect``; same heading).
+    ``settings`` replace the checkpoint's inference settings, by their names in the run config
+    (``colaflow.policies.inference_config``): the executor's ``replan_interval`` (actions of each chunk executed
+    before the next is predicted, 1 to 16) and ``temporal_ensemble`` (ACT's weight coefficient, 0 the plain
+    mean; ``None`` executes one chunk open loop, the paper's executor), and, for the latent-flow methods, the
+    sampling options ``sample_steps``, ``sampler``, ``noise_scale``, ``candidates``, ``select`` and
+    ``coherence_decay`` (docs/evaluation.md, "Commands"). A value out of range raises ``ValueError`` naming the
+    range; keeping a candidate by ``coherence`` (or ``both``) needs one chunk open loop and is refused with
+    the temporal ensemble.
     """
-    if ensemble is True:
-        raise ValueError("ensemble=True: give ACT's coefficient (0: the plain mean of the chunks) or False (one chunk)")
+    executor_given, sampling_given = split_settings(settings)
     if env is not None:  # before any weight is read: a mismatch is named, not a torch size error
         check_compatible(read_meta(checkpoint_dir), action_dim=int(env.action_spec.shape[-1]))
     method, cfg, meta = load_checkpoint(checkpoint_dir)
     if env is not None:
         check_cloud_crop(checkpoint_dir, meta, method, env)
         check_cloud_focus(checkpoint_dir, meta, env)
-    if sample_steps is not None and int(sample_steps) < 1:
-        raise ValueError(f"sample_steps={sample_steps} must be >= 1 (flow evaluations per chunk)")
-    _set_flow_options(method, meta["method"], noise_scale=noise_scale, sampler=sampler, candidates=candidates,
-                      select=select)
-    coeff = method.shape_meta.temporal_ensemble if ensemble is None else (None if ensemble is False else ensemble)
-    how = getattr(method.config, "select", None)
-    if coeff is not None and reads_executed_chunk(getattr(method.config, "candidates", 1), how):
-        raise ValueError(f"select={how!r} keeps the candidate continuing the chunk being executed, and the temporal "
-                         "ensemble executes none: pass select='mode', or ensemble=False (one chunk open loop)")
-    chunk = method.chunk_policy(seed=seed, steps=sample_steps)
+    sm = method.shape_meta
+    executor = dataclasses.replace(executor_of(meta), **executor_given)
+    sampling = sampling_of(method.config)
+    if sampling_given and sampling is None:
+        raise ValueError(f"method {meta['method']!r} has no {'/'.join(sampling_given)} option (only the latent-flow "
+                         "methods sample a flow); leave it unset")
+    sampling = None if sampling is None else dataclasses.replace(sampling, **sampling_given)
+    check_inference(executor, sampling, horizon=sm.horizon)
+    for name, value in sampling_given.items():  # the chunk policy reads them when it is built, the flow its sampler
+        setattr(method.config, name, int(value) if name in ("sample_steps", "candidates") else value)
+    if "sampler" in sampling_given:
+        method.flow.sampler = method.config.sampler
+    chunk = method.chunk_policy(seed=seed)
     dev = resolve_device(device)
     if dev.type != "cpu":
         method.to(dev)
         chunk = OnDevice(chunk, dev)
-    sm = method.shape_meta
-    steps = sm.n_action_steps if replan_every is None else int(replan_every)
-    if not 1 <= steps <= sm.horizon:
-        raise ValueError(f"replan_every={replan_every} must be between 1 and the chunk's {sm.horizon} actions")
+    every = int(executor.replan_interval)
     zero = delta_action_dims(checkpoint_dir, meta, task_spec)
     if env is not None:
-        clip = ActionClip.from_spec(env.action_spec, count_steps=steps, zero_dims=zero)
+        clip = ActionClip.from_spec(env.action_spec, replan_interval=every, zero_dims=zero)
     else:
-        clip = ActionClip.from_bounds(action_bounds(checkpoint_dir, meta, task_spec), count_steps=steps, zero_dims=zero)
+        clip = ActionClip.from_bounds(action_bounds(checkpoint_dir, meta, task_spec), replan_interval=every,
+                                      zero_dims=zero)
     chunk = with_action_clip(chunk, clip)  # unbounded too: it still replaces a non-finite chunk by a hold
-    return chunk_executor(chunk, sm.horizon, steps, coeff, zero_dims=zero)
+    return chunk_executor(chunk, sm.horizon, executor, zero_dims=zero)
 
 
 def delta_action_dims(checkpoint_dir: str | Path, meta: dict, task_spec: TaskSpec | None = None) -> tuple[int, ...]:
@@ -96,24 +84,6 @@ def delta_action_dims(checkpoint_dir: str | Path, meta: dict, task_spec: TaskSpe
     spec, else of ``task_spec``; none without a spec: every dim holds its last value)."""
     spec = recorded_task_spec(meta, f"{checkpoint_dir}/meta.json") or task_spec
     return spec.delta_dims if spec is not None else ()
-
-
-def _set_flow_options(method, method_id: str, **options) -> None:
-    """Set the latent-flow sampling options that are not None on ``method``'s config, checked by the config's own
-    ``validate_flow`` (the flow reads its sampler, the chunk policy the rest, when it is built)."""
-    given = {k: v for k, v in options.items() if v is not None}
-    if not given:
-        return
-    if not hasattr(method.config, "validate_flow"):
-        raise ValueError(f"method {method_id!r} has no {'/'.join(given)} option (only the latent-flow methods sample "
-                         "a flow); leave it unset")
-    for name, value in given.items():
-        setattr(method.config, name, value)
-    method.config.validate_flow(method_id)
-    if "sampler" in given:
-        method.flow.sampler = method.config.sampler
-    if "candidates" in given:
-        method.config.candidates = int(method.config.candidates)
 
 
 def check_cloud_focus(checkpoint_dir: str | Path, meta: dict, env) -> None:

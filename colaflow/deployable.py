@@ -31,7 +31,8 @@ from typing import Any
 import torch
 
 EXPORT_FORMAT = "colaflow-exported-policy"
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2
+READS_VERSIONS = (1, 2)  # version 1 recorded the executor as ``n_action_steps`` / ``temporal_ensemble``
 _DTYPES = {"uint8": torch.uint8, "float32": torch.float32}
 
 
@@ -142,15 +143,18 @@ class ExportedPolicy:
                 "write one with `python recipes/export_policy.py checkpoint=DIR out=FOLDER`"
             )
         self.spec = json.loads(spec_path.read_text())
-        if self.spec.get("format") != EXPORT_FORMAT or self.spec.get("version") != EXPORT_VERSION:
+        if self.spec.get("format") != EXPORT_FORMAT or self.spec.get("version") not in READS_VERSIONS:
             raise ValueError(f"{spec_path} is format {self.spec.get('format')!r} v{self.spec.get('version')}, "
-                             f"expected {EXPORT_FORMAT!r} v{EXPORT_VERSION}")
+                             f"expected {EXPORT_FORMAT!r} v{' or v'.join(map(str, READS_VERSIONS))}")
         check_archive(program_path)  # before torch reads it: nothing unpickled, nothing run
         self.program = torch.export.load(str(program_path)).module()
         self.inputs = self.spec["inputs"]
         self.horizon, self.action_dim = int(self.spec["horizon"]), int(self.spec["action_dim"])
-        self.n_action_steps = int(self.spec["n_action_steps"])
-        self.temporal_ensemble = self.spec.get("temporal_ensemble")  # None: one chunk executed open loop
+        ex = self.spec.get("executor") or {}  # version 1 named the settings n_action_steps / temporal_ensemble
+        self.replan_interval = int(ex.get("replan_interval", ex.get("replan_every", self.spec.get("n_action_steps"))))
+        self.temporal_ensemble = ex.get("temporal_ensemble", ex.get("ensemble", self.spec.get("temporal_ensemble")))
+        # replan_interval: actions of each chunk executed before re-planning; temporal_ensemble: ACT's weight (None:
+        # one chunk open loop)
         self.n_obs_steps = int(self.spec["n_obs_steps"])
         self.max_batch = self.spec.get("max_batch", 1)  # None: any (a program written before batches: 1)
 

@@ -9,11 +9,11 @@ computer with torch alone needs it in the program. ``ExecutorProgram`` runs one 
 - ``chunks`` [B, S, H, A]: the ``S`` newest (clipped) chunks, newest first; ``ages`` [B, S] long: steps since
   each was made, -1 for an empty slot (the initial state: any ``chunks``, ``ages`` all -1).
 
-A row re-plans at an episode start and every ``replan_every`` steps. When any row re-plans, the chunk policy
+A row re-plans at an episode start and every ``replan_interval`` steps (``ExecutorConfig``). When any row re-plans, the chunk policy
 runs on the whole batch inside ``torch.cond`` (a step without a re-plan does not run it and draws no noise),
 exactly as ``TemporalEnsembleExecutor`` does, and the re-planning rows keep their new chunk. The executed
 action is the mean of the chunks covering the step, a prediction made ``a`` steps ago weighing
-``exp(coeff * a)`` (the temporal ensemble); with ``S = 1`` it is the newest chunk's entry (``ChunkExecutor``:
+``exp(temporal_ensemble * a)``; with ``S = 1`` it is the newest chunk's entry (``ChunkExecutor``:
 one chunk open loop). Chunks are clipped to the action box first, like ``load_policy``'s ``ActionClip``.
 An episode start forgets the row's chunk values as well as their ages (an expired NaN weighs 0, but 0 x NaN
 is NaN), only live chunks enter the mean, and a non-finite new chunk drops the row's history: a NaN
@@ -23,45 +23,25 @@ never the next episode.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-
-@dataclass(frozen=True)
-class ExecutorSettings:
-    """What the executor does: chunk length, steps between re-plans, ACT's coefficient (None: one chunk)."""
-
-    horizon: int
-    replan_every: int
-    ensemble: float | None
-
-    @property
-    def slots(self) -> int:
-        """Chunks kept per row: all that can cover one step (ensemble), else the one being executed."""
-        return 1 if self.ensemble is None else math.ceil(self.horizon / self.replan_every)
-
-    def as_dict(self, action_dim: int) -> dict:
-        return {"kind": "chunk" if self.ensemble is None else "temporal_ensemble", "horizon": self.horizon,
-                "replan_every": self.replan_every, "ensemble": self.ensemble, "slots": self.slots,
-                "state": {"chunks": [self.slots, self.horizon, action_dim], "ages": [self.slots]}}
+from colaflow.policies.inference_config import ExecutorConfig, check_inference
 
 
-def executor_settings(shape_meta, *, ensemble: float | bool | None = None,
-                      replan_every: int | None = None) -> ExecutorSettings:
-    """The executor a checkpoint was trained for (its ``shape_meta``), with ``load_policy``'s overrides:
-    ``ensemble`` (ACT's coefficient; False: one chunk open loop) and ``replan_every`` (1 to the horizon)."""
-    if ensemble is True:
-        raise ValueError("ensemble=True: give ACT's coefficient (0: the plain mean of the chunks) or False (one chunk)")
-    coeff = shape_meta.temporal_ensemble if ensemble is None else (None if ensemble is False else float(ensemble))
-    steps = shape_meta.n_action_steps if replan_every is None else int(replan_every)
-    if not 1 <= steps <= shape_meta.horizon:
-        raise ValueError(f"replan_every={replan_every} must be between 1 and the chunk's {shape_meta.horizon} actions")
-    if coeff is not None and not math.isfinite(coeff):
-        raise ValueError(f"ensemble={ensemble} must be a finite number (0: the plain mean of the chunks)")
-    return ExecutorSettings(int(shape_meta.horizon), steps, coeff)
+def executor_slots(executor: ExecutorConfig, horizon: int) -> int:
+    """Chunks kept per row: all that can cover one step (temporal ensemble), else the one being executed."""
+    return 1 if executor.temporal_ensemble is None else math.ceil(horizon / int(executor.replan_interval))
+
+
+def executor_spec(executor: ExecutorConfig, horizon: int, action_dim: int) -> dict:
+    """The executor's entry of ``policy.json``: its settings by their names, its kind and its state's shapes."""
+    slots = executor_slots(executor, horizon)
+    return {**dataclasses.asdict(executor), "kind": "chunk" if executor.temporal_ensemble is None else "temporal_ensemble",
+            "horizon": int(horizon), "slots": slots, "state": {"chunks": [slots, int(horizon), action_dim], "ages": [slots]}}
 
 
 class ExecutorProgram(nn.Module):
@@ -69,15 +49,18 @@ class ExecutorProgram(nn.Module):
 
     Args:
         chunk: the chunk module (``colaflow.export.ChunkProgram``); n_inputs: how many observations it takes.
-        settings: ``ExecutorSettings``; action_dim: A.
+        executor: ``ExecutorConfig`` (checked); horizon: the chunk length H; action_dim: A.
         low, high: the action box the chunks are clipped to (None: unbounded).
     """
 
-    def __init__(self, chunk: nn.Module, n_inputs: int, settings: ExecutorSettings, action_dim: int,
+    def __init__(self, chunk: nn.Module, n_inputs: int, executor: ExecutorConfig, horizon: int, action_dim: int,
                  low: Tensor | None = None, high: Tensor | None = None):
         super().__init__()
-        self.chunk, self.n_inputs, self.settings, self.action_dim = chunk, int(n_inputs), settings, int(action_dim)
-        self.coeff = 0.0 if settings.ensemble is None else float(settings.ensemble)
+        check_inference(executor, horizon=horizon)
+        self.chunk, self.n_inputs, self.executor, self.action_dim = chunk, int(n_inputs), executor, int(action_dim)
+        self.horizon, self.replan_interval = int(horizon), int(executor.replan_interval)
+        self.slots = executor_slots(executor, horizon)
+        self.temporal_ensemble = 0.0 if executor.temporal_ensemble is None else float(executor.temporal_ensemble)
         self.clip = low is not None
         if self.clip:
             self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).reshape(-1))
@@ -85,9 +68,8 @@ class ExecutorProgram(nn.Module):
 
     def initial_state(self, batch: int) -> tuple[Tensor, Tensor]:
         """``(chunks, ages)`` of a batch with no stored chunk."""
-        s = self.settings
-        return (torch.zeros(batch, s.slots, s.horizon, self.action_dim),
-                torch.full((batch, s.slots), -1, dtype=torch.long))
+        return (torch.zeros(batch, self.slots, self.horizon, self.action_dim),
+                torch.full((batch, self.slots), -1, dtype=torch.long))
 
     def _new_chunk(self, chunks: Tensor, *obs: Tensor) -> Tensor:
         chunk = self.chunk(*obs)
@@ -100,7 +82,7 @@ class ExecutorProgram(nn.Module):
 
     def forward(self, *args: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         obs, (is_init, chunks, ages) = args[: self.n_inputs], args[self.n_inputs:]
-        h, r = self.settings.horizon, self.settings.replan_every
+        h, r = self.horizon, self.replan_interval
         ages = torch.where(is_init.reshape(-1, 1), -1, ages)
         chunks = torch.where(is_init.reshape(-1, 1, 1, 1), 0.0, chunks)  # the values too: 0 x NaN is NaN
         newest = ages[:, 0]
@@ -116,7 +98,7 @@ class ExecutorProgram(nn.Module):
         index = ages.clamp(0, h - 1)
         picked = chunks.gather(2, index[..., None, None].expand(-1, -1, 1, chunks.shape[-1])).squeeze(2)
         picked = torch.where(live[..., None], picked, 0.0)  # a dead slot adds nothing, whatever it holds
-        weight = torch.where(live, torch.exp(self.coeff * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
+        weight = torch.where(live, torch.exp(self.temporal_ensemble * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
         action = (weight.unsqueeze(-1) * picked).sum(1) / weight.sum(1, keepdim=True)
         ages = torch.where(ages >= 0, ages + 1, ages)
         return action, chunks, ages

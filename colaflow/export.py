@@ -15,13 +15,14 @@ Files (``write_exported``)::
 
     OUT/policy.pt2     torch.export program (``torch.export.load``), inputs in ``spec["inputs"]`` order
     OUT/executor.pt2   (*observations, is_init, chunks, ages) -> (action, chunks, ages); ``spec["executor"]``
-    OUT/policy.json    input names/shapes/dtypes, action dim, horizon, replan interval, executor, method, task
+    OUT/policy.json    input names/shapes/dtypes, action dim, horizon, executor and sampling settings, method, task
 
 See docs/deployment.md.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -34,7 +35,8 @@ from torch import nn
 
 from colaflow import keys
 from colaflow.deployable import EXPORT_FORMAT, EXPORT_VERSION
-from colaflow.executor_program import ExecutorProgram, ExecutorSettings, executor_settings
+from colaflow.executor_program import ExecutorProgram, executor_slots, executor_spec
+from colaflow.policies.inference_config import ExecutorConfig, check_inference, sampling_of, split_settings
 from colaflow.policies.stages import Beside, ObservationCheck, ObsSpec
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 
@@ -102,12 +104,13 @@ def export_chunk_policy(chunk_policy: TensorDictModuleBase, example: Sequence[to
     return exported, specs
 
 
-def executor_program(method, settings: ExecutorSettings, bounds: dict | None) -> ExecutorProgram:
+def executor_program(method, executor: ExecutorConfig, bounds: dict | None) -> ExecutorProgram:
     """The method's whole executor (``colaflow.executor_program``) over its global-RNG chunk policy."""
     policy = global_rng_policy(method)
     specs = input_specs(policy)
     low, high = (None, None) if bounds is None else (bounds["low"], bounds["high"])
-    return ExecutorProgram(ChunkProgram(policy, list(specs)), len(specs), settings, method.shape_meta.action_dim,
+    sm = method.shape_meta
+    return ExecutorProgram(ChunkProgram(policy, list(specs)), len(specs), executor, sm.horizon, sm.action_dim,
                            low, high).eval()
 
 
@@ -130,7 +133,7 @@ def executor_inputs(specs: dict[str, ObsSpec], steps: int, seed: int, batch: int
     return out
 
 
-def check_executor_equal(method, exported, specs: dict[str, ObsSpec], settings: ExecutorSettings,
+def check_executor_equal(method, exported, specs: dict[str, ObsSpec], executor: ExecutorConfig,
                          bounds: dict | None, seed: int = 0, tol: float = 1e-5) -> float:
     """Max abs difference of the eager executor's actions (``chunk_executor`` over the clipped chunk policy, as
     ``load_policy`` builds it) and the exported executor's, at batch 1 and 2 for ``horizon + 4`` steps."""
@@ -141,16 +144,17 @@ def check_executor_equal(method, exported, specs: dict[str, ObsSpec], settings: 
     if bounds is not None:
         chunk = with_action_clip(chunk, ActionClip.from_bounds(bounds))
     program = exported.module()
-    n = method.shape_meta.action_dim
+    n, horizon = method.shape_meta.action_dim, method.shape_meta.horizon
+    slots = executor_slots(executor, horizon)
     diff = 0.0
     for batch in (1, 2):
-        eager = chunk_executor(chunk, settings.horizon, settings.replan_every, settings.ensemble)
-        chunks = torch.zeros(batch, settings.slots, settings.horizon, n)
-        ages = torch.full((batch, settings.slots), -1, dtype=torch.long)
+        eager = chunk_executor(chunk, horizon, executor)
+        chunks = torch.zeros(batch, slots, horizon, n)
+        ages = torch.full((batch, slots), -1, dtype=torch.long)
         torch.manual_seed(seed)
         state = torch.get_rng_state()
         with torch.no_grad():
-            for obs, is_init in executor_inputs(specs, settings.horizon + 4, seed + 1, batch):
+            for obs, is_init in executor_inputs(specs, horizon + 4, seed + 1, batch):
                 td = TensorDict(dict(zip(specs, obs, strict=True)), batch_size=[batch])
                 td.set(keys.IS_INIT, is_init.unsqueeze(-1))
                 torch.set_rng_state(state)
@@ -205,19 +209,21 @@ def check_equal(method, exported, specs: dict[str, ObsSpec], seed: int = 0, tol:
 
 
 def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None = None,
-                   example: Sequence[torch.Tensor] | None = None, settings: ExecutorSettings | None = None,
+                   example: Sequence[torch.Tensor] | None = None, executor: ExecutorConfig | None = None,
                    bounds: dict | None = None) -> Path:
     """Export the method's chunk policy (``global_rng_policy``) and its whole executor to ``out_dir``
     (``policy.pt2``, ``executor.pt2`` + ``policy.json``).
 
-    ``settings``: the executor (default: the one the method was trained for, ``executor_settings``); ``bounds``
-    (``{"low", "high"}``): the action box the executor clips chunks to (None: unbounded).
+    ``executor``: how the chunks are executed (default ``ExecutorConfig()``); ``bounds`` (``{"low", "high"}``): the
+    action box the executor clips chunks to (None: unbounded). ``policy.json`` records the executor by its
+    settings' names and the sampling settings the program was traced with (latent-flow methods; None otherwise).
     """
     out = Path(out_dir)
     sm = method.shape_meta
-    settings = settings or executor_settings(sm)
+    executor = executor or ExecutorConfig()
+    sampling = sampling_of(method.config)
     exported, specs = export_chunk_policy(global_rng_policy(method), example)
-    executor = export_executor(executor_program(method, settings, bounds), specs)
+    program = export_executor(executor_program(method, executor, bounds), specs)
     out.mkdir(parents=True, exist_ok=True)
     spec = {
         "format": EXPORT_FORMAT,
@@ -227,20 +233,19 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
         "output": {"key": keys.ACTION_CHUNK, "shape": [sm.horizon, sm.action_dim]},
         "action_dim": sm.action_dim,
         "horizon": sm.horizon,
-        "n_action_steps": sm.n_action_steps,
-        "temporal_ensemble": sm.temporal_ensemble,
+        "sampling": None if sampling is None else dataclasses.asdict(sampling),
         "n_obs_steps": sm.n_obs_steps,
         "torch": torch.__version__,
         **(meta or {}),
     }
     spec["max_batch"] = None  # any batch size
-    spec["executor"] = {**settings.as_dict(sm.action_dim), "action_bounds": bounds,
+    spec["executor"] = {**executor_spec(executor, sm.horizon, sm.action_dim), "action_bounds": bounds,
                         "inputs": [i["key"] for i in spec["inputs"]] + ["is_init", "chunks", "ages"],
                         "outputs": ["action", "chunks", "ages"]}
     spec["check_max_abs_diff"] = check_equal(method, exported, specs)
-    spec["executor"]["check_max_abs_diff"] = check_executor_equal(method, executor, specs, settings, bounds)
+    spec["executor"]["check_max_abs_diff"] = check_executor_equal(method, program, specs, executor, bounds)
     torch.export.save(exported, str(out / "policy.pt2"))
-    torch.export.save(executor, str(out / "executor.pt2"))
+    torch.export.save(program, str(out / "executor.pt2"))
     (out / "policy.json").write_text(json.dumps(spec, indent=2, sort_keys=True))
     return out
 
@@ -257,16 +262,22 @@ def checkpoint_action_bounds(meta: dict, task_spec: TaskSpec | None = None) -> d
     return task_spec.action_bounds if task_spec is not None else None
 
 
-def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, *, ensemble: float | bool | None = None,
-                      replan_every: int | None = None, task_spec: TaskSpec | None = None) -> Path:
+def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, *, task_spec: TaskSpec | None = None,
+                      **settings: Any) -> Path:
     """Export a trained checkpoint's chunk policy and the executor it was trained for (method, task and
-    modalities go into ``policy.json``); ``ensemble``/``replan_every`` override the executor as in ``load_policy``.
-    Chunks are clipped to the checkpoint's action box (``checkpoint_action_bounds``)."""
+    modalities go into ``policy.json``); ``settings`` (``replan_interval``, ``temporal_ensemble``) replace the
+    executor's as in ``load_policy``. Chunks are clipped to the checkpoint's action box (``checkpoint_action_bounds``)."""
     from colaflow.io.checkpoint import load_checkpoint
+    from colaflow.io.recorded import executor_of
 
+    executor_given, sampling_given = split_settings(settings)
+    if sampling_given:
+        raise ValueError(f"{'/'.join(sampling_given)}: an export traces the checkpoint's own sampling; only the "
+                         "executor's replan_interval and temporal_ensemble may be replaced")
     method, _, meta = load_checkpoint(checkpoint_dir)
-    settings = executor_settings(method.shape_meta, ensemble=ensemble, replan_every=replan_every)
-    return write_exported(method, out_dir, settings=settings, bounds=checkpoint_action_bounds(meta, task_spec),
+    executor = dataclasses.replace(executor_of(meta), **executor_given)
+    check_inference(executor, horizon=method.shape_meta.horizon)
+    return write_exported(method, out_dir, executor=executor, bounds=checkpoint_action_bounds(meta, task_spec),
                           meta={"method": meta["method"], "task": meta.get("task"),
                                 "modalities": meta.get("modalities", []),
                                 "checkpoint": str(Path(checkpoint_dir).resolve())})

@@ -23,6 +23,7 @@ sweep (``-m``, docs/usage.md, "Sweeps") resumes where it stopped.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -40,7 +41,9 @@ from colaflow.device import place, resolve_device
 from colaflow.errors import ConfigError, RunFolderError, report_user_errors
 from colaflow.eval.config import EvalConfig
 from colaflow.loggers import close_logger, log_scalars, make_logger
+from colaflow.policies.inference_config import ExecutorConfig
 from colaflow.task_spec import TaskSpec, recorded_task_spec
+from colaflow.training.config_schema import check_command_line
 from colaflow.training.resume import check_resume
 from colaflow.training.run_config import validate_run_config
 from colaflow.training.run_folder import MARKER, RunFolderLock
@@ -124,7 +127,7 @@ def make_probe(cfg: DictConfig, modalities, val_windows):
                                modalities=tuple(modalities), n_points=cfg.env.n_points,
                                focus_points=cfg.env.focus_points, focus_radius=cfg.env.focus_radius)
     return CurveProbe(env_fn, [int(c.seed0) + i for i in range(int(c.episodes))], envs.success_mode(cfg.task),
-                      val_windows, int(c.every_steps), float(c.every_s))
+                      val_windows, int(c.every_steps), float(c.every_s), ExecutorConfig(**cfg.executor))
 
 
 def make_augment(cfg: DictConfig, obs_keys, spec: TaskSpec | None = None):
@@ -209,8 +212,7 @@ def _run(cfg: DictConfig, device, eval_cfg: EvalConfig, spec: TaskSpec | None) -
     # the spec the dataset records (collected now: its own), else its simulated task's, else (run_task_spec) its data's
     spec = envs.fill_task_spec(load_demo_meta(root)) or spec
     tr = build_run(run_cfg["method"], root, n_obs_steps=cfg.env.n_obs_steps,
-                   val_fraction=cfg.data.val_fraction, seed=cfg.seed, n_action_steps=cfg.env.n_action_steps,
-                   temporal_ensemble=cfg.env.temporal_ensemble, task_spec=spec)
+                   val_fraction=cfg.data.val_fraction, seed=cfg.seed, task_spec=spec)
     tcfg = train_config(OmegaConf.to_container(cfg.train, resolve=True), cfg.seed)
     place(device, tr.method, tr.train, tr.val)  # nothing moves on the CPU
     ckpt = out / "checkpoint"
@@ -286,4 +288,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    report_user_errors(check_command_line)("colaflow_offline", sys.argv[1:])  # a bad key: one line, exit 2
     main()

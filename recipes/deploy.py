@@ -38,6 +38,7 @@ from colaflow.io.checkpoint import check_compatible, read_meta
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.policies.action_clip import ActionClip, with_action_clip
 from colaflow.policies.executor import ChunkExecutor, chunk_executor
+from colaflow.policies.inference_config import ExecutorConfig
 from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 from colaflow.robot.control import EpisodeRecorder, LoopConfig, RobotError, run_episode
 from colaflow.robot.observation import ObservationBuilder
@@ -110,9 +111,10 @@ def make_policy(cfg: DictConfig, meta: dict, low: np.ndarray | None = None,
         except ValueError:  # a checkpoint that records no box: unbounded (the loop still clips to the robot's)
             low, high = np.full(chunk.program.action_dim, -np.inf), np.full(chunk.program.action_dim, np.inf)
     zero = delta_action_dims(cfg.checkpoint, meta)
-    clip = ActionClip(low, high, count_steps=chunk.program.n_action_steps, zero_dims=zero)
-    return chunk_executor(with_action_clip(module, clip), chunk.program.horizon, chunk.program.n_action_steps,
-                          chunk.program.temporal_ensemble, zero_dims=zero)
+    program = chunk.program
+    clip = ActionClip(low, high, replan_interval=program.replan_interval, zero_dims=zero)
+    executor = ExecutorConfig(program.replan_interval, program.temporal_ensemble)
+    return chunk_executor(with_action_clip(module, clip), program.horizon, executor, zero_dims=zero)
 
 
 def make_robot(cfg: DictConfig, task: str):

@@ -6,7 +6,7 @@
 ``policy.pt2`` maps observation tensors (any batch, ``n_obs_steps`` frames) to the unnormalised
 action chunk, FPS grouping and normalisation included; ``executor.pt2`` is the whole executor the
 checkpoint was trained for (temporal ensemble or one chunk open loop, its state as inputs and
-outputs; ``ensemble=``/``replan_every=`` override it). ``colaflow.deployable`` runs both with torch
+outputs; ``executor.replan_interval=`` / ``executor.temporal_ensemble=`` replace it). ``colaflow.deployable`` runs both with torch
 alone. Before writing, both are checked against the eager policy. See docs/deployment.md.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 import envs
 from colaflow.export import export_checkpoint
@@ -31,7 +31,8 @@ def run(cfg: DictConfig) -> Path:
     task = read_meta(cfg.checkpoint).get("task")
     # a checkpoint older than task specs takes its simulated task's action box (the recipes wire envs in)
     spec = envs.task_spec(task) if task and task in envs.list_tasks() else None
-    export_checkpoint(cfg.checkpoint, out, ensemble=cfg.ensemble, replan_every=cfg.replan_every, task_spec=spec)
+    executor = {k: cfg.executor[k] for k in cfg.executor if not OmegaConf.is_missing(cfg.executor, k)}
+    export_checkpoint(cfg.checkpoint, out, task_spec=spec, **executor)
     print(f"exported {cfg.checkpoint} -> {out / 'policy.pt2'}, {out / 'executor.pt2'} (+ policy.json)")
     return out
 

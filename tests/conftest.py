@@ -75,13 +75,15 @@ TINY_COLAFLOW = {"id": "colaflow_nowrist", "variant_of": "colaflow", "wrist": Fa
 
 def train_tiny(dataset: Path, ckpt: Path, method_cfg: dict = TINY_COLAFLOW, steps: int = 2) -> Path:
     """Train a tiny method for a few steps per stage on a real dataset, built as the main recipe builds
-    its runs (``colaflow.training.setup.build_run``); returns its checkpoint folder."""
+    its runs (``colaflow.training.setup.build_run``), recording the paper's executor (8 actions of each chunk,
+    one chunk open loop); returns its checkpoint folder."""
     from colaflow.training.setup import build_run
     from colaflow.training.trainer import TrainConfig, fit
 
     torch.manual_seed(0)
     run = build_run(method_cfg, dataset, n_obs_steps=2)
-    run_cfg = {"task": TASK, "method": method_cfg, "seed": 0, "env": {"n_obs_steps": 2}}
+    run_cfg = {"task": TASK, "method": method_cfg, "seed": 0, "env": {"n_obs_steps": 2},
+               "executor": {"replan_interval": 8, "temporal_ensemble": None}}  # the paper's executor: 8 of 16, one chunk
     cfg = TrainConfig(steps={s: steps for s in run.method.stages}, batch_size=4, seed=0)
     fit(run.method, run.train, cfg, ckpt, run_cfg, run.meta, progress=False)
     return ckpt

@@ -26,7 +26,8 @@ from colaflow.objectives.diffusion_loss import DiffusionLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.dp import crop_images
-from colaflow.policies.registry import build_method, compose_method_config
+from colaflow.policies.registry import build_method
+from colaflow.training.config_schema import compose_method_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "method"
 SM = ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2)
@@ -112,7 +113,7 @@ def test_baseline_trains_predicts_and_steps_a_real_env(cfg_id, data, env):
     again = method.predict_chunk(obs, torch.Generator().manual_seed(5))
     assert torch.allclose(method.predict_chunk(obs, g), again)  # the generator drives all sampling noise
     # the chunk policy is a TensorDict module; one real env step through the executor
-    policy = ChunkExecutor(method.chunk_policy(), n_steps=SM.horizon, replan_interval=SM.n_action_steps)
+    policy = ChunkExecutor(method.chunk_policy(), n_steps=SM.horizon, replan_interval=8)
     with torch.no_grad():
         rollout = env.rollout(2, policy, break_when_any_done=False)
     assert rollout[keys.ACTION].shape == (2, SM.action_dim)

@@ -58,7 +58,7 @@ def test_deploy_recipe_runs_a_checkpoint_on_the_sim_robot_and_records_a_trainabl
     assert np.all(np.diff(f.get("timestamp")[:12].numpy()) > 0)
     assert list((tmp_path / "logs" / "deploy").glob("events.out.tfevents.*"))
     # the recorded episodes train like collected demonstrations
-    from colaflow.policies.registry import compose_method_config
+    from colaflow.training.config_schema import compose_method_config
     from colaflow.training.setup import build_run
 
     method_cfg = compose_method_config("colaflow_nowrist", ROOT / "recipes/configs")

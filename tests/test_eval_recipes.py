@@ -150,12 +150,11 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     for e in doc["per_episode"]:
         assert e["steps"] == 16 and len(e["chunk_latency_ms"]) == 2  # replans every 8 steps
 
-    def variant(name: str, episodes: int, replan_every: int | None = None, ensemble: float | None = None,
-                **sampling) -> dict:
+    def variant(name: str, episodes: int, **settings) -> dict:
         """The same checkpoint evaluated with one evaluation option, into its own folder."""
         cfg = EvalConfig(episodes=episodes, latency_calls=3, pcd_steps=3, progress=False, plots=False)
         return evaluate_checkpoint(ckpt, cfg, simulator=envs, out_dir=tmp_path / name, env_overrides={"episode_len": 16},
-                                   verbose=False, replan_every=replan_every, ensemble=ensemble, sampling=sampling)
+                                   verbose=False, settings=settings)
 
     # deterministic sampling: labelled apart from its own sampling, the option recorded
     det = variant("noise0", 2, noise_scale=0.0)
@@ -165,27 +164,27 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     euler = variant("euler3", 1, sample_steps=3, sampler="euler")
     assert euler["method"] == "colaflow_nowrist+euler3"
     assert euler["config"]["method"]["sample_steps"] == 3 and euler["config"]["method"]["sampler"] == "euler"
-    # executing 4 actions per chunk: twice the chunk calls, labelled and recorded
-    short = variant("replan4", 1, replan_every=4)
-    assert short["method"] == "colaflow_nowrist+replan4" and short["config"]["env"]["n_action_steps"] == 4
+    # executing 4 actions per chunk: twice the chunk calls, labelled and recorded where the run config holds it
+    short = variant("replan4", 1, replan_interval=4)
+    assert short["method"] == "colaflow_nowrist+replan4" and short["config"]["executor"]["replan_interval"] == 4
     assert len(short["per_episode"][0]["chunk_latency_ms"]) == 4
     # the temporal ensemble, re-planning every step: one chunk call per step, labelled and recorded
-    ens = variant("ens", 1, replan_every=1, ensemble=0.0)
-    assert ens["method"] == "colaflow_nowrist+replan1+ens0" and ens["config"]["env"]["temporal_ensemble"] == 0.0
+    ens = variant("ens", 1, replan_interval=1, temporal_ensemble=0.0)
+    assert ens["method"] == "colaflow_nowrist+replan1+ens0" and ens["config"]["executor"]["temporal_ensemble"] == 0.0
     assert len(ens["per_episode"][0]["chunk_latency_ms"]) == 16
-    # ensemble=False: one chunk open loop (a checkpoint trained with the ensemble runs the paper's executor)
-    off = variant("noens", 1, replan_every=8, ensemble=False)
-    assert off["method"] == "colaflow_nowrist+replan8+noens" and off["config"]["env"]["temporal_ensemble"] is None
+    # temporal_ensemble=None: one chunk open loop (a checkpoint trained with the ensemble runs the paper's executor)
+    off = variant("noens", 1, replan_interval=8, temporal_ensemble=None)
+    assert off["method"] == "colaflow_nowrist+replan8+noens" and off["config"]["executor"]["temporal_ensemble"] is None
     assert len(off["per_episode"][0]["chunk_latency_ms"]) == 2
-    with pytest.raises(ValueError, match="coeff=inf must be a finite number"):
+    with pytest.raises(ValueError, match="temporal_ensemble=inf must be a finite number"):
         evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), simulator=envs, out_dir=tmp_path / "ens_inf",
-                            verbose=False, ensemble=float("inf"))
+                            verbose=False, settings={"temporal_ensemble": float("inf")})
     assert not (tmp_path / "ens_inf").exists()
-    with pytest.raises(ValueError, match="replan_every=17 must be between 1 and the chunk's 16 actions"):
+    with pytest.raises(ValueError, match=r"replan_interval=17 must be an integer in \[1, 16\]"):
         evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), simulator=envs, out_dir=tmp_path / "replan17",
-                            verbose=False, replan_every=17)
+                            verbose=False, settings={"replan_interval": 17})
     assert not (tmp_path / "replan17").exists()
-    with pytest.raises(ValueError, match=r"unknown sampling option\(s\) \['steps'\]"):
+    with pytest.raises(ValueError, match=r"unknown inference setting\(s\) \['steps'\]"):
         evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), simulator=envs, out_dir=tmp_path / "typo",
-                            verbose=False, sampling={"steps": 4})
+                            verbose=False, settings={"steps": 4})
     assert not (tmp_path / "typo").exists()

@@ -61,8 +61,10 @@ def exported(tiny_checkpoint, tmp_path_factory) -> Path:
 def test_exported_policy_equals_eager_on_a_real_observation_in_a_fresh_process(tiny_checkpoint, exported, tmp_path):
     spec = json.loads((exported / "policy.json").read_text())
     assert [i["key"] for i in spec["inputs"]] == [keys.AGENT_POS, keys.POINT_CLOUD]
-    assert spec["horizon"] == 16 and spec["n_action_steps"] == 8 and spec["action_dim"] == 4
-    assert spec["temporal_ensemble"] is None  # trained without: the deployed executor runs one chunk open loop
+    assert spec["horizon"] == 16 and spec["action_dim"] == 4 and spec["version"] == 2
+    # the checkpoint's executor (the paper's: 8 of 16, one chunk open loop) and the sampling the program was traced with
+    assert (spec["executor"]["replan_interval"], spec["executor"]["temporal_ensemble"]) == (8, None)
+    assert spec["sampling"]["sample_steps"] == 1 and spec["sampling"]["noise_scale"] == 1.0
     assert spec["check_max_abs_diff"] == 0.0
     env = envs.make_env(**colaflow.policy_env_kwargs(tiny_checkpoint), seed=3)
     td = env.reset().unsqueeze(0)
@@ -170,7 +172,7 @@ def _rollout_two_envs(policy, checkpoint, steps: int, reset_row1_at: int, seed: 
     return record, torch.stack(actions)
 
 
-@pytest.mark.parametrize("executor", [{}, {"ensemble": 0.0, "replan_every": 1}], ids=["checkpoint", "ensemble"])
+@pytest.mark.parametrize("executor", [{}, {"temporal_ensemble": 0.0, "replan_interval": 1}], ids=["checkpoint", "ensemble"])
 def test_exported_executor_in_a_torch_only_process_acts_like_the_eager_policy(tiny_checkpoint, exported, tmp_path,
                                                                                executor):
     """The whole executor (one chunk open loop, as the tiny checkpoint was trained; the main job's temporal

@@ -152,7 +152,7 @@ def test_action_clip_counts_the_clipped_actions_per_dimension():
 
     from colaflow.policies.action_clip import ActionClip, clip_counts_per_dim
 
-    clip = ActionClip([-1.0] * 4, [1.0] * 4, count_steps=8)
+    clip = ActionClip([-1.0] * 4, [1.0] * 4, replan_interval=8)
     chunk = torch.zeros(2, 16, 4)
     chunk[0, :3, 3] = 1.5  # three executed actions clip the gripper
     chunk[1, 2, 0] = -2.0  # one the first coordinate

@@ -242,17 +242,23 @@ def test_budget_and_probe_on_real_data(tiny_dataset, tmp_path):
 
 
 def test_default_and_paper_configs_compose_to_their_flows():
-    """The main job's default carries the measured flow options; the paper variant keeps the paper's."""
+    """The main job's default carries the measured flow options, which are ``LatentFlowConfig()``'s defaults;
+    the paper variant keeps the paper's (``latent_flow/paper.yaml``)."""
     from conftest import ROOT
 
-    from colaflow.policies.registry import compose_method_config
+    from colaflow.io.recorded import LEGACY_FLOW_DEFAULTS
+    from colaflow.policies.colaflow import ColaFlowConfig
+    from colaflow.training.config_schema import compose_method_config
 
     configs = ROOT / "recipes" / "configs"
     default = compose_method_config("colaflow_nowrist", configs)
+    built = ColaFlowConfig()
+    assert {k: default[k] for k in LEGACY_FLOW_DEFAULTS} == {k: getattr(built, k) for k in LEGACY_FLOW_DEFAULTS}
+    assert default["cond_input"] is True
     paper = compose_method_config("colaflow_nowrist_paper", configs)
     assert (default["objective"], default["normalize_point_cloud"], default["film_zero_init"]) == (
         "flow_matching", True, False)
-    assert (paper["objective"], paper["normalize_point_cloud"], paper["film_zero_init"]) == ("consistency", False, True)
+    assert {k: paper[k] for k in LEGACY_FLOW_DEFAULTS} == LEGACY_FLOW_DEFAULTS  # the paper's design
     assert default["wrist"] is False and paper["wrist"] is False
     assert compose_method_config("vqflow", configs)["objective"] == "flow_matching"  # VQ-Flow: same flow
 
@@ -290,14 +296,14 @@ def test_paper_preset_trains_150_epochs_at_one_learning_rate():
     """``+preset=paper`` replaces the default's step counts and per-stage learning rates: a ``{}`` in the
     preset would merge into them and silently keep the CPU budget (the bug this guards)."""
     from conftest import ROOT
-    from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
+    from colaflow.training.config_schema import compose
     from colaflow.training.trainer import TrainConfig
 
     def train_cfg(overrides):
-        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
-            train = OmegaConf.to_container(compose("colaflow_offline", overrides=overrides).train, resolve=True)
+        train = OmegaConf.to_container(compose("colaflow_offline", overrides, ROOT / "recipes" / "configs").train,
+                                       resolve=True)
         return TrainConfig.from_section(train)
 
     default, paper = train_cfg([]), train_cfg(["+preset=paper"])

@@ -46,7 +46,7 @@ def test_round_trip_keeps_states_actions_clouds_and_images(tiny_dataset, tmp_pat
 
 
 def test_imported_dataset_feeds_the_training_recipe(tiny_dataset, tmp_path):
-    from colaflow.policies.registry import compose_method_config
+    from colaflow.training.config_schema import compose_method_config
     from colaflow.training.setup import build_run
 
     lr = export_lerobot(tiny_dataset, tmp_path / "lerobot", fps=80, lossless=False)

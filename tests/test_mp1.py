@@ -13,7 +13,7 @@ from colaflow import keys
 from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.dispersive_loss import DispersiveLoss, dispersive
 from colaflow.objectives.loss_module import loss_input
-from colaflow.policies.registry import compose_method_config
+from colaflow.training.config_schema import compose_method_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
 TINY_MP1 = {**compose_method_config("mp1", CONFIGS), "down_dims": [16, 32], "diffusion_step_embed_dim": 16}

@@ -79,7 +79,7 @@ def test_the_temporal_ensemble_runs_in_a_torchrl_collector(tiny_checkpoint):
     """The ensembling executor is a drop-in TorchRL policy too: a Collector over a batched env with resets."""
     kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
     env = SerialEnv(2, lambda: envs.make_env(**kwargs, episode_len=10))
-    policy = colaflow.load_policy(tiny_checkpoint, replan_every=1, ensemble=0.01)
+    policy = colaflow.load_policy(tiny_checkpoint, replan_interval=1, temporal_ensemble=0.01)
     collector = Collector(env, policy, frames_per_batch=24, total_frames=24)
     batch = next(iter(collector))
     collector.shutdown()
@@ -99,7 +99,7 @@ def test_sample_steps_reaches_the_flow_sampler(tiny_checkpoint):
 
     policy = colaflow.load_policy(tiny_checkpoint, sample_steps=3)
     samplers = [m for m in policy.chunk_policy.module if isinstance(m, ConsistencyFlowSample)]
-    assert len(samplers) == 1 and samplers[0].steps == 3
+    assert len(samplers) == 1 and samplers[0].sample_steps == 3
 
 
 def reset_observation(checkpoint):
@@ -128,9 +128,9 @@ def test_sampler_reaches_the_flow_and_only_changes_multi_step_chunks(tiny_checkp
     assert torch.equal(chunk(sample_steps=1, sampler="euler"), chunk(sample_steps=1, sampler="consistency"))
     euler, renoise = chunk(sample_steps=3, sampler="euler"), chunk(sample_steps=3, sampler="consistency")
     assert torch.isfinite(euler).all() and not torch.allclose(euler, renoise)
-    with pytest.raises(ValueError, match="sampler must be one of"):
+    with pytest.raises(ValueError, match="sampler='heun' must be one of consistency, euler"):
         colaflow.load_policy(tiny_checkpoint, sampler="heun")
-    with pytest.raises(ValueError, match="sample_steps=0 must be >= 1"):
+    with pytest.raises(ValueError, match=r"sample_steps=0 must be an integer >= 1 \(flow evaluations per chunk\)"):
         colaflow.load_policy(tiny_checkpoint, sample_steps=0)
 
 
@@ -144,7 +144,7 @@ def test_noise_scale_zero_makes_the_chunk_a_function_of_the_observation(tiny_che
     assert not torch.allclose(a, b)  # the paper's sampler: another noise seed, another chunk
     a, b = chunks(noise_scale=0.0)
     assert torch.equal(a, b)
-    with pytest.raises(ValueError, match="noise_scale must be >= 0"):
+    with pytest.raises(ValueError, match="noise_scale=-1.0 must be a number >= 0"):
         colaflow.load_policy(tiny_checkpoint, noise_scale=-1.0)
 
 
@@ -170,46 +170,55 @@ def test_an_env_cropping_its_cloud_otherwise_than_training_is_refused(tiny_check
     same.close()
 
 
-def test_a_checkpoint_executes_the_actions_per_chunk_it_was_trained_with(tiny_dataset, tmp_path):
-    """``env.n_action_steps`` reaches the checkpoint (``build_run``) and the policy replans at that interval;
-    ``replan_every`` overrides it at load time."""
+def test_a_checkpoint_executes_the_chunks_as_its_run_config_said(tiny_dataset, tmp_path):
+    """The run config's ``executor`` section reaches the checkpoint (``meta.json`` and ``config.yaml``) and the
+    loaded policy executes that way; ``load_policy``'s ``replan_interval`` / ``temporal_ensemble`` replace it.
+    Without an executor section a run records ``ExecutorConfig()``, the shipped default."""
+    import json
+
     from conftest import TASK, TINY_COLAFLOW
 
+    from colaflow.io.checkpoint import read_config
+    from colaflow.policies.inference_config import ExecutorConfig
     from colaflow.training.setup import build_run
     from colaflow.training.trainer import TrainConfig, fit
 
-    torch.manual_seed(0)
-    run = build_run(TINY_COLAFLOW, tiny_dataset, n_obs_steps=2, n_action_steps=4)
-    ckpt = tmp_path / "checkpoint"
-    fit(run.method, run.train, TrainConfig(steps={s: 1 for s in run.method.stages}, batch_size=4), ckpt,
-        {"task": TASK, "method": TINY_COLAFLOW, "seed": 0, "env": {"n_obs_steps": 2, "n_action_steps": 4}}, run.meta,
-        progress=False)
+    def train(ckpt, executor=None):
+        torch.manual_seed(0)
+        run = build_run(TINY_COLAFLOW, tiny_dataset, n_obs_steps=2)
+        run_cfg = {"task": TASK, "method": TINY_COLAFLOW, "seed": 0, "env": {"n_obs_steps": 2}}
+        fit(run.method, run.train, TrainConfig(steps={s: 1 for s in run.method.stages}, batch_size=4), ckpt,
+            {**run_cfg, **({"executor": executor} if executor else {})}, run.meta, progress=False)
+        return ckpt
+
+    ckpt = train(tmp_path / "checkpoint", {"replan_interval": 4, "temporal_ensemble": None})
+    assert json.loads((ckpt / "meta.json").read_text())["executor"] == {"replan_interval": 4, "temporal_ensemble": None}
+    assert read_config(ckpt)["executor"] == {"replan_interval": 4, "temporal_ensemble": None}
     assert colaflow.load_policy(ckpt).replan_interval == 4
-    assert colaflow.load_policy(ckpt, replan_every=16).replan_interval == 16
-    ens = colaflow.load_policy(ckpt, replan_every=1, ensemble=0.01)  # ACT's temporal ensemble
-    assert isinstance(ens, TemporalEnsembleExecutor) and ens.replan_interval == 1 and ens.coeff == 0.01
-    assert colaflow.load_policy(ckpt, ensemble=0).replan_interval == 4  # the checkpoint's schedule
-    # a run trained with env.temporal_ensemble records it: the loaded policy ensembles unless told otherwise
-    run = build_run(TINY_COLAFLOW, tiny_dataset, n_obs_steps=2, n_action_steps=1, temporal_ensemble=0.0)
-    ens_ckpt = tmp_path / "ens" / "checkpoint"
-    fit(run.method, run.train, TrainConfig(steps={s: 1 for s in run.method.stages}, batch_size=4), ens_ckpt,
-        {"task": TASK, "method": TINY_COLAFLOW, "seed": 0,
-         "env": {"n_obs_steps": 2, "n_action_steps": 1, "temporal_ensemble": 0.0}}, run.meta, progress=False)
+    assert not isinstance(colaflow.load_policy(ckpt), TemporalEnsembleExecutor)  # one chunk open loop
+    assert colaflow.load_policy(ckpt, replan_interval=16).replan_interval == 16
+    ens = colaflow.load_policy(ckpt, replan_interval=1, temporal_ensemble=0.01)  # ACT's temporal ensemble
+    assert isinstance(ens, TemporalEnsembleExecutor) and ens.replan_interval == 1 and ens.temporal_ensemble == 0.01
+    assert colaflow.load_policy(ckpt, temporal_ensemble=0).replan_interval == 4  # the checkpoint's schedule
+    # without an executor section: the shipped default, the temporal ensemble re-planning every step
+    ens_ckpt = train(tmp_path / "ens" / "checkpoint")
+    assert ExecutorConfig() == ExecutorConfig(replan_interval=1, temporal_ensemble=0.0)
     loaded = colaflow.load_policy(ens_ckpt)
-    assert isinstance(loaded, TemporalEnsembleExecutor) and loaded.replan_interval == 1 and loaded.coeff == 0.0
-    assert colaflow.load_policy(ens_ckpt, ensemble=-0.1).coeff == -0.1
-    paper = colaflow.load_policy(ens_ckpt, replan_every=8, ensemble=False)  # the paper's executor, one chunk
+    assert isinstance(loaded, TemporalEnsembleExecutor) and loaded.replan_interval == 1 and loaded.temporal_ensemble == 0.0
+    assert colaflow.load_policy(ens_ckpt, temporal_ensemble=-0.1).temporal_ensemble == -0.1
+    paper = colaflow.load_policy(ens_ckpt, replan_interval=8, temporal_ensemble=None)  # the paper's executor
     assert not isinstance(paper, TemporalEnsembleExecutor) and paper.replan_interval == 8
-    with pytest.raises(ValueError, match="ensemble=True: give ACT's coefficient"):
-        colaflow.load_policy(ens_ckpt, ensemble=True)
+    with pytest.raises(ValueError, match=r"temporal_ensemble=True must be a finite number \(ACT's weight"):
+        colaflow.load_policy(ens_ckpt, temporal_ensemble=True)
     # coherence continues the executed chunk, which the ensemble does not keep: refused, the medoid is not
     with pytest.raises(ValueError, match="select='coherence' keeps the candidate continuing the chunk"):
         colaflow.load_policy(ens_ckpt, candidates=4)
     assert isinstance(colaflow.load_policy(ens_ckpt, candidates=4, select="mode"), TemporalEnsembleExecutor)
-    assert colaflow.load_policy(ens_ckpt, candidates=4, ensemble=False).replan_interval == 1
-    assert not isinstance(colaflow.load_policy(ckpt), TemporalEnsembleExecutor)  # trained without: one chunk
-    with pytest.raises(ValueError, match="replan_every=0 must be between 1 and the chunk's 16 actions"):
-        colaflow.load_policy(ckpt, replan_every=0)
+    assert colaflow.load_policy(ens_ckpt, candidates=4, temporal_ensemble=None).replan_interval == 1
+    with pytest.raises(ValueError, match=r"replan_interval=0 must be an integer in \[1, 16\]"):
+        colaflow.load_policy(ckpt, replan_interval=0)
+    with pytest.raises(ValueError, match="replan_every is now replan_interval"):
+        colaflow.load_policy(ckpt, replan_every=4)
 
 
 class FixedCandidates(torch.nn.Module):
@@ -308,9 +317,9 @@ def test_candidates_reach_a_rollout_and_each_replan_keeps_the_most_coherent_chun
         torch.testing.assert_close(executed, cand[0, int(s.argmin())].clamp(low, high))
         picks.append(int(s.argmin()))
     assert len(set(picks)) > 1 or picks[0] != 0  # the choice is made, not always the first sample
-    with pytest.raises(ValueError, match="candidates must be a whole number >= 1"):
+    with pytest.raises(ValueError, match=r"candidates=0 must be an integer >= 1 \(chunks sampled per re-plan\)"):
         colaflow.load_policy(tiny_checkpoint, candidates=0)
-    with pytest.raises(ValueError, match="select must be one of"):
+    with pytest.raises(ValueError, match="select='best' must be one of coherence, mode, both"):
         colaflow.load_policy(tiny_checkpoint, candidates=4, select="best")
     medoid = colaflow.load_policy(tiny_checkpoint, candidates=4, select="mode")
     assert next(m for m in medoid.modules() if isinstance(m, ChunkSelect)).mode_weight == 1.0

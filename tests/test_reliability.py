@@ -37,10 +37,9 @@ def main_overrides(out: Path, data: Path, *extra: str) -> list[str]:
 
 
 def main_cfg(out: Path, data: Path, *extra: str):
-    from hydra import compose, initialize_config_dir
+    from colaflow.training.config_schema import compose
 
-    with initialize_config_dir(str(ROOT / "recipes" / "configs"), version_base=None):
-        return compose("colaflow_offline", overrides=main_overrides(out, data, *extra))
+    return compose("colaflow_offline", main_overrides(out, data, *extra), ROOT / "recipes" / "configs")
 
 
 def recipe(script: str, *args: str, cwd: Path = ROOT, env: dict | None = None, **kw) -> subprocess.Popen:

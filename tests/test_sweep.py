@@ -13,7 +13,6 @@ from pathlib import Path
 
 import pytest
 from conftest import load_script
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import envs
@@ -106,8 +105,9 @@ def test_grasp_suite_covers_every_group_and_both_adroit_object_tasks():
 
 
 def _compose(overrides, **kwargs):
-    with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
-        return compose("colaflow_offline", overrides=overrides, **kwargs)
+    from colaflow.training.config_schema import compose
+
+    return compose("colaflow_offline", overrides, CONFIGS, **kwargs)
 
 
 def test_suite_sends_runs_into_the_sweep_folder_and_a_plain_run_stays_where_it_was():

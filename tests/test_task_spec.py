@@ -95,7 +95,7 @@ def test_a_dataset_and_a_checkpoint_from_before_task_specs_get_one_from_their_ta
                                                                                   tmp_path):
     import colaflow
     from colaflow.policies.action_clip import ActionClip
-    from colaflow.policies.registry import compose_method_config
+    from colaflow.training.config_schema import compose_method_config
     from colaflow.training.setup import build_run
 
     old = tmp_path / "old_data"

@@ -33,7 +33,7 @@ def expected(made: list[int], t: int, coeff: float = 0.0) -> tuple[float, float]
 @pytest.mark.parametrize("coeff", [0.0, 0.5, -0.3])
 def test_every_step_replans_and_executes_the_weighted_mean_of_the_chunks_covering_it(coeff):
     pol = CountingChunkPolicy()
-    ex = TemporalEnsembleExecutor(pol, replan_interval=1, coeff=coeff)
+    ex = TemporalEnsembleExecutor(pol, replan_interval=1, temporal_ensemble=coeff)
     assert ex.chunk_policy is pol and ex.replan_interval == 1 and ex.n_steps == 16
     env = state_env()
     r = env.rollout(20, policy=ex)  # unbatched env
@@ -71,7 +71,7 @@ def test_a_reset_forgets_the_rows_chunks_and_other_rows_keep_theirs():
 
 
 def test_bad_options_are_named():
-    with pytest.raises(ValueError, match="replan_interval=17 must be between 1 and the chunk's 16 actions"):
+    with pytest.raises(ValueError, match=r"replan_interval=17 must be an integer in \[1, 16\]"):
         TemporalEnsembleExecutor(CountingChunkPolicy(), replan_interval=17)
-    with pytest.raises(ValueError, match="coeff=nan must be a finite number"):
-        TemporalEnsembleExecutor(CountingChunkPolicy(), coeff=float("nan"))
+    with pytest.raises(ValueError, match="temporal_ensemble=nan must be a finite number"):
+        TemporalEnsembleExecutor(CountingChunkPolicy(), temporal_ensemble=float("nan"))

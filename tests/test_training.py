@@ -206,19 +206,23 @@ def test_recipe_applies_scene_shift_only_where_the_actions_allow_it(capsys):
     with pytest.raises(ConfigError, match=r"env.focus_radius=0 must be a positive number of metres"):
         validate_run_config(root)
     root["env"]["focus_points"], root["env"]["focus_radius"] = 0, 0.1
-    root["env"]["n_action_steps"] = 17
-    with pytest.raises(ConfigError, match=r"env.n_action_steps=17 must be at most the chunk's 16 actions"):
+    root["executor"]["replan_interval"] = 17
+    with pytest.raises(ConfigError, match=r"executor.replan_interval=17 must be an integer in \[1, 16\]"):
         validate_run_config(root)
-    root["env"]["n_action_steps"] = 8
-    root["env"]["temporal_ensemble"] = "act"
-    with pytest.raises(ConfigError, match=r"env.temporal_ensemble='act' must be a finite number \(ACT's coefficient"):
+    root["executor"]["replan_interval"] = 8
+    root["executor"]["temporal_ensemble"] = "act"
+    with pytest.raises(ConfigError, match=r"executor.temporal_ensemble='act' must be a finite number \(ACT's weight"):
         validate_run_config(root)
-    root["env"]["temporal_ensemble"] = 0.01
+    root["executor"]["temporal_ensemble"] = 0.01
     validate_run_config(root)
+    root["env"]["n_action_steps"] = 8  # the old name, added with +env.n_action_steps=8
+    with pytest.raises(ConfigError, match=r"^env.n_action_steps is now executor.replan_interval$"):
+        validate_run_config(root)
+    del root["env"]["n_action_steps"]
     root["method"] = {**root["method"], "candidates": 16}  # coherence needs one chunk executed open loop
     with pytest.raises(ConfigError, match=r"method.select='coherence' keeps the candidate continuing the chunk"):
         validate_run_config(root)
     root["method"]["select"] = "mode"
     validate_run_config(root)
-    root["method"]["select"], root["env"]["temporal_ensemble"] = "both", None
+    root["method"]["select"], root["executor"]["temporal_ensemble"] = "both", None
     validate_run_config(root)

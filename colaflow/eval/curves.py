@@ -23,6 +23,7 @@ from colaflow.data.windows import WindowIndex
 from colaflow.eval.runner import EpisodeRunner, latency_target
 from colaflow.policies.base import PolicyMethod
 from colaflow.policies.executor import chunk_executor
+from colaflow.policies.inference_config import ExecutorConfig
 
 
 @dataclass
@@ -35,6 +36,7 @@ class CurveProbe:
         success_mode: ``"any"`` or ``"final"`` (the task's rule).
         val_windows: held-out windows for the chunk MSE (None: no MSE).
         every_steps / every_s: probe period in optimiser steps / training seconds (0: off).
+        executor: how the probe executes the chunks (the run's ``executor`` settings).
     """
 
     env_fn: Callable[[], EnvBase]
@@ -43,6 +45,7 @@ class CurveProbe:
     val_windows: WindowIndex | None = None
     every_steps: int = 0
     every_s: float = 0.0
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     points: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -77,8 +80,7 @@ class CurveProbe:
                     for b in self.val_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
             for k in vals[0]:
                 point[f"val_{k}"] = float(np.mean([v[k] for v in vals]))
-        sm = method.shape_meta
-        policy = chunk_executor(method.chunk_policy(seed=0), sm.horizon, sm.n_action_steps, sm.temporal_ensemble)
+        policy = chunk_executor(method.chunk_policy(seed=0), method.shape_meta.horizon, self.executor)
         if self._runner is None:
             self._runner = EpisodeRunner(self.env_fn, policy, success_mode=self.success_mode)
         else:

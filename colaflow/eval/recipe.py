@@ -20,6 +20,7 @@ from colaflow.eval.plots import plot_actions, plot_smoothness_hist
 from colaflow.eval.results import build_results, summary_line, summary_table, write_results
 from colaflow.eval.runner import EvalResult, evaluate
 from colaflow.eval.video import write_video
+from colaflow.policies.inference_config import split_settings
 from colaflow.task_spec import TaskSpec, TaskSpecError, recorded_task_spec
 
 
@@ -34,27 +35,11 @@ class Simulator(Protocol):
     def task_spec(self, task: str) -> TaskSpec: ...
 
 
-SAMPLING_OPTIONS = ("noise_scale", "sample_steps", "sampler", "candidates", "select")
-"""The latent-flow sampling options an evaluation may replace: ``load_policy``'s keywords of the same names,
-the method-config fields they set."""
-
-
-def sampling_options(sampling: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The options of ``sampling`` that are set (not None); an unknown name raises ``ValueError``."""
-    given = {k: v for k, v in (sampling or {}).items() if v is not None}
-    unknown = sorted(set(given) - set(SAMPLING_OPTIONS))
-    if unknown:
-        raise ValueError(f"unknown sampling option(s) {unknown}: an evaluation may replace {SAMPLING_OPTIONS}")
-    return given
-
-
-def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None, replan_every: int | None = None,
-                       sampling: Mapping[str, Any] | None = None, ensemble: float | bool | None = None,
-                       task_spec: TaskSpec | None = None) -> Any:
+def _checkpoint_policy(checkpoint: str, env: Any, device: str | None = None,
+                       settings: Mapping[str, Any] | None = None, task_spec: TaskSpec | None = None) -> Any:
     from colaflow.api import load_policy
 
-    return load_policy(checkpoint, env=env, device=device, replan_every=replan_every, ensemble=ensemble,
-                       task_spec=task_spec, **(sampling or {}))
+    return load_policy(checkpoint, env=env, device=device, task_spec=task_spec, **dict(settings or {}))
 
 
 def checkpoint_task_spec(meta: Mapping[str, Any], simulator: Simulator, task: str | None = None) -> TaskSpec:
@@ -189,26 +174,24 @@ def evaluate_checkpoint(
     env_overrides: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
     device: str | None = None,
-    replan_every: int | None = None,
-    sampling: Mapping[str, Any] | None = None,
-    ensemble: float | bool | None = None,
+    settings: Mapping[str, Any] | None = None,
     allow_task_mismatch: bool = False,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint folder on its own task with ``eval_config``, in ``simulator``'s envs
-    (``checkpoint_task_spec``); results go to ``out_dir`` (default: ``eval/`` beside the checkpoint). The policy computes on ``device``
-    (auto, cpu, cuda; default CPU) in every worker. ``replan_every`` replaces the checkpoint's
-    ``n_action_steps`` (recorded as the results' ``config.env.n_action_steps``, the method labelled
-    ``<method>+replan<n>``). ``ensemble`` executes the temporal ensemble of the chunks with that coefficient
-    (``load_policy``; recorded as ``config.env.temporal_ensemble``, labelled ``+ens<coeff>``); ``False`` one chunk open
-    loop for a checkpoint trained with the ensemble (recorded as ``null``, labelled ``+noens``). ``sampling`` replaces a latent-flow checkpoint's sampling options
-    (``SAMPLING_OPTIONS``, ``load_policy``'s keywords), recorded in the results' ``config.method`` and named in
-    the method's label, so a report keeps each variant apart from the checkpoint's own sampling: ``noise_scale``
-    ``+noise<scale>``; ``sample_steps`` / ``sampler`` ``+euler10`` (``+steps10`` without a sampler, ``+euler``
-    with the checkpoint's steps); ``candidates`` / ``select`` ``+select<n>`` for coherence, ``+select<n><select>``
-    otherwise. ``task`` other than the checkpoint's is refused (``ConfigError`` naming both) unless
-    ``allow_task_mismatch``, which records both tasks in the results (``task_mismatch``). A bad option is
-    a ``ConfigError`` before anything is written."""
+    (``checkpoint_task_spec``); results go to ``out_dir`` (default: ``eval/`` beside the checkpoint). The policy
+    computes on ``device`` (auto, cpu, cuda; default CPU) in every worker.
+
+    ``settings`` replace the checkpoint's inference settings (``load_policy``'s names: ``replan_interval``,
+    ``temporal_ensemble``, ``sample_steps``, ...). Each is recorded in the results' config where the run config
+    holds it (``executor.<name>``, ``method.<name>``) and named in the method's label, so a report keeps each
+    variant apart from the checkpoint's own settings: ``replan_interval`` ``+replan<n>``; ``temporal_ensemble``
+    ``+ens<coefficient>`` (``+noens`` for None, one chunk open loop); ``noise_scale`` ``+noise<scale>``;
+    ``sample_steps`` / ``sampler`` ``+euler10`` (``+steps10`` without a sampler, ``+euler`` with the checkpoint's
+    steps); ``candidates`` / ``select`` ``+select<n>`` for coherence, ``+select<n><select>`` otherwise. ``task``
+    other than the checkpoint's is refused (``ConfigError`` naming both) unless ``allow_task_mismatch``, which
+    records both tasks in the results (``task_mismatch``). A bad option is a ``ConfigError`` before anything is
+    written."""
     from colaflow.api import policy_env_kwargs
     from colaflow.errors import ColaflowError, ConfigError
     from colaflow.io.checkpoint import read_config, read_meta
@@ -230,41 +213,43 @@ def evaluate_checkpoint(
     if train_env.get("episode_len") is not None:  # None: the task's default
         env_kwargs["episode_len"] = int(train_env["episode_len"])
     env_kwargs.update({k: v for k, v in (env_overrides or {}).items() if v is not None})
+    settings = dict(settings or {})
     try:
-        given = sampling_options(sampling)
-        if given or replan_every is not None or ensemble is not None:  # a bad value fails here, once
-            _checkpoint_policy(ckpt, None, replan_every=replan_every, sampling=given, ensemble=ensemble, task_spec=spec)
+        executor, sampling = split_settings(settings)
+        if settings:  # a bad value fails here, once
+            _checkpoint_policy(ckpt, None, settings=settings, task_spec=spec)
     except ValueError as err:
         if isinstance(err, ColaflowError):
             raise
         raise ConfigError(str(err)) from None
-    casts = {"noise_scale": float, "sample_steps": int, "candidates": int}
-    recorded = {k: casts.get(k, str)(v) for k, v in given.items()}
-    if recorded:  # the sampling options the evaluation replaced, as the method config it ran with
+    casts = {"noise_scale": float, "sample_steps": int, "candidates": int, "coherence_decay": float}
+    recorded = {k: casts.get(k, str)(v) for k, v in sampling.items()}
+    if recorded:  # the sampling settings the evaluation replaced, as the method config it ran with
         cfg = {**cfg, "method": {**cfg.get("method", {}), **recorded}}
     label = str(meta["method"]) + ("+noise{:g}".format(recorded["noise_scale"]) if "noise_scale" in recorded else "")
-    executor: dict[str, Any] = {}  # the executor options the evaluation replaced, as the env config it ran with
-    if replan_every is not None:
-        executor["n_action_steps"] = int(replan_every)
-        label += f"+replan{int(replan_every)}"
-    if ensemble is not None:
-        executor["temporal_ensemble"] = None if ensemble is False else float(ensemble)
-        label += "+noens" if ensemble is False else f"+ens{float(ensemble):g}"
-    if executor:
-        cfg = {**cfg, "env": {**(cfg.get("env") or {}), **executor}}
+    if "replan_interval" in executor:
+        executor["replan_interval"] = int(executor["replan_interval"])
+        label += f"+replan{executor['replan_interval']}"
+    if "temporal_ensemble" in executor:
+        ens = executor["temporal_ensemble"]
+        executor["temporal_ensemble"] = None if ens is None else float(ens)
+        label += "+noens" if ens is None else f"+ens{float(ens):g}"
+    if executor:  # the executor settings the evaluation replaced, as the run config it ran with
+        cfg = {**cfg, "executor": {**(cfg.get("executor") or {}), **executor}}
     steps, sampler = recorded.get("sample_steps", ""), recorded.get("sampler")
     if "sample_steps" in recorded or sampler is not None:
         label += f"+{sampler or 'steps'}{steps}"
     select = recorded.get("select")
     if "candidates" in recorded or select is not None:
         label += f"+select{recorded.get('candidates', '')}{'' if select in (None, 'coherence') else select}"
+    if "coherence_decay" in recorded:
+        label += "+decay{:g}".format(recorded["coherence_decay"])
     return run_evaluation(
         task=task or ckpt_task,
         spec=spec,
         make_env=simulator.make_env,
         env_kwargs=env_kwargs,
-        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, replan_every=replan_every,
-                                         sampling=given, ensemble=ensemble),
+        policy_factory=functools.partial(_checkpoint_policy, ckpt, device=device, settings=settings),
         method=label,
         seed=cfg.get("seed"),
         checkpoint=ckpt,

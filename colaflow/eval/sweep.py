@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from colaflow.config_tree import flatten, under
 from colaflow.eval.results import load_results
+from colaflow.io.recorded import complete_run_config, upgrade_run_config
 
 IGNORED_KEYS = frozenset(
     {"out", "suite", "sweep", "resources", "skip_finished", "data.overwrite", "train.resume",
@@ -33,12 +34,11 @@ EVAL_KEYS = ("episodes", "seed0", "latency_calls", "video_episodes")
 """Evaluation settings a results file must share with the config (``eval.num_envs`` gives the same
 episodes, ``eval.progress`` only draws a bar)."""
 ADDED_KEYS = {"device": "cpu", "train.amp": False, "train.augment.scene_shift": 0.0, "env.n_points": 512, "env.focus_points": 0,
-              "env.focus_radius": 0.1, "env.n_action_steps": 8,
-              "env.temporal_ensemble": None,
-              "data.action_noise": 0.0, "data.noise_hold": 8}
+              "env.focus_radius": 0.1, "data.action_noise": 0.0, "data.noise_hold": 8}
 """Settings added after results files were first written, with the value that reproduces what runs
 did before the key existed: a results file without the key matches a config holding that value
-(``device=auto`` counts as ``cpu`` where torch sees no GPU)."""
+(``device=auto`` counts as ``cpu`` where torch sees no GPU). The executor and the method options are
+completed by ``colaflow.io.recorded`` (``upgrade_run_config``) before the comparison."""
 
 
 def _current(key: str, value: Any) -> Any:
@@ -82,7 +82,7 @@ def finished_results(out_dir: str | os.PathLike, run_cfg: Mapping[str, Any]) -> 
     if not path.is_file():
         return None
     doc = load_results(path)
-    diffs = config_differences(doc["config"], run_cfg)
+    diffs = config_differences(upgrade_run_config(doc["config"]), complete_run_config(run_cfg))
     if diffs:
         shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
         raise FileExistsError(

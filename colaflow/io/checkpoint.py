@@ -35,8 +35,16 @@ from safetensors.torch import load_file, save_file
 
 from colaflow.data.files import existing_dir, write_dir_atomic
 from colaflow.errors import ColaflowError, StorageError
+from colaflow.io.recorded import (
+    built_method_config,
+    complete_run_config,
+    method_config,
+    retired_settings,
+    shape_meta_of,
+    upgrade_run_config,
+)
 from colaflow.modules.normalizer import MinMaxNormalizer
-from colaflow.policies.base import PolicyMethod, ShapeMeta
+from colaflow.policies.base import PolicyMethod
 from colaflow.policies.registry import build_method, registry_id
 from colaflow.version import __version__
 
@@ -106,17 +114,6 @@ def versions() -> dict[str, str]:
     }
 
 
-def _method_cfg(cfg: dict[str, Any]) -> dict[str, Any]:
-    """The run config's method section; configs written before ``variant_of`` named the class ``name``."""
-    method = dict(cfg["method"])
-    if "name" in method:
-        name = method.pop("name")
-        method.setdefault("id", name)
-        if method["id"] != name:
-            method.setdefault("variant_of", name)
-    return method
-
-
 def save_checkpoint(
     path: str | Path,
     method: PolicyMethod,
@@ -127,13 +124,16 @@ def save_checkpoint(
 ) -> Path:
     """Write a checkpoint folder atomically. ``weights`` defaults to ``method.state_dict()``.
 
+    ``config.yaml`` records ``cfg`` with the method section as built (every option of ``method.config``) and the
+    executor (``cfg["executor"]``, default ``ExecutorConfig()``), which ``meta.json`` records too.
     ``extra(tmp)`` may write more files into the folder before it is swapped in (the trainer's
     resume state).
     """
     weights = tensors(weights if weights is not None else method.state_dict())
     names = method.statistics_names()
     stats = {k: v for k, v in weights.items() if k in names or k.startswith(tuple(f"{n}." for n in names))}
-    method_cfg = _method_cfg(cfg)
+    cfg = complete_run_config({**cfg, "method": built_method_config(method_config(cfg["method"]), method.config)})
+    method_cfg = cfg["method"]
     full_meta = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -141,6 +141,7 @@ def save_checkpoint(
         "method_name": registry_id(method_cfg),
         "task": cfg.get("task"),
         "shape_meta": asdict(method.shape_meta),
+        "executor": dict(cfg["executor"]),
         "normalizer_keys": list(method.normalizer.keys),
         "versions": versions(),
         **meta,
@@ -244,7 +245,8 @@ def check_resolvers(raw: Any, file: Path, where: str = "") -> None:
 
 
 def read_config(path: str | Path) -> dict[str, Any]:
-    """The run config a checkpoint was trained with, as a plain dict with every interpolation resolved.
+    """The run config a checkpoint was trained with, as a plain dict with every interpolation resolved, in
+    today's names (``colaflow.io.recorded.upgrade_run_config``).
 
     A file edited by hand may hold ``${...}`` interpolations; references to its own keys (``${seed}``)
     and ``SAFE_RESOLVERS`` are resolved here, once, so no caller sees or stores an unresolved value.
@@ -265,7 +267,7 @@ def read_config(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{file} cannot be read or resolved ({err}); fix the edited value or {DAMAGED}") from err
     if not isinstance(resolved, dict):
         raise CheckpointError(f"{file} does not hold a mapping; {DAMAGED}")
-    return _decode_interpolated(node, resolved)
+    return upgrade_run_config(_decode_interpolated(node, resolved))
 
 
 def check_compatible(meta: dict[str, Any], *, method: str | None = None, task: str | None = None,
@@ -293,9 +295,14 @@ def load_checkpoint(path: str | Path) -> tuple[PolicyMethod, dict[str, Any], dic
     cfg = read_config(path)
     file = path / "model.safetensors"
     weights = _load_file(file)
+    retired = retired_settings(cfg["method"])
+    if retired:
+        raise CheckpointError(f"{path} was trained with method option(s) {retired}, retired since (they lost; "
+                              "docs/findings.md): this version cannot build that model; load it with the colaflow "
+                              f"version that trained it ({meta.get('versions', {}).get('colaflow', 'see meta.json')})")
     try:
         normalizer = MinMaxNormalizer.from_state_dict(weights, meta["normalizer_keys"])
-        method = build_method(_method_cfg(cfg), ShapeMeta(**meta["shape_meta"]), normalizer)
+        method = build_method(cfg["method"], shape_meta_of(meta), normalizer)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(
             f"{path} describes a method that cannot be built from {file.name} ({err}); check meta.json and "

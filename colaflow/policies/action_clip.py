@@ -42,10 +42,10 @@ class ActionClip(TensorDictModuleBase):
 
     Args:
         low, high: bounds of one action ``[A]`` (``-inf``/``inf`` where unbounded).
-        key: the chunk key (``action_chunk``); the plain action key ``[..., A]`` works with ``count_steps=None``
+        key: the chunk key (``action_chunk``); the plain action key ``[..., A]`` works with ``replan_interval=None``
             (each action a chunk of one).
-        count_steps: count only the first ``count_steps`` actions of each chunk (the executed ones,
-            e.g. 8 of 16); ``None`` counts every action.
+        replan_interval: count only the first ``replan_interval`` actions of each chunk (the ones executed before
+            the next chunk is predicted, ``ExecutorConfig``); ``None`` counts every action.
         zero_dims: action dimensions that are velocity/delta commands (``hold_actions``).
         init_key: the episode-start flag (``is_init``): a row that starts an episode forgets its last action.
 
@@ -54,12 +54,12 @@ class ActionClip(TensorDictModuleBase):
     coordinate. ``held`` counts chunks (rows) that held a non-finite value: each is replaced whole by the
     hold chunk of ``hold_actions`` (clamped into the box), every one of its actions the same hold action,
     since no entry of a chunk whose prediction diverged can be trusted. The hold uses the row's last
-    executed action (entry ``count_steps - 1`` of its previous chunk, the first entry without
-    ``count_steps``). ``reset_counts()`` restarts the counts (the evaluation does so at every episode).
+    executed action (entry ``replan_interval - 1`` of its previous chunk, the first entry without
+    ``replan_interval``). ``reset_counts()`` restarts the counts (the evaluation does so at every episode).
     """
 
     def __init__(self, low: Sequence[float] | torch.Tensor, high: Sequence[float] | torch.Tensor, *,
-                 key: str = keys.ACTION_CHUNK, count_steps: int | None = None, zero_dims: Sequence[int] = (),
+                 key: str = keys.ACTION_CHUNK, replan_interval: int | None = None, zero_dims: Sequence[int] = (),
                  init_key: str = keys.IS_INIT):
         super().__init__()
         low_t = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
@@ -69,7 +69,7 @@ class ActionClip(TensorDictModuleBase):
         self.register_buffer("low", low_t, persistent=False)
         self.register_buffer("high", high_t, persistent=False)
         self.in_keys, self.out_keys = [key], [key]
-        self.count_steps = count_steps
+        self.replan_interval = replan_interval
         self.zero_dims = tuple(int(d) for d in zero_dims)
         self.init_key = init_key
         self.clipped = 0
@@ -123,8 +123,8 @@ class ActionClip(TensorDictModuleBase):
         low, high = self.low.to(x), self.high.to(x)
         bad = ~torch.isfinite(x)  # [..., T, A]
         per_dim = (x < low) | (x > high) | bad  # [..., T, A]: the coordinate needs clipping
-        if self.count_steps is not None:
-            per_dim = per_dim[..., : self.count_steps, :]
+        if self.replan_interval is not None:
+            per_dim = per_dim[..., : self.replan_interval, :]
         outside = per_dim.any(-1)  # [..., T]: the action needs clipping
         self.clipped += int(outside.sum())
         self.counted += outside.numel()
@@ -136,7 +136,7 @@ class ActionClip(TensorDictModuleBase):
             hold = hold_actions(self._last_actions(td, x[..., 0, :]), x[..., 0, :], self.zero_dims)
             hold = torch.maximum(torch.minimum(hold, high), low).unsqueeze(-2).expand_as(out)
             out = torch.where(rows[..., None, None], hold, out)
-        self._last = out[..., min(self.count_steps or 1, out.shape[-2]) - 1, :].detach().clone()
+        self._last = out[..., min(self.replan_interval or 1, out.shape[-2]) - 1, :].detach().clone()
         td.set(key, out.squeeze(-2) if plain else out)
         return td
 

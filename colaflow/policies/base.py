@@ -3,7 +3,7 @@
 A method is an ``nn.Module`` built from one config dataclass (``config_class``, via
 ``from_config``); it owns its normaliser and its networks, trains in the named ``stages`` (each
 trains ``stage_parameters(stage)``, after ``begin_stage`` froze what the stage keeps fixed), reports
-held-out ``validation_metrics`` and exposes a chunk policy (``chunk_policy(seed, steps)``): a
+held-out ``validation_metrics`` and exposes a chunk policy (``chunk_policy(seed, sample_steps)``): a
 TensorDict module mapping raw observations (a leading ``n_obs_steps`` time dim on each observation
 key) to an unnormalised ``action_chunk``. The trainer, the checkpoint format, the executor and the
 evaluation runner only see this contract, so swapping a method is a config change
@@ -39,9 +39,7 @@ class ShapeMeta:
     wrist_size: int = 84
     pixels_size: int = 84
     n_obs_steps: int = 2
-    horizon: int = 16  # predicted chunk length
-    n_action_steps: int = 8  # executed before replanning
-    temporal_ensemble: float | None = None  # ACT's coefficient: execute the mean of the covering chunks (None: one chunk)
+    horizon: int = 16  # predicted chunk length (how the chunks are executed: ExecutorConfig)
     hand_xyz: int | None = None  # start of the end effector's world xyz in agent_pos (None: joint angles, Adroit)
     gripper_dims: tuple[int, ...] = ()  # action dims that command a gripper (dataset meta; (): none, e.g. Adroit)
 
@@ -150,10 +148,10 @@ class PolicyMethod(nn.Module):
         return {}
 
     # --- inference ------------------------------------------------------------------------
-    def chunk_policy(self, seed: int | None = None, steps: int | None = None) -> TensorDictModuleBase:
+    def chunk_policy(self, seed: int | None = None, sample_steps: int | None = None) -> TensorDictModuleBase:
         """Raw observations -> ``action_chunk`` as a TensorDict module sharing this method's networks.
 
-        ``seed`` seeds the base noise (``None``: the method's default); ``steps`` is the sampler's
+        ``seed`` seeds the base noise (``None``: the method's default); ``sample_steps`` is the sampler's
         number of network evaluations, for methods that have that option (others raise ``ValueError``).
         """
         raise NotImplementedError

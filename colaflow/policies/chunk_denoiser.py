@@ -127,11 +127,11 @@ class ChunkDenoiser(PolicyMethod):
     def normalized_chunk(self, batch: TensorDictBase) -> Tensor:
         return self.normalizer.normalize(keys.ACTION, batch.get(keys.ACTION_CHUNK).float())
 
-    def chunk_policy(self, seed: int | None = None, steps: int | None = None) -> TensorDictSequential:
+    def chunk_policy(self, seed: int | None = None, sample_steps: int | None = None) -> TensorDictSequential:
         """Raw observations -> ``action_chunk`` as ``ObservationCheck -> ChunkSample`` (shares this method's
         networks). ``seed`` seeds the base noise sequence (``None``: torch's global RNG). The sampler's
-        step count is part of the config (``num_inference_steps``), so ``steps`` must stay ``None``."""
-        if steps is not None:
+        step count is part of the config (``num_inference_steps``), so ``sample_steps`` must stay ``None``."""
+        if sample_steps is not None:
             raise ValueError(
                 f"method {self.id!r} has no sample_steps option (its sampler's step count is part of "
                 "its config); leave sample_steps unset"

@@ -119,8 +119,3 @@ class ChunkSelect(TensorDictModuleBase):
         td.set(keys.ACTION_CHUNK_NORM, chunks[rows, pick].reshape(*lead, *chunks.shape[2:]))
         return td
 
-
-def reads_executed_chunk(candidates: int | None, select: str | None) -> bool:
-    """Whether keeping one of ``candidates`` chunks by ``select`` (default ``coherence``) scores them against the chunk
-    being executed, which only an executor that runs one chunk open loop keeps (the temporal ensemble keeps none)."""
-    return int(candidates or 1) > 1 and ChunkSelect.SELECTS.get(select or "coherence", (0.0, 0.0))[0] > 0

@@ -44,7 +44,7 @@ class ColaFlowConfig(LatentFlowConfig):
         """Raise ``ValueError`` naming the first out-of-range value and why it is wrong."""
         positive = ("n_segments", "latent_dim", "enc_embed_dim", "enc_hidden_dim", "dec_hidden_dim", "dec_layers",
                     "wrist_feature_dim", "n_groups", "group_size", "local_dim", "center_dim", "pcd_channels",
-                    "pcd_blocks", "vel_hidden_dim", "vel_blocks", "time_dim", "sample_steps")
+                    "pcd_blocks", "vel_hidden_dim", "vel_blocks", "time_dim")
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"colaflow: {name} must be >= 1, got {getattr(self, name)}")
@@ -53,8 +53,6 @@ class ColaFlowConfig(LatentFlowConfig):
                 f"colaflow: n_segments={self.n_segments} must divide the chunk horizon {shape_meta.horizon} "
                 "(each latent code decodes c = horizon / K steps)"
             )
-        if not 1 <= shape_meta.n_action_steps <= shape_meta.horizon:
-            raise ValueError(f"colaflow: n_action_steps must be in [1, horizon={shape_meta.horizon}]")
         for name in ("beta", "smooth_weight", "alpha"):
             if getattr(self, name) < 0:
                 raise ValueError(f"colaflow: {name} is a loss weight and must be >= 0, got {getattr(self, name)}")

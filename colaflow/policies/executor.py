@@ -1,7 +1,7 @@
 """Receding-horizon chunk execution (docs/architecture.md "Pipeline"; docs/architecture.md "Choices") on top of TorchRL's ``MultiStepActorWrapper``.
 
 The chunk policy predicts ``action_chunk`` [.., 16, A]; the executor writes ``action`` one step at a
-time, re-querying the policy every ``replan_interval`` (8) steps and at every reset (the
+time, re-querying the policy every ``replan_interval`` steps (``ExecutorConfig``) and at every reset (the
 ``is_init`` flag written by ``InitTracker``). The chunk and a step counter are cached in the rollout
 TensorDict by the wrapper.
 
@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from colaflow import keys
+from colaflow.policies.inference_config import ExecutorConfig, check_inference
 from colaflow.policies.stepwise import step_batched
 from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 
@@ -74,12 +75,14 @@ class ChunkExecutor(TensorDictModuleBase):
         return out
 
 
-def chunk_executor(chunk_policy: TensorDictModuleBase, horizon: int, replan_every: int,
-                   ensemble: float | None = None, zero_dims: tuple[int, ...] = ()) -> ChunkExecutor | TemporalEnsembleExecutor:
-    """The executor of a chunk policy: ``ChunkExecutor`` (``replan_every`` actions of each chunk open loop), or with
-    ``ensemble`` (ACT's coefficient) ``TemporalEnsembleExecutor`` re-planning every ``replan_every`` steps (its
-    hold after a non-finite chunk keeps ``zero_dims`` at 0, ``hold_actions``)."""
-    if ensemble is None:
-        return ChunkExecutor(chunk_policy, n_steps=horizon, replan_interval=replan_every)
-    return TemporalEnsembleExecutor(chunk_policy, n_steps=horizon, replan_interval=replan_every, coeff=float(ensemble),
-                                    zero_dims=zero_dims)
+def chunk_executor(chunk_policy: TensorDictModuleBase, horizon: int, executor: ExecutorConfig,
+                   zero_dims: tuple[int, ...] = ()) -> ChunkExecutor | TemporalEnsembleExecutor:
+    """The executor ``executor`` describes: ``ChunkExecutor`` (``replan_interval`` actions of each chunk open loop),
+    or with ``temporal_ensemble`` (ACT's coefficient) ``TemporalEnsembleExecutor`` re-planning every
+    ``replan_interval`` steps (its hold after a non-finite chunk keeps ``zero_dims`` at 0, ``hold_actions``).
+    Out-of-range settings raise ``ValueError`` (``check_inference``)."""
+    check_inference(executor, horizon=horizon)
+    if executor.temporal_ensemble is None:
+        return ChunkExecutor(chunk_policy, n_steps=horizon, replan_interval=int(executor.replan_interval))
+    return TemporalEnsembleExecutor(chunk_policy, n_steps=horizon, replan_interval=int(executor.replan_interval),
+                                    temporal_ensemble=float(executor.temporal_ensemble), zero_dims=zero_dims)

@@ -31,6 +31,7 @@ from colaflow.objectives.dispersive_loss import DispersiveLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta, check_positive
 from colaflow.policies.chunk_select import ChunkSelect
+from colaflow.policies.inference_config import SAMPLING_SETTINGS, SamplingConfig, check_settings
 from colaflow.policies.stages import (
     Beside,
     ConsistencyFlowSample,
@@ -49,9 +50,10 @@ VELOCITY_NETS = ("tokens", "unet")
 
 
 @dataclass
-class LatentFlowConfig:
-    """Options shared by the latent-flow methods: latent shape, decoder, wrist, conditioning and flow
-    (paper values where it gives them, ours otherwise; docs/methods.md)."""
+class LatentFlowConfig(SamplingConfig):
+    """Options shared by the latent-flow methods: latent shape, decoder, wrist, conditioning, flow and sampling
+    (``SamplingConfig``'s fields). The defaults are the shipped default method's; four of them depart from the
+    paper's design, which ``latent_flow/paper.yaml`` restores (docs/findings.md, "Flow defaults")."""
 
     n_segments: int = 4  # K; segment length c = horizon / K (paper: 16 = 4 x 4)
     latent_dim: int = 16  # Dz per segment (ours)
@@ -72,7 +74,11 @@ class LatentFlowConfig:
     center_dim: int = 64
     pcd_channels: int = 64
     pcd_blocks: int = 1
-    # velocity network and consistency flow
+    normalize_point_cloud: bool = True  # map the cloud to [-1, 1] per axis (dataset bounds), as DP3 does (paper: metres)
+    local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
+    hand_relative_centers: bool = False  # centers also as offsets from the hand (tasks whose agent_pos has it)
+    local_frames: str = "all"  # frames the local branch encodes: all | last (about half the encoder's compute)
+    # velocity network and flow
     velocity_net: str = "tokens"  # tokens (residual token-conv + two-stage FiLM, ours) | unet (DP's UNet, one FiLM)
     vel_hidden_dim: int = 256  # tokens: width
     vel_blocks: int = 3  # tokens: residual blocks
@@ -80,19 +86,16 @@ class LatentFlowConfig:
     vel_kernel: int = 3  # unet: temporal kernel over the tokens
     time_dim: int = 64
     film_hidden: int | None = None
+    film_zero_init: bool = False  # FiLM heads start at zero, not as the identity (paper: not stated)
+    cond_input: bool = True  # also project the conditions into the velocity net's token inputs (paper: no)
+    objective: str = "flow_matching"  # flow_matching | consistency (paper) | consistency_2seg | consistency_fm | meanflow
+    fm_weight: float = 1.0  # flow-matching term of consistency_fm
     delta: float = 0.01
     alpha: float = 1e-5
-    sample_steps: int = 1
-    noise_scale: float = 1.0  # base noise N(0, noise_scale^2 I) at inference; 0: the noise's mean (deterministic)
-    candidates: int = 1  # chunks sampled per re-plan; > 1: keep one of them (ChunkSelect; 1: the paper)
-    select: str = "coherence"  # which: coherence (continues the executed chunk) | mode (the medoid) | both
-    coherence_decay: float = 0.9  # ChunkSelect's weight ratio of consecutive overlapping steps (ours)
     latent_min_std: float = 1e-3  # floor of the fitted latent std
-    seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
-    # switches measured in docs/findings.md; these defaults are the paper's design,
-    # the method yaml files set the measured defaults (docs/architecture.md, "Flow defaults")
-    objective: str = "consistency"  # consistency (paper) | consistency_2seg | flow_matching | consistency_fm | meanflow
-    fm_weight: float = 1.0  # flow-matching term of consistency_fm
+    latent_scale: str = "per_dim"  # flow targets: per_dim (unit variance per dim) | global (one std)
+    tau_dist: str = "uniform"  # training times: uniform (paper) | beta (pi0's, denser at the noise end)
+    noise_draws: int = 1  # (x0, tau) draws per target and condition (MAR's diffusion batch multiplier)
     # meanflow (Geng et al. 2025; colaflow/modules/mean_flow.py), the paper's values
     meanflow_fm_fraction: float = 0.75  # share of (tau, s) pairs with s = tau (plain flow matching), in [0, 1]
     meanflow_power: float = 1.0  # p of the adaptive loss weight 1 / (||err||^2 + c)^p, >= 0 (0: plain MSE)
@@ -102,20 +105,11 @@ class LatentFlowConfig:
     # MP1's dispersive loss on the flow's point-cloud condition embeddings (local, center); 0: off
     dispersive_weight: float = 0.0  # lambda, >= 0
     dispersive_temperature: float = 0.5  # tau, > 0
-    sampler: str = "consistency"  # how sample_steps > 1 are taken: euler | consistency
-    normalize_point_cloud: bool = False  # map the cloud to [-1, 1] per axis (dataset bounds), as DP3 does
-    film_zero_init: bool = True  # FiLM heads start as the identity
-    cond_input: bool = False  # also project the conditions into the velocity net's token inputs
-    local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
-    hand_relative_centers: bool = False  # centers also as offsets from the hand (tasks whose agent_pos has it)
-    local_frames: str = "all"  # frames the local branch encodes: all | last (about half the encoder's compute)
-    latent_scale: str = "per_dim"  # flow targets: per_dim (unit variance per dim) | global (one std)
-    tau_dist: str = "uniform"  # training times: uniform (paper) | beta (pi0's, denser at the noise end)
-    noise_draws: int = 1  # (x0, tau) draws per target and condition (MAR's diffusion batch multiplier)
     # gripper switches of the action autoencoder (docs/methods.md); the gripper's action dims come from the
     # dataset (ShapeMeta.gripper_dims); where it names none (Adroit) both are a no-op
     gripper_weight: float = 1.0  # >= 0: weight of each gripper entry's reconstruction error (1: as an arm entry)
     gripper_head: bool = False  # decode the gripper by a binary head (BCE, weighted by gripper_weight), emit -1 / +1
+    seed: int | None = None  # noise seed of the chunk policy (None: global RNG)
 
     def mean_flow(self) -> MeanFlowObjective:
         """MeanFlow's settings (``meanflow_*``), checked."""
@@ -123,7 +117,8 @@ class LatentFlowConfig:
                                  self.meanflow_time_mu, self.meanflow_time_sigma)
 
     def validate_flow(self, name: str) -> None:
-        """Raise ``ValueError`` for an unknown objective, sampler or latent scale (``name``: the method)."""
+        """Raise ``ValueError`` for an unknown objective, sampler or latent scale, or a sampling setting out of
+        range (``check_settings``; ``name``: the method)."""
         if self.objective not in ConsistencyFlow.OBJECTIVES:
             raise ValueError(f"{name}: objective must be one of {ConsistencyFlow.OBJECTIVES}, got {self.objective!r}")
         try:
@@ -134,21 +129,11 @@ class LatentFlowConfig:
             raise ValueError(f"{name}: dispersive_weight must be >= 0 (0: off), got {self.dispersive_weight}")
         if not self.dispersive_temperature > 0:
             raise ValueError(f"{name}: dispersive_temperature must be > 0, got {self.dispersive_temperature}")
-        if self.sampler not in ConsistencyFlow.SAMPLERS:
-            raise ValueError(f"{name}: sampler must be one of {ConsistencyFlow.SAMPLERS}, got {self.sampler!r}")
-        if not self.noise_scale >= 0:
-            raise ValueError(f"{name}: noise_scale must be >= 0 (it scales the base noise), got {self.noise_scale}")
+        check_settings({k: getattr(self, k) for k in SAMPLING_SETTINGS}, prefix=f"{name}: ")
         if self.tau_dist not in ConsistencyFlow.TAU_DISTS:
             raise ValueError(f"{name}: tau_dist must be one of {ConsistencyFlow.TAU_DISTS}, got {self.tau_dist!r}")
         if int(self.noise_draws) != self.noise_draws or self.noise_draws < 1:
             raise ValueError(f"{name}: noise_draws must be a whole number >= 1, got {self.noise_draws}")
-        if int(self.candidates) != self.candidates or self.candidates < 1:
-            raise ValueError(f"{name}: candidates must be a whole number >= 1 (chunks sampled per re-plan), "
-                             f"got {self.candidates}")
-        if self.select not in ChunkSelect.SELECTS:
-            raise ValueError(f"{name}: select must be one of {tuple(ChunkSelect.SELECTS)}, got {self.select!r}")
-        if not 0.0 < self.coherence_decay <= 1.0:
-            raise ValueError(f"{name}: coherence_decay must lie in (0, 1], got {self.coherence_decay}")
         if self.velocity_net not in VELOCITY_NETS:
             raise ValueError(f"{name}: velocity_net must be one of {VELOCITY_NETS}, got {self.velocity_net!r}")
         check_positive(self, "vel_down_dims", "vel_kernel")
@@ -324,16 +309,17 @@ class LatentFlowMethod(PolicyMethod):
             st.append(WristEncode(self.wrist_encoder))
         return st
 
-    def chunk_policy(self, seed: int | None = None, steps: int | None = None) -> TensorDictSequential:
+    def chunk_policy(self, seed: int | None = None, sample_steps: int | None = None) -> TensorDictSequential:
         """Raw observations -> ``action_chunk`` [..., 16, A] (and ``latent``), as a ``TensorDictSequential``.
 
-        ``seed`` (default ``config.seed``) seeds the base noise; ``steps`` (default ``config.sample_steps``)
+        ``seed`` (default ``config.seed``) seeds the base noise; ``sample_steps`` (default ``config.sample_steps``)
         is the number of flow evaluations. With ``config.candidates > 1`` the sampler and decoder run in a
         ``ChunkSelect`` stage (``config.select``). The stages share this method's networks.
         """
         c = self.config
         sampler = ConsistencyFlowSample(self.flow, self.latent_shape, COND_KEYS, self.standardizer,
-                                        steps=steps or c.sample_steps, seed=c.seed if seed is None else seed,
+                                        sample_steps=sample_steps or c.sample_steps,
+                                        seed=c.seed if seed is None else seed,
                                         noise_scale=c.noise_scale)
         decode = FiLMDecode(self.decoder, keys.WRIST_FEATURE if c.wrist else None)
         generate = [sampler, *self.latent_post_stages(), decode]

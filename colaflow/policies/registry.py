@@ -11,7 +11,6 @@ from __future__ import annotations
 import difflib
 import importlib
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 from colaflow.modules.normalizer import MinMaxNormalizer
@@ -51,14 +50,3 @@ def build_method(cfg: Mapping[str, Any], shape_meta: ShapeMeta, normalizer: MinM
     """Build the method a config names (``cfg`` holds its options and ``id``/``variant_of``)."""
     return method_class(registry_id(cfg)).from_config(cfg, shape_meta, normalizer)
 
-
-def compose_method_config(method_id: str, config_dir: str | Path, primary: str = "colaflow_offline") -> dict:
-    """A method yaml (``<config_dir>/method/<method_id>.yaml``) as the recipes see it, its defaults list
-    (e.g. ``latent_flow/measured.yaml``) composed in by Hydra; for scripts and tests that build methods
-    outside a recipe."""
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    with initialize_config_dir(config_dir=str(Path(config_dir).resolve()), version_base=None):
-        cfg = compose(primary, overrides=[f"method={method_id}"])
-    return OmegaConf.to_container(cfg.method, resolve=True)

@@ -30,6 +30,7 @@ from colaflow.modules.consistency_flow import ConsistencyFlow
 from colaflow.modules.latent_vae import LatentStandardizer
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
+from colaflow.policies.inference_config import check_settings
 
 # ---------------------------------------------------------------------------------------------
 # Observation check
@@ -281,25 +282,22 @@ class ConsistencyFlowSample(TensorDictModuleBase):
     Args:
         flow: the ``ConsistencyFlow``; latent_shape: ``(K, Dz)``.
         cond_keys: ordered ``{condition name of the velocity net: TensorDict key}``.
-        steps: number of flow evaluations (1 = the paper's one-step sampler).
+        sample_steps: number of flow evaluations (1 = the paper's one-step sampler; ``SamplingConfig``).
         noise_scale: the base noise is ``noise_scale * N(0, I)``; 1 samples the learned distribution (the
             paper), 0 maps the noise's mean, a deterministic chunk per observation
             (docs/findings.md, "One flow step returns the conditional mean").
     """
 
     def __init__(self, flow: ConsistencyFlow, latent_shape: Sequence[int], cond_keys: Mapping[str, str],
-                 standardizer: LatentStandardizer | None = None, steps: int = 1, seed: int | None = None,
+                 standardizer: LatentStandardizer | None = None, sample_steps: int = 1, seed: int | None = None,
                  out_key: str = keys.LATENT, noise_scale: float = 1.0):
         super().__init__()
-        if steps < 1:
-            raise ValueError(f"steps must be >= 1, got {steps}")
-        if not noise_scale >= 0:
-            raise ValueError(f"noise_scale must be >= 0 (it scales the base noise), got {noise_scale}")
+        check_settings({"sample_steps": sample_steps, "noise_scale": noise_scale})
         self.noise_scale = float(noise_scale)
         self.flow, self.standardizer = flow, standardizer
         self.latent_shape = tuple(int(s) for s in latent_shape)
         self.cond_keys = dict(cond_keys)
-        self.steps = int(steps)
+        self.sample_steps = int(sample_steps)
         self.in_keys, self.out_keys = list(self.cond_keys.values()), [out_key]
         self._generator: torch.Generator | None = None
         self._override: torch.Generator | None = None
@@ -335,7 +333,7 @@ class ConsistencyFlowSample(TensorDictModuleBase):
         gen = self._gen(ref.device)
         noise_device = gen.device if gen is not None else ref.device
         z0 = base_noise((b, *self.latent_shape), gen, noise_device).to(ref) * self.noise_scale
-        z = self.flow.sample(z0, cond, steps=self.steps)
+        z = self.flow.sample(z0, cond, steps=self.sample_steps)
         if self.standardizer is not None:
             z = self.standardizer.unscale(z)
         td.set(self.out_keys[0], z.reshape(*td.batch_size, *self.latent_shape))

@@ -4,8 +4,8 @@ mean of every stored chunk's prediction for the current step (docs/evaluation.md
 The chunk policy is queried every ``replan_interval`` steps (1 in ACT; 8 is the paper's schedule, where
 each step is covered by two chunks) and at every reset (``is_init``). A chunk made ``a`` steps ago predicts
 the current step with its entry ``a``; chunks older than the horizon drop out. The weight of a prediction
-made ``a`` steps ago is ``exp(coeff * a)``: ``coeff = 0`` is the plain mean, ACT's ``k = 0.01`` leans towards
-the older predictions, a negative ``coeff`` towards the newest. Where ``ChunkExecutor`` executes one chunk
+made ``a`` steps ago is ``exp(temporal_ensemble * a)``: 0 is the plain mean, ACT's ``k = 0.01`` leans towards
+the older predictions, a negative coefficient towards the newest (``ExecutorConfig``). Where ``ChunkExecutor`` executes one chunk
 open loop, this executor re-reads the scene each re-plan and smooths what it executes over the chunks.
 
 State (stored chunks, their ages) is kept per batch row in the module and cleared row by row at
@@ -26,6 +26,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from colaflow import keys
 from colaflow.policies.action_clip import hold_actions
+from colaflow.policies.inference_config import check_settings
 from colaflow.policies.stepwise import step_batched
 
 
@@ -35,7 +36,7 @@ class TemporalEnsembleExecutor(TensorDictModuleBase):
     Args:
         chunk_policy: TensorDict module writing ``chunk_key`` [..., n_steps, A].
         n_steps: chunk length (16); replan_interval: steps between queries (1 to n_steps).
-        coeff: the weight of a prediction made ``a`` steps ago is ``exp(coeff * a)`` (0: plain mean).
+        temporal_ensemble: the weight of a prediction made ``a`` steps ago is ``exp(temporal_ensemble * a)`` (0: plain mean).
         action_key, chunk_key, init_key: the env's action key, the chunk key, InitTracker's key.
         zero_dims: action dimensions that are velocity/delta commands (``hold_actions``).
 
@@ -43,16 +44,15 @@ class TemporalEnsembleExecutor(TensorDictModuleBase):
     """
 
     def __init__(self, chunk_policy: TensorDictModuleBase, n_steps: int = 16, replan_interval: int = 1,
-                 coeff: float = 0.0, *, action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK,
+                 temporal_ensemble: float = 0.0, *, action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK,
                  init_key: str = keys.IS_INIT, zero_dims: tuple[int, ...] = ()):
         super().__init__()
-        if not 1 <= int(replan_interval) <= int(n_steps):
-            raise ValueError(f"replan_interval={replan_interval} must be between 1 and the chunk's {n_steps} actions")
-        if not math.isfinite(float(coeff)):
-            raise ValueError(f"coeff={coeff} must be a finite number (0: the plain mean of the chunks)")
+        if temporal_ensemble is None:
+            raise ValueError("temporal_ensemble=None executes one chunk open loop: use ChunkExecutor (chunk_executor)")
+        check_settings({"replan_interval": replan_interval, "temporal_ensemble": temporal_ensemble}, horizon=n_steps)
         self.actor = chunk_policy
         self._n_steps, self._replan = int(n_steps), int(replan_interval)
-        self.coeff = float(coeff)
+        self.temporal_ensemble = float(temporal_ensemble)
         self.slots = math.ceil(self._n_steps / self._replan)  # chunks that can cover one step
         self.action_key, self.chunk_key, self.init_key = action_key, chunk_key, init_key
         self.in_keys = list(dict.fromkeys([*chunk_policy.in_keys, init_key]))
@@ -115,7 +115,7 @@ class TemporalEnsembleExecutor(TensorDictModuleBase):
         index = ages.clamp(0, self._n_steps - 1)
         chunks = self._chunks
         picked = chunks.gather(2, index[..., None, None].expand(-1, -1, 1, chunks.shape[-1])).squeeze(2)
-        weight = torch.where(live, torch.exp(self.coeff * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
+        weight = torch.where(live, torch.exp(self.temporal_ensemble * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
         action = (weight.unsqueeze(-1) * picked).sum(1) / weight.sum(1, keepdim=True)
         self._last = action.detach().clone()
         ages[ages >= 0] += 1

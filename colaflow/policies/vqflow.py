@@ -48,7 +48,7 @@ class VQFlowConfig(LatentFlowConfig):
     def __post_init__(self) -> None:
         check_positive(self, "n_segments", "latent_dim", "enc_hidden_dim", "codebook_size", "dec_hidden_dim",
                        "dec_layers", "wrist_feature_dim", "n_groups", "group_size", "local_dim", "center_dim",
-                       "pcd_channels", "pcd_blocks", "vel_hidden_dim", "vel_blocks", "time_dim", "sample_steps")
+                       "pcd_channels", "pcd_blocks", "vel_hidden_dim", "vel_blocks", "time_dim")
         if not 0.0 < self.codebook_decay < 1.0:
             raise ValueError(f"VQFlowConfig.codebook_decay must lie in (0, 1), got {self.codebook_decay}")
         if not 0.0 <= self.dead_code_ratio < 1.0:

@@ -21,6 +21,7 @@ from typing import Any
 from colaflow.config_tree import flatten, under
 from colaflow.errors import ColaflowError
 from colaflow.io.checkpoint import read_config, read_meta
+from colaflow.io.recorded import complete_run_config
 from colaflow.training.run_folder import checkpoint_position
 
 NOT_COMPARED = ("out", "threads", "eval", "hydra", "train.resume", "train.checkpoint_every", "train.log_every",
@@ -87,7 +88,7 @@ def check_resume(
     old_cfg = read_config(ckpt_dir)
     fresh = (f"start fresh with another out= folder, or delete {ckpt_dir} (its results go with it), "
              "or set the settings back to resume it")
-    diffs = config_differences(old_cfg, run_cfg)
+    diffs = config_differences(old_cfg, complete_run_config(run_cfg))  # old_cfg: read_config upgraded it
     if meta.get("dataset_fingerprint") != dataset_fingerprint:
         diffs.append(f"dataset fingerprint: {meta.get('dataset_fingerprint')!r} -> {dataset_fingerprint!r}")
     if diffs:

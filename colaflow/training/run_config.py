@@ -85,8 +85,8 @@ def check_method_options(method: Mapping[str, Any]) -> None:
     try:
         config_from_dict(method_class(str(registry_id(method))).config_class, method)
     except (TypeError, ValueError) as err:
-        raise ConfigError(f"method: {err}; fix the method option (a ++method.<key>= on the command line names a "
-                          "new option, +method.<key>= overrides one)") from None
+        raise ConfigError(f"method: {err}; fix the method option (method.<key>= sets one of the method's config "
+                          "class; --cfg job shows them)") from None
 
 
 def check_task(task: Any, spec: TaskSpec | None = None) -> str:
@@ -110,8 +110,10 @@ def validate_run_config(cfg: Mapping[str, Any], spec: TaskSpec | None = None) ->
     be 0 and ``data.val_fraction`` must hold out episodes. None: checked as for a simulated task.
     """
     from colaflow.policies.registry import method_class, registry_id
+    from colaflow.training.config_schema import check_schema
     from colaflow.training.trainer import TrainConfig
 
+    check_schema(cfg)  # a key added with + / ++ that no schema has
     check_task(_get(cfg, "task"), spec)
     simulated = spec is None or spec.simulated
     method_id = _get(cfg, "method.id")
@@ -139,20 +141,14 @@ def validate_run_config(cfg: Mapping[str, Any], spec: TaskSpec | None = None) ->
     if radius is not None and (isinstance(radius, bool) or not isinstance(radius, (int, float)) or not radius > 0):
         raise ConfigError(f"env.focus_radius={radius!r} must be a positive number of metres (the ball around the "
                           "gripper that env.focus_points are sampled in)")
-    steps = _int(cfg, "env.n_action_steps", 1, optional=True, hint=" (actions executed per 16-step chunk)")
-    if steps is not None and steps > 16:
-        raise ConfigError(f"env.n_action_steps={steps} must be at most the chunk's 16 actions")
-    ens = _get(cfg, "env.temporal_ensemble")
-    if ens is not None and (isinstance(ens, bool) or not isinstance(ens, (int, float)) or not math.isfinite(ens)):
-        raise ConfigError(f"env.temporal_ensemble={ens!r} must be a finite number (ACT's coefficient; 0: the plain mean "
-                          "of the chunks covering each step) or null (one chunk executed open loop)")
-    from colaflow.policies.chunk_select import reads_executed_chunk
+    from colaflow.io.recorded import method_config
+    from colaflow.policies.inference_config import ExecutorConfig, check_inference, sampling_of
 
-    method = _get(cfg, "method")
-    if ens is not None and reads_executed_chunk(method.get("candidates"), method.get("select")):
-        raise ConfigError(f"method.select={method.get('select', 'coherence')!r} keeps the candidate continuing the chunk "
-                          "being executed, and env.temporal_ensemble executes none: set method.select=mode, or "
-                          "env.temporal_ensemble=null env.n_action_steps=8 (one chunk open loop)")
+    try:
+        check_inference(ExecutorConfig(**_get(cfg, "executor")), sampling_of(method_config(_get(cfg, "method"))),
+                        executor_prefix="executor.", sampling_prefix="method.")
+    except (TypeError, ValueError) as err:
+        raise ConfigError(str(err)) from None
     episodes = _int(cfg, "data.episodes", 1, hint=" (demonstrations to collect and train on)")
     _int(cfg, "data.seed0", 0)
     _int(cfg, "data.max_attempts", episodes, optional=True, hint=" (at least data.episodes), or null for the default")

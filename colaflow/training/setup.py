@@ -51,17 +51,15 @@ def gripper_dims_of(meta: Mapping[str, Any], spec: TaskSpec | None = None) -> tu
 
 
 def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: int, val_fraction: float = 0.0,
-              seed: int = 0, n_action_steps: int = 8, temporal_ensemble: float | None = None,
-              task_spec: TaskSpec | None = None) -> TrainingRun:
+              seed: int = 0, task_spec: TaskSpec | None = None) -> TrainingRun:
     """The method of ``method_cfg`` and its train/validation windows on the dataset at ``root``.
 
     ``task_spec`` (default: the one the dataset records) gives the hand's place in ``agent_pos`` and goes into
     the checkpoint's meta with its action box (``load_policy`` clips to it). A dataset written before specs were
     recorded needs it passed: ``envs.fill_task_spec(meta)`` for a benchmark task, ``data_task_spec`` for any other.
 
-    ``n_action_steps`` (actions of each 16-step chunk executed before replanning; the paper's 8) does not
-    change training: it is recorded in the checkpoint, where ``colaflow.load_policy`` reads it; so is
-    ``temporal_ensemble`` (ACT's coefficient: execute the mean of the chunks covering each step; None: one chunk).
+    How the chunks are executed does not change training: the run config's ``executor`` section is recorded
+    in the checkpoint (``save_checkpoint``), where ``colaflow.load_policy`` reads it.
 
     The normaliser holds min/max of ``agent_pos``, ``action`` and (when present) ``point_cloud``
     over all frames; the method's ``frame_transforms`` run once over the frames; episodes are
@@ -80,8 +78,6 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
         agent_pos_dim=frames.get(keys.AGENT_POS).shape[-1],
         n_points=frames.get(keys.POINT_CLOUD).shape[-2] if keys.POINT_CLOUD in frames.keys() else 512,
         n_obs_steps=n_obs_steps,
-        n_action_steps=n_action_steps,
-        temporal_ensemble=None if temporal_ensemble is None else float(temporal_ensemble),
         hand_xyz=spec.hand_xyz,
         gripper_dims=gripper_dims_of(dataset.meta, spec),
     )

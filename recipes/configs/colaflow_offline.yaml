@@ -4,6 +4,7 @@
 # A sweep over a task suite (docs/usage.md, "Sweeps"):
 #   python recipes/colaflow_offline.py -m hydra/launcher=local suite=quick method=colaflow_nowrist,dp3 seed=0,1,2
 defaults:
+  - run_schema               # the keys and types of every setting (colaflow/training/config_schema.py): a misspelt key fails at once
   - method: colaflow_nowrist   # the paper's simulation protocol uses no wrist camera (Table I); method=colaflow adds it
   - _self_
   - suite: null              # suite=quick | paper37 (recipes/configs/suite/): the tasks of a sweep, with their groups
@@ -16,65 +17,67 @@ device: auto               # auto | cpu | cuda: training, evaluation and latency
 out: outputs/${method.id}/${task}/seed${seed}
 logger: csv                # csv | tensorboard | wandb (offline) | none; files under ${out}/logs
 
+executor:                  # how the predicted chunks become actions; recorded in the checkpoint (docs/findings.md, "Temporal ensembling")
+  replan_interval: 1       # actions of each 16-step chunk executed before the next is predicted, 1-16 (paper: 8; +preset=paper)
+  temporal_ensemble: 0.0   # ACT's weight: each step executes the mean of the chunks covering it, a prediction a steps old weighing exp(x*a) (0: plain mean); null: one chunk open loop (paper)
+
 env:
-  n_obs_steps: 2           # paper: 12 (see +preset=paper); 2 (DP3's default) keeps the CPU budget
-  n_action_steps: 1        # steps between re-plans (paper: 8 actions of each 16-step chunk, then re-plan; +preset=paper); recorded in the checkpoint
-  temporal_ensemble: 0     # execute the mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(x*a)); null: one chunk open loop (paper). docs/findings.md, "Temporal ensembling of the chunks"
-  episode_len: null        # the task's default: 200 (MetaWorld, Adroit), 750 (longhorizon/pick-place-3)
-  n_points: 512            # cloud points after farthest point sampling (DP3: 512); demos, probes and evaluation use it
-  focus_points: 0          # of them, sampled within focus_radius (m) of the gripper (docs/pointcloud.md "Focus"); 0: plain FPS (DP3)
-  focus_radius: 0.1
+  n_obs_steps: 2           # observation frames the policy reads, >= 1 (paper: 12, +preset=paper; DP3's default 2)
+  episode_len: null        # steps per episode, >= 1; null: the task's default
+  n_points: 512            # cloud points after farthest point sampling, >= 1 (DP3: 512); demos, probes and evaluation use it
+  focus_points: 0          # of them, 0 to n_points sampled within focus_radius of the gripper (docs/pointcloud.md "Focus"); 0: plain FPS (DP3)
+  focus_radius: 0.1        # metres, > 0
 
 data:
-  dir: data/${task}
-  episodes: 30             # paper: 30 expert demonstrations per task
-  seed0: 100000
-  max_attempts: null
-  val_fraction: 0.1        # held-out episodes for stage-1 reconstruction MSE
-  action_noise: 0.0        # > 0: collect disturbed demonstrations (DART: noise std as a fraction of half the action box, >= 0); paper: 0. docs/findings.md, "Shelf-place is held back by how the flow generalises over puck placements"
-  noise_hold: 8            # steps each noise draw is held
-  overwrite: false
+  dir: data/${task}        # the demonstrations (collected there when absent)
+  episodes: 30             # expert demonstrations per task, >= 1 (paper: 30)
+  seed0: 100000            # demonstration i plays seed seed0 + i (evaluation seeds start at 0)
+  max_attempts: null       # expert episodes tried, >= episodes; null: 3 * episodes + 10
+  val_fraction: 0.1        # held-out share of the episodes, in [0, 1) (stage-1 reconstruction MSE)
+  action_noise: 0.0        # >= 0: std of the noise added to the executed expert action, a fraction of half the action box (DART; docs/findings.md, "Shelf-place is held back by how the flow generalises over puck placements"); paper: 0
+  noise_hold: 8            # steps each noise draw is held, >= 1
+  overwrite: false         # true: collect again over an existing dataset
 
 train:
-  lr: 1.0e-4
+  lr: 1.0e-4               # AdamW learning rate, > 0 (paper: 1e-4)
   weight_decay: 1.0e-6
-  batch_size: 96
-  ema_decay: 0.95
-  default_epochs: 150
-  epochs: {}
-  steps:                   # CPU budget of the default run; +preset=paper trains 150 epochs per stage
-    latent: 4000           # the VAE is cheap (~60 steps/s); held-out recon MSE needs the steps
-    flow: 1500
-    main: 1500
-  grad_clip: 10.0
+  batch_size: 96           # >= 1 (paper: 96)
+  ema_decay: 0.95          # in [0, 1): the constant EMA of the paper (with ema_power: null)
+  default_epochs: 150      # epochs of a stage that steps and epochs leave unset (paper: 150)
+  epochs: {}               # per stage (latent, flow, main), >= 0; used where steps is unset
+  steps:                   # optimiser steps per stage, >= 0; the CPU budget of the default run (+preset=paper: 150 epochs per stage)
+    latent: 4000           # the action VAE
+    flow: 1500             # the latent flow (CoLA-Flow, VQ-Flow)
+    main: 1500             # the one stage of the chunk denoisers (DP3, DP, Flow Policy, ...)
+  grad_clip: 10.0          # gradient-norm clip, > 0
   amp: false               # bf16 mixed precision for training (for device=cuda)
   ema_power: 0.75          # warm-up EMA of the diffusion/flow reference recipes; null: constant ema_decay (paper)
-  ema_max: 0.9999
+  ema_max: 0.9999          # the warm-up EMA's ceiling
   lr_schedule: cosine      # cosine with warm-up (reference recipes) | constant (paper)
-  warmup_steps: 100
-  stage_lr:                # per-stage learning rate; unset stages use lr; > 0
+  warmup_steps: 100        # >= 0
+  stage_lr:                # per-stage learning rate, > 0; null: lr
     flow: 1.0e-3           # the latent flow's stage (CoLA-Flow, VQ-Flow); docs/findings.md, "The flow stage needs learning rate 1e-3"
     latent: 1.0e-3         # the action VAE (also RDP's); docs/findings.md, "The VAE stage needs learning rate 1e-3"
-  budget_s: null           # training-time budget over all stages (equal-time comparisons; probes excluded)
+  budget_s: null           # training-time budget over all stages, > 0 (equal-time comparisons; probes excluded); null: the steps
   budget_clock: wall       # wall | cpu (process CPU seconds: fair on a machine other jobs share, threads=1)
   curve:                   # learning curve: EMA weights probed during the last stage
-    episodes: 0            # closed-loop episodes per point (0: off)
-    every_steps: 0
-    every_s: 0
+    episodes: 0            # closed-loop episodes per point, >= 0 (0: off)
+    every_steps: 0         # a point every that many optimiser steps (0: off)
+    every_s: 0             # a point every that many training seconds (0: off)
     seed0: 10000           # probe seeds, disjoint from the final evaluation's (eval.seed0)
   augment:
-    scene_shift: 0.0       # metres: shift cloud + agent together in x/y per training sample (end-effector-delta tasks only; >= 0). docs/findings.md, "Shelf-place is held back by how the flow generalises over puck placements"
-  checkpoint_every: 500
-  log_every: 50
-  resume: true
+    scene_shift: 0.0       # metres, in [0, 0.5): shift cloud + agent together in x/y per training sample (end-effector-delta tasks only; docs/findings.md, "Shelf-place is held back by how the flow generalises over puck placements"); 0: off
+  checkpoint_every: 500    # optimiser steps between checkpoints, >= 1
+  log_every: 50            # optimiser steps between logged losses
+  resume: true             # resume out/checkpoint when it is this run (docs/reliability.md)
 
 eval:
-  episodes: 50             # closed-loop episodes; a task without a simulator plays none and is scored on held-out episodes
-  seed0: 0
-  num_envs: 2
-  video_episodes: 0
-  latency_calls: 50
-  progress: true
+  episodes: 50             # seeded closed-loop episodes, >= 1 (paper: 50); a task without a simulator plays none (0) and is scored on held-out episodes
+  seed0: 0                 # episode i plays seed seed0 + i
+  num_envs: 2              # worker processes, >= 1 (the same per-episode results as one)
+  video_episodes: 0        # record the first N episodes, 0 to episodes
+  latency_calls: 50        # timed chunk-policy calls at batch 1, >= 1
+  progress: true           # a progress bar
 
 skip_finished: true         # a run whose out/results.json exists and matches this config is not redone (sweeps resume)
 

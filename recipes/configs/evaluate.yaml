@@ -2,6 +2,7 @@
 #   python recipes/evaluate.py checkpoint=outputs/colaflow/metaworld/door-open-v3/seed0/checkpoint episodes=50
 #   python recipes/evaluate.py policy=expert task=metaworld/door-open-v3 episodes=20
 defaults:
+  - evaluate_schema        # the keys and types of every setting (colaflow/training/config_schema.py): a misspelt key fails at once
   - _self_
   - override hydra/job_logging: stdout   # no evaluate.log in the working directory
 
@@ -14,14 +15,19 @@ seed0: 0                   # episode i plays seed seed0 + i (demonstrations use 
 threads: 1                 # torch intra-op threads, fixed for rollouts and latency; recorded
 logger: csv                # csv | tensorboard | wandb (offline) | none; aggregated metrics under <out_dir>/logs
 device: auto               # auto | cpu | cuda: where the policy computes (auto: CUDA if torch sees a GPU)
-noise_scale: null          # latent-flow methods: base-noise scale at inference (0: deterministic); null: the checkpoint's
-sample_steps: null         # latent-flow methods: flow evaluations per chunk; null: the checkpoint's (1)
-sampler: null              # euler | consistency: how sample_steps > 1 are taken; null: the checkpoint's
-candidates: null           # latent-flow methods: chunks sampled per re-plan, one of them kept; null: the checkpoint's (1)
-select: null               # coherence (continues the executed chunk) | mode (the medoid) | both; null: the checkpoint's (coherence)
-replan_every: null         # steps between re-plans (1-16; the paper's executor: 8 with ensemble=false); null: the checkpoint's n_action_steps
-ensemble: null             # execute the weighted mean of the chunks covering each step (ACT; a prediction a steps old weighs exp(ensemble*a), 0: plain mean); false: one chunk open loop (the paper); null: the checkpoint's
 out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expert/<task>
+
+executor:                  # replaces the checkpoint's executor (the run config's executor section); ???: the checkpoint's
+  replan_interval: ???     # actions of each chunk executed before the next is predicted, 1-16 (the paper's executor: 8 with temporal_ensemble=null)
+  temporal_ensemble: ???   # ACT's weight, a prediction a steps old weighing exp(x*a) (0: plain mean); null: one chunk open loop (the paper)
+
+sampling:                  # latent-flow methods: replaces the checkpoint's sampling (method.<key> of its run config); ???: the checkpoint's
+  sample_steps: ???        # flow evaluations per chunk, >= 1 (docs/findings.md, "Euler steps")
+  sampler: ???             # euler | consistency: how sample_steps > 1 are taken
+  noise_scale: ???         # base-noise scale, >= 0 (0: the deterministic chunk of its mean; docs/findings.md, "Sampling at the noise's mean")
+  candidates: ???          # chunks sampled per re-plan, one of them kept, >= 1 (docs/findings.md, "Choosing among sampled chunks")
+  select: ???              # coherence (continues the executed chunk) | mode (the medoid) | both
+  coherence_decay: ???     # coherence's weight ratio of consecutive overlapping steps, in (0, 1]
 
 env:                       # envs.EnvConfig overrides; null keeps the checkpoint's / the default
   episode_len: null

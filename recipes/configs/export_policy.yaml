@@ -2,8 +2,9 @@
 checkpoint: null
 out: null          # default: <checkpoint>/../exported
 threads: 1
-ensemble: null     # the exported executor: ACT's coefficient of the temporal ensemble, false: one chunk open loop; null: the checkpoint's
-replan_every: null # steps between re-plans (1 to the chunk's 16); null: the checkpoint's n_action_steps
+executor:          # replaces the checkpoint's executor in executor.pt2 (the run config's executor section); ???: the checkpoint's
+  replan_interval: ???     # actions of each chunk executed before the next is predicted, 1-16
+  temporal_ensemble: ???   # ACT's weight (0: plain mean); null: one chunk open loop
 
 defaults:
   - override hydra/job_logging: none

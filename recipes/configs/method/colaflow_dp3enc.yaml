@@ -1,6 +1,6 @@
 # Ablation CoLA-DP3Enc (paper Sec. IV-E): DP3's point-cloud encoder instead of the geometry-aware one.
 defaults:
-  - /latent_flow@_here_: measured
+  - /schema/method/colaflow@_here_   # every option, typed, with its default (--cfg job shows them)
   - _self_
 id: colaflow_dp3enc
 variant_of: colaflow

@@ -1,5 +1,8 @@
 # RDP with its VQ flag: residual VQ (4 quantizers x 16 codes) instead of the KL-VAE latent; the
 # slow policy diffuses the latent before quantisation (RDP's use_latent_action_before_vq).
+defaults:
+  - /schema/method/rdp@_here_   # every option, typed, with its default (--cfg job shows them)
+  - _self_
 id: rdp_vq
 variant_of: rdp
 use_vq: true

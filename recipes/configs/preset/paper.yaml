@@ -1,11 +1,12 @@
 # @package _global_
 # The paper's protocol (Sec. IV-B): 12 observation steps + 16-step chunk, 8 of its actions executed, AdamW 1e-4, batch 96,
 # 150 epochs per stage, EMA 0.95, constant LR, 30 demos, 50 evaluation rollouts. The paper's model
-# itself: method=colaflow_paper or colaflow_nowrist_paper (docs/findings.md, "Flow matching is what makes the latent flow learn").
+# itself: method=colaflow_paper or colaflow_nowrist_paper (docs/architecture.md, "Flow defaults").
 env:
   n_obs_steps: 12
-  n_action_steps: 8        # execute 8 of the 16 actions, then re-plan (one chunk open loop)
-  temporal_ensemble: null
+executor:
+  replan_interval: 8       # execute 8 of the 16 actions, then re-plan
+  temporal_ensemble: null  # one chunk open loop
 train:
   steps:                   # null: the stage trains default_epochs (a {} would merge into, not replace, the default steps)
     latent: null
