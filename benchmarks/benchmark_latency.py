@@ -5,7 +5,7 @@
     python benchmarks/benchmark_latency.py --write docs/evaluation.md  # between latency markers
     python benchmarks/benchmark_latency.py --methods colaflow flowpolicy --profile   # where the time goes
     python benchmarks/benchmark_latency.py --methods colaflow_nowrist --exported     # eager vs torch.export
-    python benchmarks/benchmark_latency.py --methods colaflow_nowrist colaflow_nowrist:local_frames=last  # an ablation
+    python benchmarks/benchmark_latency.py --methods colaflow_nowrist colaflow_nowrist:vel_hidden_dim=512  # an ablation
     python benchmarks/benchmark_latency.py --methods colaflow colaflow:wrist_channels_last=true flowpolicy --exported
 
 Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly initialised weights
@@ -47,7 +47,7 @@ BEGIN, END = "<!-- latency:begin -->", "<!-- latency:end -->"
 
 def method_config(spec: str, widths: str) -> dict:
     """The method config of ``spec``: a config id, optionally with method overrides for an ablation,
-    ``colaflow_nowrist:local_frames=last[,key=value...]`` (values read as YAML)."""
+    ``colaflow_nowrist:vel_hidden_dim=512[,key=value...]`` (values read as YAML)."""
     import dataclasses
 
     import yaml

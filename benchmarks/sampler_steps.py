@@ -76,11 +76,12 @@ def evaluate_steps(run: Path, own: dict, steps: int, episodes: int, noise_scale:
     from colaflow.eval.config import EvalConfig
     from colaflow.eval.recipe import evaluate_checkpoint
 
-    settings = EvalConfig(episodes=len(seeds), seed0=int(seeds[0]), num_envs=1, progress=False, plots=False)
+    eval_cfg = EvalConfig(episodes=len(seeds), seed0=int(seeds[0]), num_envs=1, progress=False, plots=False)
     sampling = {"sample_steps": steps, "sampler": "euler", "noise_scale": None if noise_scale == 1.0 else noise_scale,
                 "candidates": None if candidates == 1 else candidates,
                 "select": None if candidates == 1 or select == "coherence" else select}
-    return evaluate_checkpoint(run / "checkpoint", settings, simulator=envs, out_dir=out, sampling=sampling, verbose=False)
+    return evaluate_checkpoint(run / "checkpoint", eval_cfg, simulator=envs, out_dir=out, verbose=False,
+                               settings={k: v for k, v in sampling.items() if v is not None})
 
 
 def row_values(doc: dict) -> tuple[float, float]:

@@ -244,13 +244,13 @@ def test_latency_benchmark_times_every_method_and_keeps_other_doc_sections(tmp_p
 
     doc = tmp_path / "bench.md"
     doc.write_text("# Benchmarks\n\nkept section\n")
-    abl = "colaflow_nowrist:vel_blocks=2,local_frames=last"  # an ablation is the config id plus overrides
+    abl = "colaflow_nowrist:vel_blocks=2,group_size=8"  # an ablation is the config id plus overrides
     argv = ["--methods", "colaflow_nowrist", "flowpolicy", abl, "--rounds", "2", "--warmup", "1", "--write", str(doc)]
     res = benchmark_latency.main(argv)
     assert set(res) == {"colaflow_nowrist", "flowpolicy", abl}
     assert res[abl]["params"] < res["colaflow_nowrist"]["params"]  # one velocity block fewer
     cfg = benchmark_latency.method_config(abl, "cpu")
-    assert cfg["vel_blocks"] == 2 and cfg["local_frames"] == "last"
+    assert cfg["vel_blocks"] == 2 and cfg["group_size"] == 8
     with pytest.raises(SystemExit, match="'vel_block=2' is not KEY=VALUE with an option of method 'colaflow_nowrist'"):
         benchmark_latency.method_config("colaflow_nowrist:vel_block=2", "cpu")
     assert all(r["n_calls"] == 2 and 0 < r["median_ms"] <= r["p95_ms"] for r in res.values())

@@ -21,7 +21,7 @@ from colaflow.modules.latent_vae import LatentActionDecoder, LatentActionEncoder
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.pointcloud_encoder import PointCloudEncoder
 from colaflow.modules.resnet import ResNet18Encoder
-from colaflow.modules.velocity_net import LatentUnetVelocity, LatentVelocityNet, TokenConv1d
+from colaflow.modules.velocity_net import LatentVelocityNet, TokenConv1d
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.latent_action_loss import LatentActionLoss
 from colaflow.objectives.loss_module import loss_input
@@ -42,9 +42,11 @@ from colaflow.transforms.fps_group import FPSGroup
 torch.set_num_threads(1)
 TASK = "metaworld/reach-v3"
 A, S, TO = 4, 9, 2
+PAPER_FLOW = dict(objective="consistency", normalize_point_cloud=False, film_zero_init=True, cond_input=False)
+"""The paper's flow (``latent_flow/paper.yaml``), which these module tests check term by term."""
 SMALL = dict(latent_dim=4, enc_embed_dim=16, enc_hidden_dim=16, dec_hidden_dim=32, local_dim=16, center_dim=8,
              pcd_channels=16, vel_hidden_dim=32, vel_blocks=1, time_dim=16, n_groups=16, group_size=8,
-             wrist=False)
+             wrist=False, **PAPER_FLOW)
 
 
 def make_normalizer(agent_lo=-1.0, agent_hi=1.0) -> MinMaxNormalizer:
@@ -218,32 +220,6 @@ def test_consistency_flow_one_step_samples_move_to_the_conditional_target():
         assert z.std().item() < 1.0  # the base noise (std 1) was contracted toward the mode
 
 
-def test_unet_velocity_learns_a_conditional_target_and_checks_its_shape():
-    """``velocity_net: unet``: one-step flow matching through the UNet lands on the mode the condition picks."""
-    torch.manual_seed(0)
-    net = LatentUnetVelocity(2, 4, {"c": 1, "d": 3}, down_dims=(16, 32), time_dim=16)
-    flow = ConsistencyFlow(net, objective="flow_matching")
-    loss_fn = ConsistencyFlowLoss(flow)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    for _ in range(300):
-        c = torch.randint(0, 2, (64, 1)).float() * 2 - 1
-        x1 = 2.0 * c[:, :, None].expand(64, 4, 2) + 0.3 * torch.randn(64, 4, 2)
-        loss = sum(loss_fn(loss_input(x1, {"c": c, "d": torch.randn(64, 3)})).values())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    z0 = torch.randn(256, 4, 2)
-    for sign in (1.0, -1.0):
-        z = flow.sample(z0, {"c": torch.full((256, 1), sign), "d": torch.randn(256, 3)})
-        assert abs(z.mean().item() - 2 * sign) < 0.4, z.mean().item()
-    with pytest.raises(KeyError, match="'d'"):
-        net(z0, torch.rand(256), {"c": torch.ones(256, 1)})
-    with pytest.raises(ValueError, match="n_segments must be divisible by 4"):
-        LatentUnetVelocity(2, 2, {"c": 1}, down_dims=(16, 32, 64))
-    with pytest.raises(ValueError, match="multiples of 8"):
-        LatentUnetVelocity(2, 4, {"c": 1}, down_dims=(12, 24))
-
-
 # --- stages ----------------------------------------------------------------------------------
 
 
@@ -317,12 +293,11 @@ def test_config_validation_names_the_bad_value():
         ({"n_groups": 1024}, "cannot exceed"),
         ({"latent_dim": 0}, "latent_dim must be >= 1"),
         ({"laten_dim": 4}, "unknown option"),
-        ({"velocity_net": "mlp"}, "velocity_net must be one of"),
-        ({"vel_down_dims": [64, 0]}, "vel_down_dims must be positive"),
+        ({"sampler": "heun"}, "colaflow: sampler='heun' must be one of consistency, euler"),
     ]:
         with pytest.raises(ValueError, match=match):
             ColaFlowMethod.from_config({"id": "colaflow", **opts}, sm, make_normalizer())
-    with pytest.raises(ValueError, match="sample_steps must be >= 1"):
+    with pytest.raises(ValueError, match=r"colaflow: sample_steps=0 must be an integer >= 1"):
         ColaFlowConfig(sample_steps=0).validate(sm)
     assert config_from_dict(ColaFlowConfig, {"id": "colaflow", "beta": 0.5}).beta == 0.5
 
@@ -388,25 +363,6 @@ def test_two_stage_training_freezes_the_vae_and_scales_flow_targets():
         m.compute_loss("vae", batches[0])
     with pytest.raises(ValueError, match="'action_is_pad': expected dtype torch.bool"):
         m.compute_loss("latent", batches[0].clone().set(keys.ACTION_IS_PAD, torch.zeros(16, 16)))
-
-
-def test_unet_velocity_variant_is_a_config_switch():
-    m = make_method(velocity_net="unet", vel_down_dims=[16, 32])
-    assert isinstance(m.flow.velocity, LatentUnetVelocity) and m.flow.velocity.cond_names == ["local", "center", "state"]
-    batches = [synthetic_batch(8, seed=i) for i in range(2)]
-    m.begin_stage("latent", batches)
-    m.begin_stage("flow", batches)
-    sum(m.compute_loss("flow", batches[0]).values()).backward()
-    assert all(p.grad is not None for p in m.flow.velocity.parameters())
-    m.eval()
-    obs = batches[1].exclude(keys.ACTION_CHUNK, keys.ACTION_IS_PAD)
-    with torch.no_grad():
-        chunk = m.chunk_policy(seed=0)(obs.copy())[keys.ACTION_CHUNK]
-        again = make_method(velocity_net="unet", vel_down_dims=[16, 32])
-        again.load_state_dict(m.state_dict())
-        again.eval()
-        torch.testing.assert_close(again.chunk_policy(seed=0)(obs.copy())[keys.ACTION_CHUNK], chunk, rtol=0, atol=0)
-    assert chunk.shape == (8, 16, A)
 
 
 def test_dp3_encoder_variant_feeds_one_feature_to_both_film_stages():

@@ -3,7 +3,6 @@ wall-clock budget, learning-curve probe): known answers and real training on sma
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 
@@ -43,35 +42,6 @@ def test_straight_velocity_has_zero_loss_and_a_wrong_one_does_not(objective):
     wrong = flow.loss(x1, torch.zeros_like(x1), generator=torch.Generator().manual_seed(7))
     main = {"flow_matching": "loss_fm", "meanflow": "loss_meanflow"}.get(objective, "loss_flow")
     assert float(wrong[main]) > 1e-5  # consistency: ~delta^2 |x1 - x0|^2, a weak signal
-
-
-def test_beta_times_follow_pi0s_density_and_uniform_ones_stay_uniform():
-    flow = ConsistencyFlow(_Oracle(), tau_dist="beta")
-    tau = flow.sample_tau(200_000, torch.zeros(()), torch.Generator().manual_seed(0))
-    assert 0.0 <= float(tau.min()) and float(tau.max()) < 1.0 - flow.eps + 1e-7
-    # density 1.5 sqrt(1 - tau) (tau scaled by 1 - eps): P(tau < 0.25) = 1 - 0.75^1.5 = 0.350, mean 0.4
-    assert abs(float((tau < 0.25 * (1 - flow.eps)).float().mean()) - (1 - 0.75 ** 1.5)) < 0.005
-    assert abs(float(tau.mean()) - 0.4 * (1 - flow.eps)) < 0.005
-    uniform = ConsistencyFlow(_Oracle()).sample_tau(200_000, torch.zeros(()), torch.Generator().manual_seed(0))
-    assert abs(float((uniform < 0.25).float().mean()) - 0.25) < 0.005
-
-
-def test_noise_draws_pair_every_target_with_its_own_condition():
-    """Each target is repeated with its condition: the exact velocity stays exact, a wrong one is averaged."""
-
-    class Straight(nn.Module):  # velocity x1 - x0 recovered from x_tau and the condition x1 (scale_input off)
-        def forward(self, x, tau, cond):
-            return (cond - x) / (1.0 - tau).reshape(-1, 1, 1)
-
-    x1 = torch.randn(16, 4, 3)
-    flow = ConsistencyFlow(Straight(), objective="flow_matching", scale_input=False, noise_draws=4)
-    assert float(flow.loss(x1, x1, generator=torch.Generator().manual_seed(1))["loss_fm"]) < 1e-8
-    wrong = flow.loss(x1, x1.flip(0), generator=torch.Generator().manual_seed(1))  # another sample's condition
-    assert float(wrong["loss_fm"]) > 0.5
-    with pytest.raises(ValueError, match="noise_draws"):
-        ConsistencyFlow(Straight(), noise_draws=0)
-    with pytest.raises(ValueError, match="tau_dist"):
-        ConsistencyFlow(Straight(), tau_dist="lognormal")
 
 
 def test_euler_sampler_integrates_a_time_dependent_velocity():
@@ -132,66 +102,6 @@ def test_cloud_normalisation_equals_encoding_the_normalised_cloud():
     got = scaled(groups, centers)
     assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(got, want, strict=True))
     assert ((centers - (lo + hi) / 2) * s).abs().max() <= 1.0 + 1e-6
-
-
-def test_hand_relative_centers_see_the_scene_from_the_gripper():
-    """With hand_index the center branch reads [c, c - hand]: silence the world half and the feature is
-    unchanged when the scene and hand move together, and changes when only the hand moves."""
-    lo, hi = torch.tensor([-0.5, 0.2, 0.0]), torch.tensor([0.5, 1.0, 0.4])
-    torch.manual_seed(0)
-    enc = PointCloudEncoder(2, 16, 8, 8, cloud_range=(lo, hi), hand_index=3)
-    with torch.no_grad():
-        enc.center.mlp[0].weight[:, :3] = 0.0  # keep only the hand-relative coordinates
-    groups, centers = torch.randn(3, 2, 4, 5, 3) * 0.02, lo + torch.rand(3, 2, 4, 3) * (hi - lo)
-    agent = torch.rand(3, 2, 9)
-    shift = torch.tensor([0.05, -0.03, 0.01])
-    moved = agent.clone()
-    moved[..., 3:6] += shift
-    _, f_c = enc(groups, centers, agent)
-    _, f_same = enc(groups, centers + shift, moved)  # scene and hand shifted together
-    _, f_hand = enc(groups, centers, moved)  # only the hand moved
-    assert torch.allclose(f_c, f_same, atol=1e-5)
-    assert not torch.allclose(f_c, f_hand, atol=1e-3)
-    with pytest.raises(ValueError, match="hand_index=3 needs agent_pos"):
-        enc(groups, centers)
-
-
-def test_local_branch_on_the_last_frame_ignores_older_shapes_but_not_older_centers():
-    torch.manual_seed(0)
-    enc = PointCloudEncoder(2, 16, 8, 8, local_frames="last")
-    groups, centers = torch.randn(3, 2, 4, 5, 3), torch.randn(3, 2, 4, 3)
-    f_l, f_c = enc(groups, centers)
-    older = groups.clone()
-    older[:, 0] = torch.randn(3, 4, 5, 3)  # another shape in the older frame only
-    assert torch.equal(enc(older, centers)[0], f_l)
-    newer = groups.clone()
-    newer[:, 1] = torch.randn(3, 4, 5, 3)
-    assert not torch.allclose(enc(newer, centers)[0], f_l)
-    moved = centers.clone()
-    moved[:, 0] += 0.5  # the older frame's centers still reach the center branch
-    assert not torch.allclose(enc(groups, moved)[1], f_c)
-    with pytest.raises(ValueError, match="local_frames"):
-        PointCloudEncoder(2, local_frames="first")
-
-
-def test_hand_relative_centers_train_on_metaworld_and_are_inert_without_a_hand(tiny_dataset, tmp_path):
-    from conftest import TINY_COLAFLOW, train_tiny
-
-    from colaflow.io.checkpoint import load_checkpoint
-    from colaflow.policies.latent_flow import hand_index
-    from colaflow.training.setup import build_run
-
-    cfg = {**TINY_COLAFLOW, "hand_relative_centers": True}
-    run = build_run(cfg, tiny_dataset, n_obs_steps=2)
-    assert run.method.shape_meta.hand_xyz == 0  # MetaWorld's agent_pos starts with the hand's xyz
-    assert run.method.pcd_encoder.hand_index == 0 and run.method.pcd_encoder.center.mlp[0].in_features == 6
-    method, _, _ = load_checkpoint(train_tiny(tiny_dataset, tmp_path / "ckpt", cfg))
-    assert method.pcd_encoder.hand_index == 0  # rebuilt from the checkpoint's shape meta
-    obs = run.train.get(torch.arange(3)).exclude(keys.PCD_GROUPS, keys.PCD_CENTERS)  # raw observations
-    chunk = method.predict_chunk(obs)
-    assert chunk.shape == (3, 16, method.shape_meta.action_dim) and torch.isfinite(chunk).all()
-    joint_space = dataclasses.replace(run.method.shape_meta, hand_xyz=None)  # Adroit: agent_pos is joint angles
-    assert hand_index(run.method.config, joint_space) is None
 
 
 def test_ema_warmup_decay_follows_the_reference_schedule():

@@ -122,3 +122,23 @@ def test_a_checkpoint_with_the_old_names_loads_and_acts_the_same(tiny_checkpoint
     (exported / "policy.json").write_text(json.dumps({**v1, "version": 1, "n_action_steps": 8, "temporal_ensemble": None}))
     program = load_exported(exported)
     assert (program.replan_interval, program.temporal_ensemble) == (8, None)
+
+
+def test_a_retired_switch_is_named_in_the_config_and_in_an_old_checkpoint(tiny_checkpoint, tmp_path):
+    from colaflow.errors import ConfigError
+    from colaflow.io.checkpoint import CheckpointError, read_config
+    from colaflow.training.config_schema import check_command_line
+
+    with pytest.raises(ConfigError, match=r"^method.local_frames: retired, a switch that lost"):
+        check_command_line("colaflow_offline", ["++method.local_frames=last"])
+    old = _as_old_checkpoint(tiny_checkpoint, tmp_path / "old", set(yaml.safe_load(
+        (tiny_checkpoint / "config.yaml").read_text())["method"]))
+    cfg = yaml.safe_load((old / "config.yaml").read_text())
+    cfg["method"].update(local_frames="all", tau_dist="uniform")  # retired, at their old defaults: dropped
+    (old / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert "local_frames" not in read_config(old)["method"]
+    colaflow.load_policy(old)
+    cfg["method"]["local_frames"] = "last"  # a model this version cannot build
+    (old / "config.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(CheckpointError, match=r"trained with method option\(s\) \{'local_frames': 'last'\}, retired"):
+        colaflow.load_policy(old)

@@ -12,7 +12,7 @@ from conftest import ROOT, TASK, TINY_COLAFLOW, train_tiny
 from colaflow import keys
 from colaflow.modules.consistency_flow import ConsistencyFlow
 from colaflow.modules.mean_flow import MeanFlowObjective
-from colaflow.modules.velocity_net import LatentUnetVelocity, LatentVelocityNet
+from colaflow.modules.velocity_net import LatentVelocityNet
 
 COND = {"local": 6, "center": 5, "state": 3}
 
@@ -22,15 +22,11 @@ def _conds(b: int, dtype=torch.float64) -> dict[str, torch.Tensor]:
     return {k: torch.randn(b, d, generator=g, dtype=dtype) for k, d in COND.items()}
 
 
-@pytest.mark.parametrize("net", ["tokens", "unet"])
-def test_jvp_total_derivative_matches_finite_differences_through_c_in(net):
+def test_jvp_total_derivative_matches_finite_differences_through_c_in():
     """du/dtau along the path (tangents v, 1, 0) equals a central difference of the real net, c_in included."""
     torch.manual_seed(0)
-    if net == "tokens":
-        velocity = LatentVelocityNet(4, 4, COND, 16, 2, 8, film_hidden=8, film_zero_init=False, cond_input=True,
-                                     interval_time=True)
-    else:
-        velocity = LatentUnetVelocity(4, 4, COND, (8, 16), 3, 8, interval_time=True)
+    velocity = LatentVelocityNet(4, 4, COND, 16, 2, 8, film_hidden=8, film_zero_init=False, cond_input=True,
+                                 interval_time=True)
     flow = ConsistencyFlow(velocity.double(), objective="meanflow")
     b, cond = 5, _conds(5)
     g = torch.Generator().manual_seed(1)

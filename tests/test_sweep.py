@@ -154,6 +154,23 @@ def test_finished_results_match_the_config_and_refuse_another(tmp_path):
     assert config_differences({"a": {"b": 1}}, {"a": {"b": 1, "c": 2}}) == ["a.c: '<unset>' -> 2"]
 
 
+def test_results_written_with_the_old_names_still_count_as_finished(tmp_path):
+    """A results file of the version before the executor had its own section and the method config every option
+    (``env.n_action_steps`` / ``env.temporal_ensemble``, only the yaml's method keys) matches the same run today."""
+    cfg = _compose(["task=adroit/door", "train.steps.flow=7", f"out={tmp_path}"])
+    doc = _results_doc(cfg)
+    old = json.loads(json.dumps(doc["config"]))
+    executor = old.pop("executor")
+    old["env"].update(n_action_steps=executor["replan_interval"], temporal_ensemble=int(executor["temporal_ensemble"]))
+    old["method"] = {"objective": "flow_matching", "normalize_point_cloud": True, "film_zero_init": False,
+                     "cond_input": True, "id": "colaflow_nowrist", "variant_of": "colaflow", "wrist": False}
+    (tmp_path / "results.json").write_text(json.dumps({**doc, "config": old}))
+    assert finished_results(tmp_path, OmegaConf.to_container(cfg, resolve=True))["task"] == "adroit/door"
+    paper = _compose(["task=adroit/door", "train.steps.flow=7", f"out={tmp_path}", "executor.replan_interval=8"])
+    with pytest.raises(FileExistsError, match=r"executor.replan_interval: 1 -> 8"):
+        finished_results(tmp_path, OmegaConf.to_container(paper, resolve=True))
+
+
 def _span(log: str) -> tuple[datetime, datetime]:
     """Start and end of a submitit job from its log's first and last ``submitit INFO (time)`` lines."""
     stamps = re.findall(r"submitit INFO \((\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+)\)", log)

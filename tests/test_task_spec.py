@@ -104,7 +104,7 @@ def test_a_dataset_and_a_checkpoint_from_before_task_specs_get_one_from_their_ta
     recorded = meta.pop("task_spec")
     del meta["control_hz"]
     (old / "meta.json").write_text(json.dumps(meta))
-    cfg = {**compose_method_config("colaflow_nowrist", ROOT / "recipes/configs"), "hand_relative_centers": True}
+    cfg = compose_method_config("colaflow_nowrist", ROOT / "recipes/configs")
     with pytest.raises(DatasetError, match="records no task spec"):
         build_run(cfg, old, n_obs_steps=2)
     filled = envs.fill_task_spec(meta)  # what the recipe does, once, by task name

@@ -27,9 +27,11 @@ LEGACY_ENV_KEYS = {"n_action_steps": "replan_interval", "temporal_ensemble": "te
 LEGACY_FLOW_DEFAULTS = {"objective": "consistency", "normalize_point_cloud": False, "film_zero_init": True,
                         "cond_input": False}
 """Latent-flow options whose Python default was the paper's value when a record without them was written."""
-RETIRED: dict[str, Any] = {}
-"""Method options retired since (their default then): a record holding the default drops them; any other
-value names a model this version cannot build."""
+RETIRED: dict[str, Any] = {"local_center_aware": False, "hand_relative_centers": False, "local_frames": "all",
+                           "tau_dist": "uniform", "noise_draws": 1, "velocity_net": "tokens", "vel_down_dims": [128, 256],
+                           "vel_kernel": 3, "latent_scale": "per_dim"}
+"""Latent-flow options retired since, switches that lost (docs/findings.md, "Retired switches"), with their
+default then: a record holding the default drops them; any other value names a model this version cannot build."""
 
 
 def plain(value: Any) -> Any:
@@ -74,7 +76,7 @@ def method_config(method: Mapping[str, Any], *, legacy: bool = False) -> dict[st
     if legacy and issubclass(cls, LatentFlowConfig):
         defaults.update(LEGACY_FLOW_DEFAULTS)
         for key, old in RETIRED.items():
-            if key in method and method[key] == old:
+            if key in method and plain(method[key]) == old:
                 del method[key]
     head = {"id": method.pop("id"), "variant_of": method.pop("variant_of", None)}
     return {**head, **plain({**defaults, **method})}
@@ -130,4 +132,4 @@ def complete_run_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
 
 def retired_settings(method: Mapping[str, Any]) -> dict[str, Any]:
     """The retired options ``method`` holds (at a value other than their old default)."""
-    return {k: method[k] for k in RETIRED if k in method}
+    return {k: method[k] for k in RETIRED if k in method and plain(method[k]) != RETIRED[k]}

@@ -14,15 +14,8 @@ objective chosen by ``objective`` (docs/architecture.md, "Flow objective"):
 - ``"meanflow"``: MeanFlow (``colaflow/modules/mean_flow.py``): the network, given a second time input
   (``interval = s - tau``), predicts the average velocity ``u(x, tau, s)`` over ``[tau, s]``, trained on
   the MeanFlow identity's target; one step ``x0 + u(x0, 0, 1)`` jumps to a sample instead of the mean.
-  ``c_in(tau)`` scales the input as for the other objectives; ``tau_dist`` does not apply (MeanFlow
-  draws its own logit-normal pairs).
-
-Two options shape which training samples the objective sees (docs/findings.md, "Shelf-place is held back by how the flow generalises over puck placements":
-measured, not the default): ``tau_dist``
-draws the training times uniformly (the paper) or from pi0's shifted Beta(1.5, 1), which puts more of
-them near the noise end ``tau = 0`` where the one-step sampler starts; ``noise_draws`` pairs each target
-and condition with that many independent ``(x0, tau)`` draws (MAR's diffusion batch multiplier), which is
-cheap when the conditioner, run once per sample, costs more than the velocity net.
+  ``c_in(tau)`` scales the input as for the other objectives; MeanFlow draws its own logit-normal
+  ``(tau, s)`` pairs.
 
 Every other objective trains the same flow function, so sampling is the same: one evaluation
 ``z = f(0, z0)`` by default; with ``steps > 1`` either Euler steps (``sampler="euler"``) or the
@@ -57,15 +50,6 @@ def _expand(tau: Tensor, x: Tensor) -> Tensor:
     return tau.reshape(tau.shape[0], *([1] * (x.dim() - 1)))
 
 
-def _repeat(x, n: int):
-    """``x`` (a tensor or a dict of tensors, batch first) with each row repeated ``n`` times, next to itself."""
-    if n == 1 or x is None:
-        return x
-    if isinstance(x, Tensor):
-        return x.repeat_interleave(n, 0)
-    return {k: v.repeat_interleave(n, 0) for k, v in x.items()}
-
-
 def _interp(tau: Tensor, x0: Tensor, x1: Tensor) -> Tensor:
     """The straight path ``x_tau = tau * x1 + (1 - tau) * x0``."""
     t = _expand(tau, x1)
@@ -84,27 +68,17 @@ class ConsistencyFlow(nn.Module):
         objective: one of ``OBJECTIVES`` (module docstring).
         fm_weight: weight of the flow-matching term of ``"consistency_fm"``.
         sampler: ``"euler"`` or ``"consistency"``: how ``steps > 1`` are taken (one step is the same for both).
-        tau_dist: training times, ``"uniform"`` on ``[0, 1 - eps)`` or ``"beta"`` (pi0's
-            ``tau = (1 - eps) (1 - u)``, ``u ~ Beta(1.5, 1)``: density ``1.5 sqrt(1 - tau)``, highest at the noise end).
-        noise_draws: independent ``(x0, tau)`` draws per target (each target and condition repeated).
         mean_flow: MeanFlow's settings for ``objective="meanflow"`` (default: the paper's); the velocity
             network must then take a fourth argument, ``interval = s - tau``.
     """
 
     OBJECTIVES = ("consistency", "consistency_2seg", "flow_matching", "consistency_fm", "meanflow")
     SAMPLERS = ("euler", "consistency")
-    TAU_DISTS = ("uniform", "beta")
 
     def __init__(self, velocity: nn.Module, delta: float = 0.01, alpha: float = 1e-5, eps: float = 1e-3,
                  scale_input: bool = True, objective: str = "consistency", fm_weight: float = 1.0,
-                 sampler: str = "consistency", tau_dist: str = "uniform", noise_draws: int = 1,
-                 mean_flow: MeanFlowObjective | None = None):
+                 sampler: str = "consistency", mean_flow: MeanFlowObjective | None = None):
         super().__init__()
-        if tau_dist not in self.TAU_DISTS:
-            raise ValueError(f"tau_dist must be one of {self.TAU_DISTS}, got {tau_dist!r}")
-        if int(noise_draws) != noise_draws or noise_draws < 1:
-            raise ValueError(f"noise_draws must be a whole number >= 1 (noise draws per target), got {noise_draws}")
-        self.tau_dist, self.noise_draws = tau_dist, int(noise_draws)
         if objective not in self.OBJECTIVES:
             raise ValueError(f"objective must be one of {self.OBJECTIVES}, got {objective!r}")
         if sampler not in self.SAMPLERS:
@@ -142,10 +116,8 @@ class ConsistencyFlow(nn.Module):
         return x + _expand(1.0 - tau, x) * v, v
 
     def sample_tau(self, b: int, like: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """``b`` training times in ``[0, 1 - eps)`` drawn from ``tau_dist`` (dtype and device of ``like``)."""
+        """``b`` training times drawn uniformly in ``[0, 1 - eps)`` (dtype and device of ``like``)."""
         u = torch.rand(b, device=like.device, dtype=like.dtype, generator=generator)
-        if self.tau_dist == "beta":  # inverse CDF of Beta(1.5, 1) is u^(2/3); tau = 1 - that (the noise end)
-            u = 1.0 - u.pow(2.0 / 3.0)
         return u * (1.0 - self.eps)
 
     def loss(self, x1: Tensor, cond, generator: torch.Generator | None = None, null_cond=None,
@@ -155,9 +127,7 @@ class ConsistencyFlow(nn.Module):
         ``null_cond`` and ``guided`` (MeanFlow's guidance only): the null condition of every row and the rows
         trained with their own condition (``MeanFlowObjective.loss``).
         """
-        x1, cond = _repeat(x1, self.noise_draws), _repeat(cond, self.noise_draws)
         if self.mean_flow is not None:
-            null_cond, guided = _repeat(null_cond, self.noise_draws), _repeat(guided, self.noise_draws)
             u_null = None if null_cond is None else (lambda x, tau, s: self.average_velocity(x, tau, s, null_cond))
             return self.mean_flow.loss(lambda x, tau, s: self.average_velocity(x, tau, s, cond), x1, generator,
                                        u_null, guided)

@@ -136,19 +136,16 @@ def reparameterize(mean: Tensor, std: Tensor, generator: torch.Generator | None 
 class LatentStandardizer(nn.Module):
     """Mean/std of the frozen encoder's posterior means; flow targets are ``(z - mean) / std``.
 
-    ``per_dim=True`` scales every dimension to unit variance (the original design). ``per_dim=False``
-    divides by one global std (the root mean per-dimension variance, as latent diffusion's single scale
-    factor): dimensions the VAE left unused keep their near-zero spread instead of being blown up to
-    unit variance, so the flow does not spend its loss on them (docs/findings.md, "The latent space is not the limit; the flow is").
-    ``mean`` and ``std`` are buffers of shape ``latent_shape`` (e.g. [K, Dz]) either way, so they are saved
+    Every dimension is scaled to unit variance (the paper's per-dimension standardised latents).
+    ``mean`` and ``std`` are buffers of shape ``latent_shape`` (e.g. [K, Dz]), so they are saved
     in the state dict with the model; ``fitted`` records whether ``fit`` ran.
     """
 
-    def __init__(self, latent_shape: tuple[int, ...], min_std: float = 1e-3, per_dim: bool = True):
+    def __init__(self, latent_shape: tuple[int, ...], min_std: float = 1e-3):
         super().__init__()
         if min_std <= 0:
             raise ValueError(f"min_std must be > 0, got {min_std}")
-        self.min_std, self.per_dim = min_std, per_dim
+        self.min_std = min_std
         self.register_buffer("mean", torch.zeros(latent_shape))
         self.register_buffer("std", torch.ones(latent_shape))
         self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
@@ -161,8 +158,7 @@ class LatentStandardizer(nn.Module):
         mean = total / count
         var = (total_sq / count - mean.square()).clamp(min=0.0) * count / (count - 1)
         self.mean.copy_(mean)
-        std = var.sqrt() if self.per_dim else var.mean().sqrt().expand_as(var)
-        self.std.copy_(std.clamp(min=self.min_std))
+        self.std.copy_(var.sqrt().clamp(min=self.min_std))
         self.fitted.fill_(True)
 
     @torch.no_grad()

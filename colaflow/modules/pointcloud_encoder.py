@@ -7,19 +7,14 @@ Input: the output of ``FPSGroup`` for each observation frame, ``pcd_groups`` [..
   offsets, max+mean pooled inside the group, then max+mean pooled over the G groups. Offsets make it translation
   invariant; kernel-size-1 convolutions and pooling make it independent of neighbour order.
 - Center branch ``f_c``: a light point-wise MLP over the G center coordinates, max-pooled to a
-  compact global context vector. With ``hand_index`` (where the end effector's world xyz sits in
-  ``agent_pos``) each center also carries its offset from the hand, ``[c, c - hand]``: where the scene
-  is relative to the gripper, which is what an end-effector-delta action depends on (docs/findings.md, "Shelf-place is held back by how the flow generalises over puck placements").
+  compact global context vector.
 
 With ``cloud_range=(lo, hi)`` (the dataset's per-axis bounds of the cloud) the centers are mapped to
 [-1, 1] and the offsets scaled by the same per-axis factor before encoding, as DP3 and Flow Policy
 normalise their clouds; without it the world-frame metres go in as they are (the original encoder).
 
 Each of the To frames is encoded with shared weights; the per-frame features are concatenated and
-projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim]. With ``local_frames="last"`` the
-local branch, which holds nearly all of the encoder's compute, reads only the newest frame (what the
-scene's shapes are changes little between two frames; where things move is the center branch's, which
-still reads every frame), so the encoder costs about half.
+projected, giving ``f_l`` [..., local_dim] and ``f_c`` [..., center_dim].
 """
 
 from __future__ import annotations
@@ -48,24 +43,19 @@ class PointwiseResBlock(nn.Module):
 class LocalGroupEncoder(nn.Module):
     """``offsets [M, G, k, 3] -> [M, out_dim]``: residual point-wise conv per group, max+mean over k, then over G.
 
-    With ``center_aware`` each group's feature gets a linear embedding of its center added before the
-    pooling over groups (as PointNet++'s set abstraction keeps where each local shape is); otherwise the
-    branch is translation invariant and says what shapes the scene holds, not where.
+    The branch is translation invariant: it says what shapes the scene holds, not where.
     """
 
-    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 1, center_aware: bool = False):
+    def __init__(self, out_dim: int = 128, channels: int = 64, n_blocks: int = 1):
         super().__init__()
         self.stem = nn.Sequential(nn.Linear(3, channels), nn.ReLU())
         self.blocks = nn.Sequential(*[PointwiseResBlock(channels) for _ in range(n_blocks)])
         self.group_proj = nn.Sequential(nn.LayerNorm(2 * channels), nn.Linear(2 * channels, out_dim), nn.ReLU())
-        self.center_pos = nn.Linear(3, out_dim) if center_aware else None
         self.out = nn.Sequential(nn.Linear(2 * out_dim, out_dim), nn.LayerNorm(out_dim))
 
-    def forward(self, offsets: Tensor, centers: Tensor | None = None) -> Tensor:
+    def forward(self, offsets: Tensor) -> Tensor:
         x = self.blocks(self.stem(offsets))  # [M, G, k, C]
         x = self.group_proj(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the k points
-        if self.center_pos is not None:
-            x = x + self.center_pos(centers)
         return self.out(torch.cat([x.amax(-2), x.mean(-2)], dim=-1))  # max+mean over the G groups
 
 
@@ -82,9 +72,9 @@ class CenterEncoder(nn.Module):
 
 
 class PointCloudEncoder(nn.Module):
-    """``forward(groups [..., To, G, k, 3], centers [..., To, G, 3], agent_pos [..., To, S] = None) -> (f_l, f_c)``.
+    """``forward(groups [..., To, G, k, 3], centers [..., To, G, 3]) -> (f_l, f_c)``.
 
-    ``f_l`` is ``[..., local_dim]``, ``f_c`` ``[..., center_dim]``; ``agent_pos`` is read only with ``hand_index``.
+    ``f_l`` is ``[..., local_dim]``, ``f_c`` ``[..., center_dim]``.
 
     Args:
         n_obs_steps: number of history frames To (features of all frames are concatenated, then projected).
@@ -92,28 +82,18 @@ class PointCloudEncoder(nn.Module):
         channels: width of the local residual point-wise backbone; n_blocks: its residual blocks.
         center_hidden: hidden width of the center MLP.
         cloud_range: optional per-axis ``(lo [3], hi [3])`` bounds; maps the cloud to [-1, 1] per axis.
-        center_aware: the local branch adds each group's center embedding before pooling over groups.
-        hand_index: start of the end effector's world xyz in ``agent_pos`` (the cloud's frame); the center
-            branch then reads ``[c, c - hand]`` per center. None: world coordinates only.
-        local_frames: ``"all"`` (every frame through the local branch) or ``"last"`` (the newest only).
     """
 
     def __init__(self, n_obs_steps: int, local_dim: int = 128, center_dim: int = 64, channels: int = 64,
-                 n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None,
-                 center_aware: bool = False, hand_index: int | None = None, local_frames: str = "all"):
+                 n_blocks: int = 1, center_hidden: int = 64, cloud_range: tuple[Tensor, Tensor] | None = None):
         super().__init__()
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
-        if hand_index is not None and hand_index < 0:
-            raise ValueError(f"hand_index must be >= 0 (a position in agent_pos) or None, got {hand_index}")
-        if local_frames not in ("all", "last"):
-            raise ValueError(f"local_frames must be 'all' or 'last', got {local_frames!r}")
-        self.n_obs_steps, self.hand_index, self.local_frames = n_obs_steps, hand_index, local_frames
+        self.n_obs_steps = n_obs_steps
         self.local_dim, self.center_dim = local_dim, center_dim
-        self.local = LocalGroupEncoder(local_dim, channels, n_blocks, center_aware)
-        self.center = CenterEncoder(center_dim, center_hidden, 3 if hand_index is None else 6)
-        local_in = n_obs_steps if local_frames == "all" else 1
-        self.local_proj = nn.Linear(local_in * local_dim, local_dim) if local_in > 1 else nn.Identity()
+        self.local = LocalGroupEncoder(local_dim, channels, n_blocks)
+        self.center = CenterEncoder(center_dim, center_hidden, 3)
+        self.local_proj = nn.Linear(n_obs_steps * local_dim, local_dim) if n_obs_steps > 1 else nn.Identity()
         self.center_proj = nn.Linear(n_obs_steps * center_dim, center_dim) if n_obs_steps > 1 else nn.Identity()
         self.normalize = cloud_range is not None
         if self.normalize:
@@ -121,7 +101,7 @@ class PointCloudEncoder(nn.Module):
             self.register_buffer("cloud_mid", (lo + hi) / 2)
             self.register_buffer("cloud_scale", 2.0 / (hi - lo).clamp(min=1e-6))
 
-    def forward(self, groups: Tensor, centers: Tensor, agent_pos: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def forward(self, groups: Tensor, centers: Tensor) -> tuple[Tensor, Tensor]:
         if groups.dim() < 4 or groups.shape[-1] != 3 or centers.shape[-1] != 3:
             raise ValueError(
                 f"expected groups [..., To, G, k, 3] and centers [..., To, G, 3], got {tuple(groups.shape)}, "
@@ -134,21 +114,10 @@ class PointCloudEncoder(nn.Module):
                 f"expected {self.n_obs_steps} frames of G groups: groups {tuple(groups.shape)}, "
                 f"centers {tuple(centers.shape)}"
             )
-        hand = None
-        if self.hand_index is not None:
-            if agent_pos is None or agent_pos.shape[-2:-1] != (to,) or agent_pos.shape[-1] < self.hand_index + 3:
-                got = None if agent_pos is None else tuple(agent_pos.shape)
-                raise ValueError(f"hand_index={self.hand_index} needs agent_pos [..., {to}, >= {self.hand_index + 3}] "
-                                 f"holding the hand's xyz, got {got}")
-            hand = agent_pos[..., self.hand_index : self.hand_index + 3].to(centers.dtype)
         if self.normalize:
             groups, centers = groups * self.cloud_scale, (centers - self.cloud_mid) * self.cloud_scale
-            hand = None if hand is None else (hand - self.cloud_mid) * self.cloud_scale
-        lg, lc = (groups, centers) if self.local_frames == "all" else (groups[..., -1:, :, :, :], centers[..., -1:, :, :])
-        f_l = self.local(lg.reshape(-1, g, k, 3), lc.reshape(-1, g, 3))  # [M*To (or M), local_dim]
-        if hand is not None:
-            centers = torch.cat([centers, centers - hand[..., None, :]], dim=-1)
+        f_l = self.local(groups.reshape(-1, g, k, 3))  # [M*To, local_dim]
         f_c = self.center(centers.reshape(-1, g, centers.shape[-1]))
-        f_l = self.local_proj(f_l.reshape(*lead, lg.shape[-4] * self.local_dim))
+        f_l = self.local_proj(f_l.reshape(*lead, to * self.local_dim))
         f_c = self.center_proj(f_c.reshape(*lead, to * self.center_dim))
         return f_l, f_c

@@ -9,10 +9,6 @@ sinusoidal time embedding, then applies a chain of FiLM stages in the order of `
 CoLA-Flow ``{"local": f_l, "center": f_c, "state": s}`` — the paper's hierarchical geometric FiLM
 (local first, then center), then the proprioceptive state. ``cond_input=True`` also adds a projection
 of all conditions to every token's input embedding (a direct path that does not wait for the FiLM heads).
-
-``LatentUnetVelocity`` is the other form (the flow's ``velocity_net: unet`` switch): Diffusion Policy's
-temporal UNet, which DP3 and Flow Policy run over actions, here over the K latent tokens, with the
-conditions concatenated into one global vector that FiLMs every residual block (one FiLM, not two stages).
 """
 
 from __future__ import annotations
@@ -25,7 +21,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from colaflow.modules.film import HierarchicalFiLM
-from colaflow.modules.unet1d import ConditionalUnet1D
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -164,41 +159,3 @@ class LatentVelocityNet(nn.Module):
             h = block(h, t_emb, conds)
         return self.out(h)
 
-
-class LatentUnetVelocity(nn.Module):
-    """``forward(x [B, K, Dz], tau [B], cond) -> [B, K, Dz]`` by a ``ConditionalUnet1D`` over the K tokens.
-
-    Args:
-        latent_dim: Dz (the UNet's channels in and out); n_tokens: K, divisible by ``2 ** (len(down_dims) - 1)``.
-        cond_dims: ordered ``{name: size}``; the conditions are concatenated in this order.
-        down_dims: channels per UNet level (each a multiple of ``n_groups``); kernel_size: temporal kernel.
-        time_dim: step-embedding width; time_scale: the flow time enters as ``time_scale * tau``
-            (Flow Policy's 99, so the embedding sees the range a 100-step diffusion schedule would).
-        interval_time: a second time input ``interval = s - tau`` (MeanFlow), scaled the same way.
-    """
-
-    def __init__(self, latent_dim: int, n_tokens: int, cond_dims: Mapping[str, int],
-                 down_dims: tuple[int, ...] = (128, 256), kernel_size: int = 3, time_dim: int = 64,
-                 time_scale: float = 99.0, n_groups: int = 8, interval_time: bool = False):
-        super().__init__()
-        if not cond_dims:
-            raise ValueError("LatentUnetVelocity needs at least one conditioning feature in cond_dims")
-        if any(d % n_groups for d in down_dims):
-            raise ValueError(f"UNet widths must be multiples of {n_groups} (GroupNorm groups), got {tuple(down_dims)}")
-        self.latent_dim, self.n_tokens, self.time_scale = latent_dim, n_tokens, time_scale
-        self.cond_names = list(cond_dims)
-        self.unet = ConditionalUnet1D(latent_dim, sum(int(cond_dims[n]) for n in self.cond_names), time_dim,
-                                      down_dims, kernel_size, n_groups, interval_embedding=interval_time)
-        multiple = self.unet.length_multiple
-        if n_tokens % multiple:  # the UNet itself would only refuse at the first forward
-            raise ValueError(f"a UNet of {len(down_dims)} levels (down_dims={tuple(down_dims)}) halves the latent "
-                             f"tokens {len(down_dims) - 1} times, so n_segments must be divisible by {multiple}, "
-                             f"got {n_tokens}: use fewer levels or more segments")
-
-    def forward(self, x: Tensor, tau: Tensor, cond: Tensor | Mapping[str, Tensor],
-                interval: Tensor | None = None) -> Tensor:
-        check_tokens(x, self.n_tokens, self.latent_dim)
-        conds = ordered_conds(self.cond_names, cond, "LatentUnetVelocity")
-        tau = tau.expand(x.shape[0]) if tau.dim() == 0 else tau
-        interval = None if interval is None else self.time_scale * interval
-        return self.unet(x, self.time_scale * tau, torch.cat(conds, dim=-1), interval)

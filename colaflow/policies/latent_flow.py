@@ -25,11 +25,11 @@ from colaflow.modules.latent_vae import LatentStandardizer
 from colaflow.modules.mean_flow import MeanFlowObjective
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.modules.pointcloud_encoder import PointCloudEncoder
-from colaflow.modules.velocity_net import LatentUnetVelocity, LatentVelocityNet
+from colaflow.modules.velocity_net import LatentVelocityNet
 from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.dispersive_loss import DispersiveLoss
 from colaflow.objectives.loss_module import loss_input
-from colaflow.policies.base import PolicyMethod, ShapeMeta, check_positive
+from colaflow.policies.base import PolicyMethod, ShapeMeta
 from colaflow.policies.chunk_select import ChunkSelect
 from colaflow.policies.inference_config import SAMPLING_SETTINGS, SamplingConfig, check_settings
 from colaflow.policies.stages import (
@@ -46,7 +46,6 @@ from colaflow.policies.stages import (
 
 COND_KEYS = {"local": keys.LOCAL_FEATURE, "center": keys.CENTER_FEATURE, "state": keys.AGENT_POS_NORM}
 DISPERSED = ("local", "center")  # the learned condition embeddings the dispersive loss spreads (state is data)
-VELOCITY_NETS = ("tokens", "unet")
 
 
 @dataclass
@@ -75,15 +74,9 @@ class LatentFlowConfig(SamplingConfig):
     pcd_channels: int = 64
     pcd_blocks: int = 1
     normalize_point_cloud: bool = True  # map the cloud to [-1, 1] per axis (dataset bounds), as DP3 does (paper: metres)
-    local_center_aware: bool = False  # the local branch keeps where each group is (center embedding)
-    hand_relative_centers: bool = False  # centers also as offsets from the hand (tasks whose agent_pos has it)
-    local_frames: str = "all"  # frames the local branch encodes: all | last (about half the encoder's compute)
-    # velocity network and flow
-    velocity_net: str = "tokens"  # tokens (residual token-conv + two-stage FiLM, ours) | unet (DP's UNet, one FiLM)
-    vel_hidden_dim: int = 256  # tokens: width
-    vel_blocks: int = 3  # tokens: residual blocks
-    vel_down_dims: tuple[int, ...] = (128, 256)  # unet: channels per level (K = 4 tokens allow 3 levels)
-    vel_kernel: int = 3  # unet: temporal kernel over the tokens
+    # velocity network (residual token-conv + two-stage FiLM) and flow
+    vel_hidden_dim: int = 256  # width
+    vel_blocks: int = 3  # residual blocks
     time_dim: int = 64
     film_hidden: int | None = None
     film_zero_init: bool = False  # FiLM heads start at zero, not as the identity (paper: not stated)
@@ -92,10 +85,7 @@ class LatentFlowConfig(SamplingConfig):
     fm_weight: float = 1.0  # flow-matching term of consistency_fm
     delta: float = 0.01
     alpha: float = 1e-5
-    latent_min_std: float = 1e-3  # floor of the fitted latent std
-    latent_scale: str = "per_dim"  # flow targets: per_dim (unit variance per dim) | global (one std)
-    tau_dist: str = "uniform"  # training times: uniform (paper) | beta (pi0's, denser at the noise end)
-    noise_draws: int = 1  # (x0, tau) draws per target and condition (MAR's diffusion batch multiplier)
+    latent_min_std: float = 1e-3  # floor of the fitted per-dimension latent std
     # meanflow (Geng et al. 2025; colaflow/modules/mean_flow.py), the paper's values
     meanflow_fm_fraction: float = 0.75  # share of (tau, s) pairs with s = tau (plain flow matching), in [0, 1]
     meanflow_power: float = 1.0  # p of the adaptive loss weight 1 / (||err||^2 + c)^p, >= 0 (0: plain MSE)
@@ -117,8 +107,8 @@ class LatentFlowConfig(SamplingConfig):
                                  self.meanflow_time_mu, self.meanflow_time_sigma)
 
     def validate_flow(self, name: str) -> None:
-        """Raise ``ValueError`` for an unknown objective, sampler or latent scale, or a sampling setting out of
-        range (``check_settings``; ``name``: the method)."""
+        """Raise ``ValueError`` for an unknown objective or a sampling setting out of range (``check_settings``;
+        ``name``: the method)."""
         if self.objective not in ConsistencyFlow.OBJECTIVES:
             raise ValueError(f"{name}: objective must be one of {ConsistencyFlow.OBJECTIVES}, got {self.objective!r}")
         try:
@@ -130,19 +120,10 @@ class LatentFlowConfig(SamplingConfig):
         if not self.dispersive_temperature > 0:
             raise ValueError(f"{name}: dispersive_temperature must be > 0, got {self.dispersive_temperature}")
         check_settings({k: getattr(self, k) for k in SAMPLING_SETTINGS}, prefix=f"{name}: ")
-        if self.tau_dist not in ConsistencyFlow.TAU_DISTS:
-            raise ValueError(f"{name}: tau_dist must be one of {ConsistencyFlow.TAU_DISTS}, got {self.tau_dist!r}")
-        if int(self.noise_draws) != self.noise_draws or self.noise_draws < 1:
-            raise ValueError(f"{name}: noise_draws must be a whole number >= 1, got {self.noise_draws}")
-        if self.velocity_net not in VELOCITY_NETS:
-            raise ValueError(f"{name}: velocity_net must be one of {VELOCITY_NETS}, got {self.velocity_net!r}")
-        check_positive(self, "vel_down_dims", "vel_kernel")
         if not self.gripper_weight >= 0:
             raise ValueError(f"{name}: gripper_weight must be >= 0 (a loss weight), got {self.gripper_weight}")
         if not isinstance(self.gripper_head, bool):
             raise ValueError(f"{name}: gripper_head must be true or false, got {self.gripper_head!r}")
-        if self.latent_scale not in ("per_dim", "global"):
-            raise ValueError(f"{name}: latent_scale must be 'per_dim' or 'global', got {self.latent_scale!r}")
 
 
 class DP3Conditioner(nn.Module):
@@ -170,15 +151,6 @@ def build_wrist_encoder(c) -> nn.Module | None:
 
     return ResNet18Encoder(c.wrist_weights, c.wrist_group_norm, c.wrist_feature_dim,
                            channels_last=getattr(c, "wrist_channels_last", False))
-
-
-def hand_index(c, sm: ShapeMeta) -> int | None:
-    """Where the center branch finds the hand in ``agent_pos``: ``sm.hand_xyz`` with ``hand_relative_centers``.
-
-    None when the switch is off or the agent state holds no hand position (Adroit's joint angles), so
-    one configuration serves both suites.
-    """
-    return sm.hand_xyz if c.hand_relative_centers else None
 
 
 def gripper_options(c, sm: ShapeMeta, name: str) -> tuple[tuple[int, ...], dict]:
@@ -224,23 +196,18 @@ def build_latent_flow(c, sm: ShapeMeta, normalizer: MinMaxNormalizer | None = No
         cloud_range = normalizer.stats(keys.POINT_CLOUD)
     if c.pcd_encoder == "geometry":
         pcd_encoder = PointCloudEncoder(sm.n_obs_steps, c.local_dim, c.center_dim, c.pcd_channels, c.pcd_blocks,
-                                        cloud_range=cloud_range, center_aware=c.local_center_aware,
-                                        hand_index=hand_index(c, sm), local_frames=c.local_frames)
+                                        cloud_range=cloud_range)
         center_dim = c.center_dim
     else:
         pcd_encoder = DP3Conditioner(sm.n_obs_steps, c.local_dim)
         center_dim = c.local_dim
     cond_dims = {"local": c.local_dim, "center": center_dim, "state": sm.n_obs_steps * sm.agent_pos_dim}
     mean_flow = c.objective == "meanflow"  # the net gets a second time input, s - tau
-    if c.velocity_net == "unet":
-        velocity = LatentUnetVelocity(c.latent_dim, c.n_segments, cond_dims, tuple(c.vel_down_dims), c.vel_kernel,
-                                      c.time_dim, interval_time=mean_flow)
-    else:
-        velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
-                                     c.time_dim, c.film_hidden, c.film_zero_init, c.cond_input, interval_time=mean_flow)
+    velocity = LatentVelocityNet(c.latent_dim, c.n_segments, cond_dims, c.vel_hidden_dim, c.vel_blocks,
+                                 c.time_dim, c.film_hidden, c.film_zero_init, c.cond_input, interval_time=mean_flow)
     return pcd_encoder, ConsistencyFlow(velocity, delta=c.delta, alpha=c.alpha, objective=c.objective,
-                                        fm_weight=c.fm_weight, sampler=c.sampler, tau_dist=c.tau_dist,
-                                        noise_draws=c.noise_draws, mean_flow=c.mean_flow() if mean_flow else None)
+                                        fm_weight=c.fm_weight, sampler=c.sampler,
+                                        mean_flow=c.mean_flow() if mean_flow else None)
 
 
 class LatentFlowMethod(PolicyMethod):
@@ -264,7 +231,7 @@ class LatentFlowMethod(PolicyMethod):
         self.flow_loss = ConsistencyFlowLoss(self.flow)
         self.dispersive_loss = (DispersiveLoss(c.dispersive_weight, c.dispersive_temperature, DISPERSED)
                                 if c.dispersive_weight > 0 else None)
-        self.standardizer = LatentStandardizer(self.latent_shape, c.latent_min_std, c.latent_scale == "per_dim")
+        self.standardizer = LatentStandardizer(self.latent_shape, c.latent_min_std)
 
     # --- what a subclass provides -------------------------------------------------------------
     def build_autoencoder(self) -> None:
@@ -301,8 +268,7 @@ class LatentFlowMethod(PolicyMethod):
         ]
         if c.pcd_encoder == "geometry":
             st += [FPSGroup(c.n_groups, c.group_size)] if group else []
-            hand = (keys.AGENT_POS,) if self.pcd_encoder.hand_index is not None else ()  # the encoder reads the hand
-            st.append(PointCloudEncode(self.pcd_encoder, in_keys=(keys.PCD_GROUPS, keys.PCD_CENTERS, *hand)))
+            st.append(PointCloudEncode(self.pcd_encoder, in_keys=(keys.PCD_GROUPS, keys.PCD_CENTERS)))
         else:
             st.append(PointCloudEncode(self.pcd_encoder, in_keys=[keys.POINT_CLOUD]))
         if wrist:
@@ -413,4 +379,4 @@ class LatentFlowMethod(PolicyMethod):
 
 
 __all__ = ["COND_KEYS", "DP3Conditioner", "LatentFlowConfig", "LatentFlowMethod", "build_latent_flow",
-           "build_wrist_encoder", "gripper_options", "gripper_targets", "hand_index"]
+           "build_wrist_encoder", "gripper_options", "gripper_targets"]

@@ -28,6 +28,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from colaflow.errors import ConfigError
+from colaflow.io.recorded import RETIRED
 from colaflow.policies.inference_config import ExecutorConfig, SamplingConfig
 from colaflow.policies.registry import METHODS, method_class, registry_id
 
@@ -253,6 +254,8 @@ def _unknown(key: str, name: str, valid: Sequence[str], what: str) -> str:
     renamed = RENAMED_KEYS.get(key)
     if renamed:
         return f"{key} is now {renamed}"
+    if key.startswith("method.") and name in RETIRED:
+        return f"{key}: retired, a switch that lost (docs/findings.md, \"Retired switches\"); this version has no such option"
     close = difflib.get_close_matches(name, valid, n=1)
     hint = f" (did you mean {close[0]}?)" if close else ""
     return f"{key}: {what} has no key {name!r}{hint}; its keys: {', '.join(valid)}"

@@ -7,5 +7,5 @@ defaults:
 id: dp
 image_key: pixels
 crop_size: 76
-down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/usage.md, "Comparison protocols")
-#  DP's own sampler: 100 DDPM steps (the comparison uses DDIM 10) (num_inference_steps: 100)
+down_dims: [512, 1024, 2048]   # UNet channels per level, each >= 1 (the paper's widths; CPU runs pass smaller ones: docs/usage.md, "Comparison protocols")
+#  DP's own sampler is 100 DDPM steps (method.num_inference_steps=100); the comparison uses DDIM 10

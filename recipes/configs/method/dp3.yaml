@@ -5,4 +5,4 @@ defaults:
   - _self_
 id: dp3
 encoder: dp3
-down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/usage.md, "Comparison protocols")
+down_dims: [512, 1024, 2048]   # UNet channels per level, each >= 1 (the paper's widths; CPU runs pass smaller ones: docs/usage.md, "Comparison protocols")

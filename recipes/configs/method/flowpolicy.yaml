@@ -4,4 +4,4 @@ defaults:
   - /schema/method/flowpolicy@_here_   # every option, typed, with its default (--cfg job shows them)
   - _self_
 id: flowpolicy
-down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/usage.md, "Comparison protocols")
+down_dims: [512, 1024, 2048]   # UNet channels per level, each >= 1 (the paper's widths; CPU runs pass smaller ones: docs/usage.md, "Comparison protocols")

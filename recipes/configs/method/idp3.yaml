@@ -7,4 +7,4 @@ id: idp3
 encoder: idp3
 encoder_out: 128
 num_train_timesteps: 50
-down_dims: [256, 512, 1024]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/usage.md, "Comparison protocols")
+down_dims: [256, 512, 1024]   # UNet channels per level, each >= 1 (the paper's widths; CPU runs pass smaller ones: docs/usage.md, "Comparison protocols")

@@ -5,6 +5,6 @@ defaults:
   - /schema/method/mp1@_here_   # every option, typed, with its default (--cfg job shows them)
   - _self_
 id: mp1
-down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/usage.md, "Comparison protocols")
+down_dims: [512, 1024, 2048]   # UNet channels per level, each >= 1 (the paper's widths; CPU runs pass smaller ones: docs/usage.md, "Comparison protocols")
 dispersive_weight: 0.5         # lambda of the dispersive loss, >= 0 (0: off)
 cfg_scale: 1.0                 # MeanFlow's guidance scale w, > 0 (1: off; MP1's code trains with 2)

@@ -7,5 +7,5 @@ id: rdp_vq
 variant_of: rdp
 use_vq: true
 wrist: true
-down_dims: [512, 1024, 2048]   # the paper's widths (CPU runs may pass method.down_dims=[...], see docs/usage.md, "Comparison protocols")
-# RDP latent-diffusion config samples with 100 steps; the comparison uses DDIM 10
+down_dims: [512, 1024, 2048]   # UNet channels per level, each >= 1 (the paper's widths; CPU runs pass smaller ones: docs/usage.md, "Comparison protocols")
+#  RDP's latent-diffusion config samples 100 steps (method.num_inference_steps=100); the comparison uses DDIM 10

@@ -1,7 +1,7 @@
 # This machine through submitit (hydra-submitit-launcher's submitit_local), each run with the time and GPUs
 # of `resources:` in colaflow_offline.yaml. The plugin's own submitit_local stops a run after 60 minutes and
 # requeues it (3 times at most), so a run longer than that loses the steps since its last checkpoint each
-# hour: a DP3 Adroit run at 20 epochs takes ~90 minutes here, the paper's 150 epochs many hours.
+# hour; resources.timeout_min (minutes, >= 1) sets each run's own limit instead.
 # docs/usage.md, "Sweeps".
 defaults:
   - submitit_local
