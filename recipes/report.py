@@ -69,6 +69,7 @@ from colaflow.eval.sweep import (
     sweep_jobs,
     time_left,
 )
+from colaflow.io.recorded import run_executor
 from colaflow.training.run_folder import run_folder_state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -592,16 +593,10 @@ def transcription_mismatches(records: Sequence[Mapping[str, Any]], tol: float = 
 
 
 # --- a finished sweep -> records ------------------------------------------------------------------------------
-def _get(config: Mapping[str, Any], *paths: str, default: Any = None) -> Any:
-    """The first of the dotted ``paths`` that ``config`` holds (settings are renamed now and then)."""
-    flat = flatten(config)
-    return next((flat[p] for p in paths if p in flat), default)
-
-
 def executor_of(config: Mapping[str, Any]) -> str:
     """``paper`` (8 actions of one chunk), ``ensemble`` (re-plan every step, plain mean) or the settings in words."""
-    every = _get(config, "executor.replan_every", "env.n_action_steps", default=8)
-    ensemble = _get(config, "executor.ensemble", "env.temporal_ensemble")
+    executor = run_executor(config)  # older results name it env.n_action_steps / env.temporal_ensemble
+    every, ensemble = executor.replan_interval, executor.temporal_ensemble
     if ensemble is None:
         return "paper" if every == 8 else f"one chunk, re-plan every {every} steps"
     return "ensemble" if (every, ensemble) == (1, 0) else f"temporal ensemble (coefficient {ensemble}), re-plan every {every}"

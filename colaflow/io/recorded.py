@@ -30,7 +30,7 @@ LEGACY_FLOW_DEFAULTS = {"objective": "consistency", "normalize_point_cloud": Fal
 RETIRED: dict[str, Any] = {"local_center_aware": False, "hand_relative_centers": False, "local_frames": "all",
                            "tau_dist": "uniform", "noise_draws": 1, "velocity_net": "tokens", "vel_down_dims": [128, 256],
                            "vel_kernel": 3, "latent_scale": "per_dim"}
-"""Latent-flow options retired since, switches that lost (docs/findings.md, "Retired switches"), with their
+"""Latent-flow options retired since, switches that lost (docs/architecture.md, "Flow defaults"), with their
 default then: a record holding the default drops them; any other value names a model this version cannot build."""
 
 
@@ -106,15 +106,23 @@ def _with_executor(cfg: dict[str, Any], executor: Mapping[str, Any]) -> dict[str
     return {**cfg, "executor": {**dataclasses.asdict(ExecutorConfig()), **executor}}
 
 
+def run_executor(cfg: Mapping[str, Any]) -> ExecutorConfig:
+    """The executor a recorded run config ran: its ``executor`` section, else the old ``env`` keys, else the paper's."""
+    if "executor" in cfg:
+        return ExecutorConfig(**{**dataclasses.asdict(ExecutorConfig()), **(cfg["executor"] or {})})
+    env, old = cfg.get("env") or {}, dataclasses.asdict(LEGACY_EXECUTOR)
+    return ExecutorConfig(**{new: env.get(key, old[new]) for key, new in LEGACY_ENV_KEYS.items()})
+
+
 def upgrade_run_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """A recorded run config (a checkpoint's ``config.yaml``, a results file's ``config``) of any version in
     today's names, every method option present (module docstring)."""
     cfg = dict(cfg)
     if "executor" not in cfg and "method" in cfg:
-        env = dict(cfg.get("env") or {})
-        old = dataclasses.asdict(LEGACY_EXECUTOR)
-        executor = {new: env.pop(key, old[new]) for key, new in LEGACY_ENV_KEYS.items()}
-        cfg = _with_executor({**cfg, **({"env": env} if "env" in cfg else {})}, executor)
+        executor = dataclasses.asdict(run_executor(cfg))
+        if "env" in cfg:
+            cfg["env"] = {k: v for k, v in cfg["env"].items() if k not in LEGACY_ENV_KEYS}
+        cfg = _with_executor(cfg, executor)
     if isinstance(cfg.get("method"), Mapping):
         cfg["method"] = method_config(cfg["method"], legacy=True)
     return cfg

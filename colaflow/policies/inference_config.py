@@ -25,7 +25,7 @@ SELECTS = ("coherence", "mode", "both")
 
 @dataclass
 class ExecutorConfig:
-    """How the predicted chunks become actions (docs/findings.md, "Temporal ensembling").
+    """How the predicted chunks become actions (docs/findings.md, "Temporal ensembling of the chunks").
 
     ``replan_interval``: actions executed before the next chunk is predicted, 1 to the chunk's horizon (16).
     ``temporal_ensemble``: ACT's weight coefficient: each step executes the mean of every chunk covering it, a
@@ -39,8 +39,8 @@ class ExecutorConfig:
 
 @dataclass
 class SamplingConfig:
-    """How a latent-flow chunk policy samples (fields of ``LatentFlowConfig``; docs/findings.md, "Euler steps",
-    "Choosing among sampled chunks", "Sampling at the noise's mean").
+    """How a latent-flow chunk policy samples (fields of ``LatentFlowConfig``; docs/findings.md, "One flow step
+    returns the conditional mean").
 
     ``sample_steps``: flow evaluations per chunk (>= 1); ``sampler``: how steps > 1 are taken (``SAMPLERS``);
     ``noise_scale``: the base noise is ``noise_scale * N(0, I)`` (>= 0; 0: the deterministic chunk of its mean);

@@ -52,7 +52,7 @@ DISPERSED = ("local", "center")  # the learned condition embeddings the dispersi
 class LatentFlowConfig(SamplingConfig):
     """Options shared by the latent-flow methods: latent shape, decoder, wrist, conditioning, flow and sampling
     (``SamplingConfig``'s fields). The defaults are the shipped default method's; four of them depart from the
-    paper's design, which ``latent_flow/paper.yaml`` restores (docs/findings.md, "Flow defaults")."""
+    paper's design, which ``latent_flow/paper.yaml`` restores (docs/architecture.md, "Flow defaults")."""
 
     n_segments: int = 4  # K; segment length c = horizon / K (paper: 16 = 4 x 4)
     latent_dim: int = 16  # Dz per segment (ours)

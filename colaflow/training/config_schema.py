@@ -255,7 +255,7 @@ def _unknown(key: str, name: str, valid: Sequence[str], what: str) -> str:
     if renamed:
         return f"{key} is now {renamed}"
     if key.startswith("method.") and name in RETIRED:
-        return f"{key}: retired, a switch that lost (docs/findings.md, \"Retired switches\"); this version has no such option"
+        return f"{key}: retired, a switch that lost (docs/architecture.md, \"Flow defaults\"); this version has no such option"
     close = difflib.get_close_matches(name, valid, n=1)
     hint = f" (did you mean {close[0]}?)" if close else ""
     return f"{key}: {what} has no key {name!r}{hint}; its keys: {', '.join(valid)}"

@@ -17,7 +17,7 @@ device: auto               # auto | cpu | cuda: training, evaluation and latency
 out: outputs/${method.id}/${task}/seed${seed}
 logger: csv                # csv | tensorboard | wandb (offline) | none; files under ${out}/logs
 
-executor:                  # how the predicted chunks become actions; recorded in the checkpoint (docs/findings.md, "Temporal ensembling")
+executor:                  # how the predicted chunks become actions; recorded in the checkpoint (docs/findings.md, "Temporal ensembling of the chunks")
   replan_interval: 1       # actions of each 16-step chunk executed before the next is predicted, 1-16 (paper: 8; +preset=paper)
   temporal_ensemble: 0.0   # ACT's weight: each step executes the mean of the chunks covering it, a prediction a steps old weighing exp(x*a) (0: plain mean); null: one chunk open loop (paper)
 

@@ -22,10 +22,10 @@ executor:                  # replaces the checkpoint's executor (the run config'
   temporal_ensemble: ???   # ACT's weight, a prediction a steps old weighing exp(x*a) (0: plain mean); null: one chunk open loop (the paper)
 
 sampling:                  # latent-flow methods: replaces the checkpoint's sampling (method.<key> of its run config); ???: the checkpoint's
-  sample_steps: ???        # flow evaluations per chunk, >= 1 (docs/findings.md, "Euler steps")
+  sample_steps: ???        # flow evaluations per chunk, >= 1 (docs/findings.md, "One flow step returns the conditional mean")
   sampler: ???             # euler | consistency: how sample_steps > 1 are taken
-  noise_scale: ???         # base-noise scale, >= 0 (0: the deterministic chunk of its mean; docs/findings.md, "Sampling at the noise's mean")
-  candidates: ???          # chunks sampled per re-plan, one of them kept, >= 1 (docs/findings.md, "Choosing among sampled chunks")
+  noise_scale: ???         # base-noise scale, >= 0 (0: the deterministic chunk of its mean; docs/findings.md, "One flow step returns the conditional mean")
+  candidates: ???          # chunks sampled per re-plan, one of them kept, >= 1 (docs/findings.md, "One flow step returns the conditional mean")
   select: ???              # coherence (continues the executed chunk) | mode (the medoid) | both
   coherence_decay: ???     # coherence's weight ratio of consecutive overlapping steps, in (0, 1]
 

@@ -1,5 +1,5 @@
 # The paper's latent-flow design as first built (Consistency-FM, raw cloud, identity FiLM heads), over the
-# shipped defaults of LatentFlowConfig (docs/findings.md, "Flow defaults"); method=colaflow_paper and
+# shipped defaults of LatentFlowConfig (docs/architecture.md, "Flow defaults"); method=colaflow_paper and
 # colaflow_nowrist_paper use it.
 objective: consistency
 normalize_point_cloud: false
