@@ -117,10 +117,11 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     from colaflow.training.trainer import TrainConfig, fit
 
     frames = DemoDataset(tiny_dataset).frames
-    normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION]))
+    normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD]))
     method = build_method(TINY, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), normalizer)
     windows = WindowIndex(frames, list(method.obs_keys), 2, 16)
-    run_cfg = {"task": "metaworld/door-open-v3", "method": TINY, "seed": 0, "env": {"n_obs_steps": 2}}
+    run_cfg = {"task": "metaworld/door-open-v3", "method": TINY, "seed": 0, "env": {"n_obs_steps": 2},
+               "executor": {"replan_interval": 8, "temporal_ensemble": None}}  # the paper's executor: 8 of 16
     ckpt = tmp_path / "run" / "checkpoint"
     fit(
         method,

@@ -23,10 +23,10 @@ from colaflow.data.dataset import DatasetError, DemoDataset, DemoWriter
 from colaflow.errors import ConfigError, RunFolderError
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_METHOD = ["+method.latent_dim=4", "+method.enc_embed_dim=8", "+method.enc_hidden_dim=8",
-               "+method.dec_hidden_dim=16", "+method.local_dim=16", "+method.center_dim=8", "+method.pcd_channels=8",
-               "+method.pcd_blocks=1", "+method.n_groups=8", "+method.group_size=8", "+method.vel_hidden_dim=16",
-               "+method.vel_blocks=1", "+method.time_dim=8"]
+TINY_METHOD = ["method.latent_dim=4", "method.enc_embed_dim=8", "method.enc_hidden_dim=8",
+               "method.dec_hidden_dim=16", "method.local_dim=16", "method.center_dim=8", "method.pcd_channels=8",
+               "method.pcd_blocks=1", "method.n_groups=8", "method.group_size=8", "method.vel_hidden_dim=16",
+               "method.vel_blocks=1", "method.time_dim=8"]
 
 
 def main_overrides(out: Path, data: Path, *extra: str) -> list[str]:
@@ -158,7 +158,7 @@ def test_resume_with_a_grown_budget_trains_on_and_equals_an_uninterrupted_run(ti
 
     def setup():
         torch.manual_seed(0)
-        norm = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION]))
+        norm = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD]))
         m = build_method(TINY_COLAFLOW, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), norm)
         f, extra = apply_frame_transforms(frames, m.frame_transforms())
         return m, WindowIndex(f, list(m.obs_keys) + extra, 2, 16)
@@ -398,7 +398,7 @@ def test_each_stage_final_loss_is_logged_once(tiny_dataset, tmp_path):
 
     frames = DemoDataset(tiny_dataset).frames
     m = build_method(TINY_COLAFLOW, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2),
-                     MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION])))
+                     MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD])))
     f, extra = apply_frame_transforms(frames, m.frame_transforms())
     logger = CSVLogger(exp_name="train", log_dir=str(tmp_path / "logs"))
     fit(m, WindowIndex(f, list(m.obs_keys) + extra, 2, 16), TrainConfig(steps={"latent": 3, "flow": 3}, batch_size=4,
