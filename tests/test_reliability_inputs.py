@@ -24,6 +24,7 @@ from tensordict.nn import TensorDictModule
 from colaflow import keys
 from colaflow.data.dataset import DatasetError, DemoDataset, DemoWriter, file_manifest
 from colaflow.errors import ConfigError
+from colaflow.training.config_schema import check_command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
@@ -250,11 +251,12 @@ def test_non_finite_and_negative_settings_stop_the_main_job_before_any_work(tiny
                      ("train.lr=inf", "train.lr=inf must be a finite number > 0"),
                      ("train.weight_decay=nan", "train.weight_decay=nan"),
                      ("train.weight_decay=-1", "train.weight_decay=-1 must be a finite number >= 0"),
-                     ("train.steps.flow=nan", "train.steps.flow=nan must be an integer >= 0"),
+                     ("train.steps.flow=nan", "train.steps.flow=nan: Value 'nan' of type 'float' could not be converted"),
                      ("train.curve.episodes=-1", "train.curve.episodes=-1 must be an integer >= 0"),
-                     ("++method.latnt_dim=4", r"unknown option\(s\) \['latnt_dim'\]"),
+                     ("++method.latnt_dim=4", r"method.latnt_dim: method 'colaflow_nowrist' \(ColaFlowConfig\) has no key"),
                      ("logger=foo", "logger='foo' is not a logger")]:
-        with pytest.raises(ConfigError, match=msg):
+        with pytest.raises(ConfigError, match=msg):  # the types at composition, the keys by the schema, then ranges
+            check_command_line("colaflow_offline", main_overrides(out, tiny_dataset, bad))
             run(main_cfg(out, tiny_dataset, bad))
         assert not out.exists(), bad
     proc = recipe("colaflow_offline.py", *main_overrides(out, tiny_dataset, "++method.latnt_dim=4"))
@@ -268,16 +270,16 @@ def test_bad_evaluate_options_are_one_line_before_anything_is_written(tiny_check
     base = OmegaConf.load(ROOT / "recipes/configs/evaluate.yaml")
     del base["hydra"]
     out = tmp_path / "eval"
-    for bad, msg in [({"replan_every": 17}, "replan_every=17 must be between 1 and the chunk's 16 actions"),
-                     ({"sample_steps": 0}, "sample_steps=0 must be an integer >= 1"),
-                     ({"ensemble": float("nan")}, "ensemble=nan must be a finite number"),
+    for bad, msg in [({"executor": {"replan_interval": 17}}, r"executor.replan_interval=17 must be an integer in \[1, 16\]"),
+                     ({"sampling": {"sample_steps": 0}}, "sampling.sample_steps=0 must be an integer >= 1"),
+                     ({"executor": {"temporal_ensemble": float("nan")}}, "executor.temporal_ensemble=nan must be a finite"),
                      ({"logger": "foo"}, "logger='foo' is not a logger")]:
         cfg = OmegaConf.merge(base, {"checkpoint": str(tiny_checkpoint), "out_dir": str(out), "episodes": 1, **bad})
         with pytest.raises(ConfigError, match=msg):
             run(cfg)
         assert not out.exists(), bad
-    proc = recipe("evaluate.py", f"checkpoint={tiny_checkpoint}", f"out_dir={out}", "ensemble=nan")
-    assert "ensemble=nan" in one_line(proc) and not out.exists()
+    proc = recipe("evaluate.py", f"checkpoint={tiny_checkpoint}", f"out_dir={out}", "executor.temporal_ensemble=nan")
+    assert "executor.temporal_ensemble=nan" in one_line(proc) and not out.exists()
 
 
 # --- 4. a NaN prediction never leaves the policy nor reaches the next episode --------------------
@@ -323,7 +325,7 @@ def _nan_checkpoint(tiny_checkpoint: Path, out: Path, *, ensemble: bool) -> Path
     save_file(weights, str(out / "model.safetensors"))
     if ensemble:
         meta = json.loads((out / "meta.json").read_text())
-        meta["shape_meta"].update(temporal_ensemble=0.0, n_action_steps=1)
+        meta["executor"] = {"replan_interval": 1, "temporal_ensemble": 0.0}
         (out / "meta.json").write_text(json.dumps(meta))
     return out
 
@@ -336,7 +338,8 @@ def test_a_policy_with_nan_weights_holds_still_and_counts_it(tiny_checkpoint, tm
     ckpt = _nan_checkpoint(tiny_checkpoint, tmp_path / "nan" / "checkpoint", ensemble=False)
     for ensemble in (None, 0.0):
         env = envs.make_env(**colaflow.policy_env_kwargs(ckpt), episode_len=6)
-        policy = colaflow.load_policy(ckpt, ensemble=ensemble, replan_every=1 if ensemble is not None else None)
+        executor = {} if ensemble is None else {"temporal_ensemble": ensemble, "replan_interval": 1}
+        policy = colaflow.load_policy(ckpt, **executor)
         with torch.no_grad():
             roll = env.rollout(6, policy)
         env.close()
@@ -382,7 +385,7 @@ def test_deploy_ends_an_episode_with_a_nan_prediction_safely_and_runs_the_next(t
     ckpt = tmp_path / "ens" / "checkpoint"
     shutil.copytree(tiny_checkpoint, ckpt)
     meta = json.loads((ckpt / "meta.json").read_text())
-    meta["shape_meta"].update(temporal_ensemble=0.0, n_action_steps=1)  # ACT's ensemble, a chunk every step
+    meta["executor"] = {"replan_interval": 1, "temporal_ensemble": 0.0}  # ACT's ensemble, a chunk every step
     (ckpt / "meta.json").write_text(json.dumps(meta))
     log = tmp_path / "stops.log"
     monkeypatch.setenv("STOP_LOG", str(log))
