@@ -6,7 +6,6 @@ from __future__ import annotations
 import pytest
 import torch
 from conftest import ROOT, TINY_COLAFLOW
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch.nn import functional as F
@@ -16,6 +15,7 @@ from colaflow.modules.latent_vae import LatentActionDecoder
 from colaflow.objectives.latent_action_loss import LatentActionLoss
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.colaflow import ColaFlowConfig, ColaFlowMethod
+from colaflow.training.config_schema import compose
 from colaflow.training.setup import build_run
 
 PICK = "metaworld/pick-place-v3"
@@ -82,28 +82,29 @@ def test_decoder_head_emits_exactly_plus_minus_one_and_keeps_the_arm_dims():
 
 
 def _compose(overrides):
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
-        return OmegaConf.to_container(compose("colaflow_offline", overrides=overrides).method, resolve=True)
+    return OmegaConf.to_container(compose("colaflow_offline", overrides, ROOT / "recipes" / "configs").method, resolve=True)
 
 
 def test_switches_compose_and_read_the_gripper_dims_from_the_dataset(pick_dataset):
     from colaflow.data.dataset import load_demo_meta
 
     assert load_demo_meta(pick_dataset)["gripper_dims"] == [3]
-    cfg = _compose(["++method.gripper_weight=4"])
+    cfg = _compose(["method.gripper_weight=4"])
     assert cfg["gripper_weight"] == 4 and cfg["id"] == "colaflow_nowrist"
     run = build_run({**cfg, **{k: v for k, v in TINY_COLAFLOW.items() if k not in ("id", "variant_of")}},
                     pick_dataset, n_obs_steps=2)
     loss = run.method.latent_loss
     assert run.method.shape_meta.gripper_dims == (3,) and loss.gripper_weight == 4.0 and not loss.gripper_head
-    assert _compose([])["id"] == "colaflow_nowrist" and "gripper_weight" not in _compose([])  # default: as before
+    default = _compose([])
+    assert default["id"] == "colaflow_nowrist" and (default["gripper_weight"], default["gripper_head"]) == (1.0, False)
 
 
 def test_switches_are_a_no_op_with_a_note_without_gripper_dims(capsys):
     from colaflow.modules.normalizer import MinMaxNormalizer
 
     sm = ShapeMeta(action_dim=4, agent_pos_dim=9)
-    norm = MinMaxNormalizer({keys.ACTION: (-torch.ones(4), torch.ones(4)), keys.AGENT_POS: (-torch.ones(9), torch.ones(9))})
+    norm = MinMaxNormalizer({keys.ACTION: (-torch.ones(4), torch.ones(4)), keys.AGENT_POS: (-torch.ones(9), torch.ones(9)),
+                             keys.POINT_CLOUD: (-torch.ones(3), torch.ones(3))})
     cfg = {k: v for k, v in TINY_COLAFLOW.items() if k not in ("id", "variant_of")}
     m = ColaFlowMethod(sm, norm, ColaFlowConfig(**cfg, gripper_weight=4.0, gripper_head=True))
     assert "change nothing" in capsys.readouterr().out

@@ -250,7 +250,7 @@ def test_non_finite_and_negative_settings_stop_the_main_job_before_any_work(tiny
                      ("data.action_noise=nan", "data.action_noise=nan must be a finite number >= 0"),
                      ("train.lr=inf", "train.lr=inf must be a finite number > 0"),
                      ("train.weight_decay=nan", "train.weight_decay=nan"),
-                     ("train.weight_decay=-1", "train.weight_decay=-1 must be a finite number >= 0"),
+                     ("train.weight_decay=-1", r"train.weight_decay=-1(\.0)? must be a finite number >= 0"),  # a float key
                      ("train.steps.flow=nan", "train.steps.flow=nan: Value 'nan' of type 'float' could not be converted"),
                      ("train.curve.episodes=-1", "train.curve.episodes=-1 must be an integer >= 0"),
                      ("++method.latnt_dim=4", r"method.latnt_dim: method 'colaflow_nowrist' \(ColaFlowConfig\) has no key"),

@@ -28,7 +28,7 @@ def _setup(dataset: Path, method_cfg: dict = SMALL):
     ds = DemoDataset(dataset)
     f = ds.frames
     sm = ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2)
-    method = build_method(method_cfg, sm, MinMaxNormalizer(minmax_stats(f, [keys.AGENT_POS, keys.ACTION])))
+    method = build_method(method_cfg, sm, MinMaxNormalizer(minmax_stats(f, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD])))
     windows = WindowIndex(f, list(method.obs_keys), 2, 16)
     run_cfg = {"task": "metaworld/door-open-v3", "method": method_cfg, "seed": 0, "env": {"n_obs_steps": 2}}
     return method, windows, run_cfg
@@ -98,7 +98,7 @@ def test_held_out_metrics_are_reported(tiny_dataset, tmp_path):
     torch.manual_seed(0)
     f = DemoDataset(tiny_dataset).frames
     sm = ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2)
-    method = build_method(SMALL, sm, MinMaxNormalizer(minmax_stats(f, [keys.AGENT_POS, keys.ACTION])))
+    method = build_method(SMALL, sm, MinMaxNormalizer(minmax_stats(f, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD])))
     f, extra = apply_frame_transforms(f, method.frame_transforms())
     obs_keys = list(method.obs_keys) + extra
     train = WindowIndex(f, obs_keys, 2, 16, episodes=[0, 1])

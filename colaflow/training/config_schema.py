@@ -386,7 +386,7 @@ def check_command_line(config_name: str, argv: Sequence[str], config_dir: str | 
         try:
             cfg = compose(name, job, config_dir)
         except Exception as err:
-            bad = next((o for o in job if o.lstrip("+~").split("=", 1)[0] == str(getattr(err.__cause__, "full_key", ""))),
+            bad = next((o for o in reversed(job) if o.lstrip("+~").split("=", 1)[0] == str(getattr(err.__cause__, "full_key", ""))),
                        None)
             raise ConfigError(_message(err, bad)) from None
         check_schema(cfg, schema)
