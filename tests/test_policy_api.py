@@ -42,7 +42,7 @@ def test_load_policy_works_with_a_collector_over_a_batched_env(tiny_checkpoint):
 
 
 def test_load_policy_takes_a_batched_env_started_or_not_and_a_collector_runs_over_it(tiny_checkpoint):
-    """``load_policy(ckpt, env=SerialEnv/ParallelEnv)``, started or not; a Collector over the batched env (2 envs,
+    """``load_policy(ckpt, env=SerialEnv/ParallelEnv)``, started or not; a Collector over either batched env (2 envs,
     8 steps, one reset each) executes what each env alone gets from the same (noise-free) policy, step for step."""
     import functools
 
@@ -68,8 +68,13 @@ def test_load_policy_takes_a_batched_env_started_or_not_and_a_collector_runs_ove
     started.start()
     assert isinstance(colaflow.load_policy(tiny_checkpoint, env=started), torch.nn.Module)
     started.close()
-    parallel = ParallelEnv(2, make)  # not started: its workers do not exist yet
-    assert isinstance(colaflow.load_policy(tiny_checkpoint, env=parallel), torch.nn.Module)
+    parallel = ParallelEnv(2, make, create_env_kwargs=[{"seed": 3}, {"seed": 4}])  # not started: no workers yet
+    policy = colaflow.load_policy(tiny_checkpoint, env=parallel, noise_scale=0.0)
+    collector = Collector(parallel, policy, frames_per_batch=16, total_frames=16)  # the envs in worker processes
+    in_workers = next(iter(collector))
+    collector.shutdown()
+    assert in_workers.shape == (2, 8)
+    assert torch.allclose(in_workers.get(keys.ACTION), batch.get(keys.ACTION), atol=1e-5)
     focused = ParallelEnv(2, functools.partial(make, focus_points=64))  # the checks read the workers' env
     with pytest.raises(CheckpointError, match="trained on clouds with focus"):
         colaflow.load_policy(tiny_checkpoint, env=focused)
