@@ -207,3 +207,16 @@ def test_a_focused_cloud_on_the_robot_equals_the_envs_and_needs_the_gripper():
     finally:
         robot.close()
         env.close()
+
+
+def test_the_deployment_walkthrough_block_is_runnable_as_written():
+    """benchmarks/deployment_walkthrough.py runs docs/deployment.md's whole-path block: every line is a python
+    command, each recipe exists and gets test-sized settings, and the block goes from training to the export."""
+    walk = load_script("benchmarks/deployment_walkthrough.py")
+    lines = walk.doc_commands()
+    runs = [walk.runnable(line) for line in lines]
+    recipes = [Path(a[1]) for a in runs if a[1].endswith(".py")]
+    assert all(r.exists() for r in recipes) and [r.name for r in recipes][0] == "colaflow_offline.py"
+    assert {"colaflow_offline.py", "deploy.py", "export_policy.py"} <= {r.name for r in recipes}
+    assert any("import_lerobot" in line for line in lines) and any("exported=" in line for line in lines)
+    assert runs[0][2:4] == ["task=metaworld/door-open-v3", "out=outputs/door"] and "train.steps.flow=20" in runs[0]
