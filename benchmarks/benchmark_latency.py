@@ -6,7 +6,7 @@
     python benchmarks/benchmark_latency.py --methods colaflow flowpolicy --profile   # where the time goes
     python benchmarks/benchmark_latency.py --methods colaflow_nowrist --exported     # eager vs torch.export
     python benchmarks/benchmark_latency.py --methods colaflow_nowrist colaflow_nowrist:vel_hidden_dim=512  # an ablation
-    python benchmarks/benchmark_latency.py --methods colaflow colaflow:wrist_channels_last=true flowpolicy --exported
+    python benchmarks/benchmark_latency.py --methods colaflow colaflow:wrist_channels_last=false flowpolicy --exported
 
 Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly initialised weights
 (latency does not depend on the weight values; latent statistics are fitted on random chunks so
@@ -22,7 +22,7 @@ The yaml configs hold the papers' UNet widths (``--widths paper``); ``--widths c
 and loaded back with ``colaflow.deployable`` (its input check included), timed in the same rounds.
 ``--compile-wrist`` adds ``<id>:compiled-wrist`` for a method with a wrist camera: its ResNet-18 under
 ``torch.compile`` (compiled before the timing). The wrist options are method options, e.g.
-``colaflow:wrist_channels_last=true`` or ``colaflow:wrist_thread=true`` (docs/findings.md, "Channels-last convolutions ...").
+``colaflow:wrist_channels_last=false`` or ``colaflow:wrist_thread=true`` (docs/findings.md, "Channels-last convolutions ...").
 """
 
 from __future__ import annotations

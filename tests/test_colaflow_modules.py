@@ -480,10 +480,10 @@ def test_colaflow_chunk_executor_runs_on_a_rendered_metaworld_scene():
     assert (r[keys.ACTION_CHUNK][0] != r[keys.ACTION_CHUNK][8]).any()
 
 
-def test_channels_last_wrist_encoder_equals_the_default_layout_to_float_rounding():
+def test_channels_last_wrist_encoder_equals_the_nchw_layout_to_float_rounding():
     obs = synthetic_batch(2).exclude(keys.ACTION_CHUNK, keys.ACTION_IS_PAD)
     obs.set(keys.WRIST_IMAGE, torch.randint(0, 255, (2, TO, 3, 84, 84), dtype=torch.uint8))
-    m = make_method(wrist=True, wrist_weights=None, wrist_feature_dim=8).eval()
+    m = make_method(wrist=True, wrist_weights=None, wrist_feature_dim=8, wrist_channels_last=False).eval()
     for film in m.decoder.films:  # make the (identity-initialised) wrist FiLM active
         torch.nn.init.normal_(film.mlp[-1].weight, std=0.1)
     nhwc = make_method(wrist=True, wrist_weights=None, wrist_feature_dim=8, wrist_channels_last=True).eval()

@@ -97,7 +97,9 @@ def test_a_checkpoint_with_the_old_names_loads_and_acts_the_same(tiny_checkpoint
     old = _as_old_checkpoint(tiny_checkpoint, tmp_path / "old", {*TINY_COLAFLOW, *flow})
     assert "executor" not in json.loads((old / "meta.json").read_text())
     assert read_config(old)["executor"] == {"replan_interval": 8, "temporal_ensemble": None}
-    assert read_config(old)["method"] == read_config(tiny_checkpoint)["method"]
+    then, now = read_config(old)["method"], read_config(tiny_checkpoint)["method"]
+    assert then.pop("wrist_channels_last") is False and now.pop("wrist_channels_last") is True  # its day's layout
+    assert then == now
     kwargs = colaflow.policy_env_kwargs(old)
     actions = []
     for ckpt in (tiny_checkpoint, old):
@@ -142,3 +144,15 @@ def test_a_retired_switch_is_named_in_the_config_and_in_an_old_checkpoint(tiny_c
     (old / "config.yaml").write_text(yaml.safe_dump(cfg))
     with pytest.raises(CheckpointError, match=r"trained with method option\(s\) \{'local_frames': 'last'\}, retired"):
         colaflow.load_policy(old)
+
+
+def test_a_record_from_before_the_channels_last_default_keeps_the_nchw_wrist_layout():
+    """The wrist encoder's layout default changed (same weights, float rounding): a run config without the key,
+    written before, keeps the layout it was trained with; today's composed default is channels-last."""
+    from conftest import ROOT
+
+    from colaflow.training.config_schema import compose_method_config
+
+    old = upgrade_run_config({"task": "metaworld/door-open-v3", "method": {"id": "colaflow", "wrist": True}})
+    assert old["method"]["wrist_channels_last"] is False
+    assert compose_method_config("colaflow", ROOT / "recipes" / "configs")["wrist_channels_last"] is True

@@ -27,6 +27,8 @@ LEGACY_ENV_KEYS = {"n_action_steps": "replan_interval", "temporal_ensemble": "te
 LEGACY_FLOW_DEFAULTS = {"objective": "consistency", "normalize_point_cloud": False, "film_zero_init": True,
                         "cond_input": False}
 """Latent-flow options whose Python default was the paper's value when a record without them was written."""
+LEGACY_LAYOUT_DEFAULTS = {"wrist_channels_last": False}
+"""Latent-flow options whose default changed without changing the model (the same weights, float rounding)."""
 RETIRED: dict[str, Any] = {"local_center_aware": False, "hand_relative_centers": False, "local_frames": "all",
                            "tau_dist": "uniform", "noise_draws": 1, "velocity_net": "tokens", "vel_down_dims": [128, 256],
                            "vel_kernel": 3, "latent_scale": "per_dim"}
@@ -74,7 +76,7 @@ def method_config(method: Mapping[str, Any], *, legacy: bool = False) -> dict[st
         return method
     defaults = _defaults(cls)
     if legacy and issubclass(cls, LatentFlowConfig):
-        defaults.update(LEGACY_FLOW_DEFAULTS)
+        defaults.update(LEGACY_FLOW_DEFAULTS, **LEGACY_LAYOUT_DEFAULTS)
         for key, old in RETIRED.items():
             if key in method and plain(method[key]) == old:
                 del method[key]

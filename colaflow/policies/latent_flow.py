@@ -63,7 +63,7 @@ class LatentFlowConfig(SamplingConfig):
     wrist_weights: str | None = "imagenet"  # "imagenet" (if cached locally), a local file, or None
     wrist_group_norm: bool = True
     wrist_feature_dim: int = 64
-    wrist_channels_last: bool = False  # NHWC convolutions: faster on CPUs, features equal to float rounding only
+    wrist_channels_last: bool = True  # NHWC convolutions (faster on CPUs); false: NCHW, equal to float rounding
     wrist_thread: bool = False  # inference: the wrist encoder on a second thread beside the cloud and the flow
     # point cloud
     pcd_encoder: str = "geometry"  # "geometry" (ours, paper) | "dp3" (ablation)
