@@ -602,10 +602,11 @@ def executor_of(config: Mapping[str, Any]) -> str:
     return "ensemble" if (every, ensemble) == (1, 0) else f"temporal ensemble (coefficient {ensemble}), re-plan every {every}"
 
 
-def budget_of(config: Mapping[str, Any]) -> str:
-    """What a run's training was held to, in words."""
+def budget_of(config: Mapping[str, Any], stages: Sequence[str] | None = None) -> str:
+    """What a run's training was held to, in words; ``stages``: the stages its method trained (the others' step
+    counts in the config do not apply), None to name every stage the config sets."""
     t = config.get("train") or {}
-    steps = t.get("steps") or {}
+    steps = {k: v for k, v in (t.get("steps") or {}).items() if stages is None or k in stages}
     if t.get("budget_s"):
         clock = "process-CPU" if t.get("budget_clock") == "cpu" else "wall-clock"
         held = f"{t['budget_s']:g} {clock} seconds of training per run"
@@ -649,6 +650,12 @@ def _git_head() -> str:
         raise SystemExit("no git commit to record as the runs' code version here; pass --code SHA") from None
 
 
+def trained_stages(train_summary: Mapping[str, Any]) -> list[str] | None:
+    """The stages a run trained (``<stage>/steps_run`` of its train summary), None if it recorded none."""
+    stages = [k.split("/")[0] for k in train_summary if k.endswith("/steps_run")]
+    return stages or None
+
+
 def record_of(doc: Mapping[str, Any], *, study: str, command: str, code: str, source: str,
               variant: str | None = None, control: bool = False) -> dict[str, Any]:
     """The record of one results document (a method label ``method+x`` gives the variant ``x``)."""
@@ -664,7 +671,7 @@ def record_of(doc: Mapping[str, Any], *, study: str, command: str, code: str, so
               "executor": executor_of(config), "task": doc["task"], "suite": (config.get("suite") or {}).get("name"),
               "seed": doc["seed"], "n_episodes": doc["n_episodes"], "success": agg["pc_success"],
               "latency_ms": agg.get("latency_ms_median"), "smoothness": agg.get("smoothness_mean"),
-              "budget": budget_of(config), "policy_epochs": summary("epochs_run"), "train_cpu_s": summary("train_cpu_s"),
+              "budget": budget_of(config, trained_stages(ts)), "policy_epochs": summary("epochs_run"), "train_cpu_s": summary("train_cpu_s"),
               "code": code, "command": command, "source": source, "config_hash": config_hash(config)}
     if control:
         record["control"] = True

@@ -134,3 +134,15 @@ def test_a_results_file_outside_any_launch_needs_its_command(tmp_path):
         report.add_records([str(tmp_path)], "S", tmp_path / "results", code="abc1234")
     assert report.add_records([str(tmp_path)], "S", tmp_path / "results", code="abc1234",
                               command="python recipes/evaluate.py checkpoint=DIR")[1] == 1
+
+
+def test_a_records_budget_names_only_the_stages_its_method_trained():
+    config = {"train": {"steps": {"latent": 4000, "flow": 1500, "main": 1500}}, "data": {"episodes": 30}}
+    doc = {**_results_doc("metaworld/door-open-v3", 0, 50.0), "config": config,
+           "train_summary": {"latent/steps_run": 4000, "flow/steps_run": 1500, "flow/epochs_run": 59.0}}
+    r = report.record_of(doc, study="s", command="c", code="abc1234", source="x")
+    assert r["budget"] == "4000 latent steps + 1500 flow steps, 30 demonstrations"
+    doc["train_summary"] = {"main/steps_run": 1500}
+    assert report.record_of(doc, study="s", command="c", code="abc1234", source="x")["budget"] == (
+        "1500 main steps, 30 demonstrations")
+    assert report.budget_of(config) == "4000 latent steps + 1500 flow steps + 1500 main steps, 30 demonstrations"
