@@ -27,6 +27,9 @@ class EvalConfig:
     episodes: int = 50
     seed0: int = 0
     num_envs: int = 1
+    # batch_episodes: K > 1 steps K consecutive episodes in lockstep with one policy call on the batch per
+    # step (each worker too; the same per-episode results up to float rounding); 1 plays one at a time
+    batch_episodes: int = 1
     success_mode: str | None = None
     # timing: torch threads of the rollouts and the latency measurement (None keeps the current
     # count), timed chunk-policy calls at batch 1 after latency_warmup untimed ones, env steps timed
@@ -51,6 +54,8 @@ class EvalConfig:
             )
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        if self.batch_episodes < 1:
+            raise ValueError(f"batch_episodes must be >= 1 (1: one episode at a time), got {self.batch_episodes}")
         if self.success_mode not in (None, "any", "final"):
             raise ValueError(f"success_mode must be 'any' or 'final', got {self.success_mode!r}")
 
@@ -68,7 +73,7 @@ class EvalConfig:
         unknown = sorted(set(given) - set(known))
         if unknown:
             raise ConfigError(f"eval: unknown setting(s) {', '.join(unknown)}; the settings are {', '.join(known)}")
-        ints = ("episodes", "seed0", "num_envs", "threads", "latency_calls", "latency_warmup", "pcd_steps",
+        ints = ("episodes", "seed0", "num_envs", "batch_episodes", "threads", "latency_calls", "latency_warmup", "pcd_steps",
                 "video_episodes")
         try:
             cast = {k: (int(v) if k in ints and v is not None else v) for k, v in given.items()}

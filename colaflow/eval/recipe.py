@@ -92,6 +92,7 @@ def run_evaluation(
         "episodes": cfg.episodes,
         "seed0": cfg.seed0,
         "num_envs": cfg.num_envs,
+        **({"batch_episodes": cfg.batch_episodes} if cfg.batch_episodes != 1 else {}),  # absent: 1
         "threads": result.settings["threads"],
         "latency_calls": cfg.latency_calls,
         "latency_warmup": cfg.latency_warmup,

@@ -30,9 +30,12 @@ IGNORED_KEYS = frozenset(
      "train.checkpoint_every", "train.log_every"}
 )
 """Config keys that do not change a run's results (where it is written, how it is scheduled)."""
-EVAL_KEYS = ("episodes", "seed0", "latency_calls", "video_episodes")
+EVAL_KEYS = ("episodes", "seed0", "latency_calls", "video_episodes", "batch_episodes")
 """Evaluation settings a results file must share with the config (``eval.num_envs`` gives the same
-episodes, ``eval.progress`` only draws a bar)."""
+episodes, ``eval.progress`` only draws a bar). ``eval.batch_episodes`` counts: lockstep episodes match their
+serial runs only up to float rounding, which a long contact-rich episode can turn into another outcome."""
+EVAL_DEFAULTS = {"batch_episodes": 1}
+"""`EVAL_KEYS` a results file may lack, with the value it then was made with."""
 ADDED_KEYS = {"device": "cpu", "train.amp": False, "train.augment.scene_shift": 0.0, "env.n_points": 512, "env.focus_points": 0,
               "env.focus_radius": 0.1, "data.action_noise": 0.0, "data.noise_hold": 8}
 """Settings added after results files were first written, with the value that reproduces what runs
@@ -59,6 +62,7 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
     and a run's resolved config (`IGNORED_KEYS` aside; of ``eval`` only `EVAL_KEYS`)."""
     saved, current = dict(saved), dict(current)
     s_eval, c_eval = saved.pop("eval", {}) or {}, current.pop("eval", {}) or {}
+    s_eval, c_eval = {**EVAL_DEFAULTS, **s_eval}, {**EVAL_DEFAULTS, **c_eval}
     diffs = [f"eval.{k}: {s_eval.get(k)!r} -> {c_eval.get(k)!r}" for k in EVAL_KEYS if s_eval.get(k) != c_eval.get(k)]
     fs, fc = flatten(saved), flatten(current)
     for key in sorted(set(fs) | set(fc)):

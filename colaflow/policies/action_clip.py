@@ -56,6 +56,8 @@ class ActionClip(TensorDictModuleBase):
     since no entry of a chunk whose prediction diverged can be trusted. The hold uses the row's last
     executed action (entry ``replan_interval - 1`` of its previous chunk, the first entry without
     ``replan_interval``). ``reset_counts()`` restarts the counts (the evaluation does so at every episode).
+    ``row_clipped``/``row_counted`` [B] keep the same two counts per row of a batch of B chunks (a call on
+    another batch size starts them anew), so episodes played in lockstep are counted apart.
     """
 
     def __init__(self, low: Sequence[float] | torch.Tensor, high: Sequence[float] | torch.Tensor, *,
@@ -76,6 +78,8 @@ class ActionClip(TensorDictModuleBase):
         self.counted = 0
         self.clipped_dims = torch.zeros(low_t.shape[0], dtype=torch.long)
         self.held = 0
+        self.row_clipped: torch.Tensor | None = None  # [B] per batch row, as clipped / counted
+        self.row_counted: torch.Tensor | None = None
         self._last: torch.Tensor | None = None  # [..., A] last executed action per row (NaN: none yet)
 
     @classmethod
@@ -101,6 +105,7 @@ class ActionClip(TensorDictModuleBase):
     def reset_counts(self) -> None:
         self.clipped, self.counted, self.held = 0, 0, 0
         self.clipped_dims = torch.zeros_like(self.clipped_dims)
+        self.row_clipped, self.row_counted = None, None
 
     def reset(self) -> None:
         """Forget the last executed actions (every row starts an episode)."""
@@ -116,6 +121,15 @@ class ActionClip(TensorDictModuleBase):
             last = torch.where(init.reshape(like.shape[:-1] + (1,)).to(torch.bool), torch.nan, last)
         return last.to(like)
 
+    def _count_rows(self, outside: torch.Tensor) -> None:
+        """Add the call's clipped and seen actions per batch row (``outside`` [..., T], batch dims flattened)."""
+        rows = outside.reshape(-1, outside.shape[-1]).cpu()
+        if self.row_clipped is None or self.row_clipped.shape[0] != rows.shape[0]:
+            self.row_clipped = torch.zeros(rows.shape[0], dtype=torch.long)
+            self.row_counted = torch.zeros(rows.shape[0], dtype=torch.long)
+        self.row_clipped += rows.sum(-1)
+        self.row_counted += rows.shape[-1]
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         key = self.in_keys[0]
         plain = key == keys.ACTION  # [..., A]: each action is a chunk of one
@@ -129,6 +143,7 @@ class ActionClip(TensorDictModuleBase):
         self.clipped += int(outside.sum())
         self.counted += outside.numel()
         self.clipped_dims += per_dim.reshape(-1, per_dim.shape[-1]).sum(0).cpu()
+        self._count_rows(outside)
         out = torch.maximum(torch.minimum(x, high), low)
         if bool(bad.any()):
             rows = bad.any(-1).any(-1)  # [...]: the chunk held a non-finite value somewhere
@@ -157,6 +172,20 @@ def clip_counts(policy: Any) -> tuple[int, int] | None:
     if not stages:
         return None
     return sum(m.clipped for m in stages), sum(m.counted for m in stages)
+
+
+def clip_counts_per_row(policy: Any) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(clipped [B], counted [B])`` per batch row, summed over the ``ActionClip`` stages of ``policy`` (zeros
+    before any call); None without a stage."""
+    if not isinstance(policy, torch.nn.Module):
+        return None
+    stages = [m for m in policy.modules() if isinstance(m, ActionClip)]
+    if not stages:
+        return None
+    seen = [m for m in stages if m.row_clipped is not None]
+    if not seen:
+        return torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
+    return sum(m.row_clipped for m in seen), sum(m.row_counted for m in seen)
 
 
 def clip_counts_per_dim(policy: Any) -> tuple[list[int], int] | None:

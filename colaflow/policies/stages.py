@@ -31,6 +31,7 @@ from colaflow.modules.latent_vae import LatentStandardizer
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.inference_config import check_settings
+from colaflow.policies.row_noise import active_row_noise
 
 # ---------------------------------------------------------------------------------------------
 # Observation check
@@ -259,7 +260,11 @@ def base_noise(shape: Sequence[int], generator: torch.Generator | None, device: 
 
     The global draw passes no ``generator`` argument (the same numbers), since ``torch.export`` cannot trace
     ``randn(..., generator=None)`` with a symbolic batch size inside ``torch.cond`` (the exported executor).
+    Inside ``row_noise(seeds)`` (batched evaluation) each batch row draws from its episode's own stream.
     """
+    rows = active_row_noise()
+    if rows is not None:
+        return rows.randn(shape, generator, device, dtype)
     if generator is None:
         return torch.randn(tuple(shape), device=device, dtype=dtype)
     return torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)

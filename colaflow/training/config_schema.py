@@ -100,6 +100,7 @@ class EvalSection:
     episodes: int = MISSING
     seed0: int = MISSING
     num_envs: int = MISSING
+    batch_episodes: int = MISSING
     video_episodes: int = MISSING
     latency_calls: int = MISSING
     progress: bool = MISSING
@@ -173,6 +174,7 @@ class EvaluateEnv:
 @dataclass
 class EvaluateEval:
     num_envs: int = MISSING
+    batch_episodes: int = MISSING
     success_mode: str | None = MISSING
     latency_calls: int = MISSING
     latency_warmup: int = MISSING

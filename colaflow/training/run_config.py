@@ -163,6 +163,7 @@ def validate_run_config(cfg: Mapping[str, Any], spec: TaskSpec | None = None) ->
     if not simulated:
         check_offline(cfg, spec)
     _int(cfg, "eval.num_envs", 1)
+    _int(cfg, "eval.batch_episodes", 1, hint=" (episodes stepped in lockstep per policy call; 1: one at a time)")
     _int(cfg, "eval.seed0", 0)
     _int(cfg, "eval.latency_calls", 1)
     video = _int(cfg, "eval.video_episodes", 0)

@@ -75,6 +75,7 @@ eval:
   episodes: 50             # seeded closed-loop episodes, >= 1 (paper: 50); a task without a simulator plays none (0) and is scored on held-out episodes
   seed0: 0                 # episode i plays seed seed0 + i
   num_envs: 2              # worker processes, >= 1 (the same per-episode results as one)
+  batch_episodes: 1        # >= 1: episodes stepped in lockstep, one batched policy call per step (per worker); 1: one at a time
   video_episodes: 0        # record the first N episodes, 0 to episodes
   latency_calls: 50        # timed chunk-policy calls at batch 1, >= 1
   progress: true           # a progress bar

@@ -38,6 +38,7 @@ env:                       # envs.EnvConfig overrides; null keeps the checkpoint
 
 eval:
   num_envs: 1              # >1: episodes in that many worker processes (same per-episode results)
+  batch_episodes: 1        # >1: that many episodes in lockstep, one batched policy call per step (docs/evaluation.md)
   success_mode: null       # any | final; default per suite (MetaWorld any, Adroit final)
   latency_calls: 50        # timed chunk-policy calls at batch 1 ...
   latency_warmup: 10       # ... after this many untimed ones
