@@ -97,9 +97,7 @@ def test_a_checkpoint_with_the_old_names_loads_and_acts_the_same(tiny_checkpoint
     old = _as_old_checkpoint(tiny_checkpoint, tmp_path / "old", {*TINY_COLAFLOW, *flow})
     assert "executor" not in json.loads((old / "meta.json").read_text())
     assert read_config(old)["executor"] == {"replan_interval": 8, "temporal_ensemble": None}
-    then, now = read_config(old)["method"], read_config(tiny_checkpoint)["method"]
-    assert then.pop("wrist_channels_last") is False and now.pop("wrist_channels_last") is True  # its day's layout
-    assert then == now
+    assert read_config(old)["method"] == read_config(tiny_checkpoint)["method"]
     kwargs = colaflow.policy_env_kwargs(old)
     actions = []
     for ckpt in (tiny_checkpoint, old):
@@ -155,4 +153,6 @@ def test_a_record_from_before_the_channels_last_default_keeps_the_nchw_wrist_lay
 
     old = upgrade_run_config({"task": "metaworld/door-open-v3", "method": {"id": "colaflow", "wrist": True}})
     assert old["method"]["wrist_channels_last"] is False
+    nowrist = {"id": "colaflow_nowrist", "variant_of": "colaflow", "wrist": False}  # the layout is unused: today's
+    assert upgrade_run_config({"task": "t", "method": nowrist})["method"]["wrist_channels_last"] is True
     assert compose_method_config("colaflow", ROOT / "recipes" / "configs")["wrist_channels_last"] is True

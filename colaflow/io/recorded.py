@@ -28,7 +28,8 @@ LEGACY_FLOW_DEFAULTS = {"objective": "consistency", "normalize_point_cloud": Fal
                         "cond_input": False}
 """Latent-flow options whose Python default was the paper's value when a record without them was written."""
 LEGACY_LAYOUT_DEFAULTS = {"wrist_channels_last": False}
-"""Latent-flow options whose default changed without changing the model (the same weights, float rounding)."""
+"""Latent-flow options whose default changed without changing the model (the same weights, float rounding); a
+record with the wrist camera that lacks them keeps the value it was trained with."""
 RETIRED: dict[str, Any] = {"local_center_aware": False, "hand_relative_centers": False, "local_frames": "all",
                            "tau_dist": "uniform", "noise_draws": 1, "velocity_net": "tokens", "vel_down_dims": [128, 256],
                            "vel_kernel": 3, "latent_scale": "per_dim"}
@@ -76,7 +77,9 @@ def method_config(method: Mapping[str, Any], *, legacy: bool = False) -> dict[st
         return method
     defaults = _defaults(cls)
     if legacy and issubclass(cls, LatentFlowConfig):
-        defaults.update(LEGACY_FLOW_DEFAULTS, **LEGACY_LAYOUT_DEFAULTS)
+        defaults.update(LEGACY_FLOW_DEFAULTS)
+        if method.get("wrist", defaults.get("wrist")):  # without the wrist camera the layout is unused
+            defaults.update(LEGACY_LAYOUT_DEFAULTS)
         for key, old in RETIRED.items():
             if key in method and plain(method[key]) == old:
                 del method[key]
