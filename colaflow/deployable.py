@@ -6,6 +6,7 @@
 
     executor = load_executor("exported/")          # + executor.pt2: the executor the checkpoint was trained for
     action = executor(obs, is_init)                 # [B, A] one action per control step, state kept inside
+    executor.held                                   # chunks replaced by the hold chunk so far (non-finite)
 
 This module imports only the standard library and ``torch``; copy it beside the files to run a policy on
 a robot computer that has torch and nothing else. See docs/deployment.md.
@@ -31,8 +32,10 @@ from typing import Any
 import torch
 
 EXPORT_FORMAT = "colaflow-exported-policy"
-EXPORT_VERSION = 2
-READS_VERSIONS = (1, 2)  # version 1 recorded the executor as ``n_action_steps`` / ``temporal_ensemble``
+EXPORT_VERSION = 3
+READS_VERSIONS = (1, 2, 3)
+"""Version 1 recorded the executor as ``n_action_steps`` / ``temporal_ensemble``; a version 2 ``executor.pt2``
+returns no ``held`` flag and passes a non-finite chunk through (the caller must check the action)."""
 _DTYPES = {"uint8": torch.uint8, "float32": torch.float32}
 
 
@@ -195,7 +198,9 @@ class ExportedExecutor(ExportedPolicy):
     """The whole exported executor (``executor.pt2``): one action per call, its state kept here.
 
     ``executor(obs, is_init)`` -> action [B, A]: ``is_init`` [B] bool marks the rows that start an episode
-    (default: every row on the first call, none after). ``reset()`` forgets every row's chunks.
+    (default: every row on the first call, none after). ``reset()`` forgets every row's chunks. ``held`` counts
+    the chunks the program replaced by the hold chunk (a non-finite prediction), ``last_held`` [B] flags the rows
+    of the latest call (all False for a version 2 program, which has no such output).
     """
 
     def __init__(self, folder: str | Path):
@@ -208,6 +213,8 @@ class ExportedExecutor(ExportedPolicy):
         check_archive(path)  # before torch reads it: nothing unpickled, nothing run
         self.step_program = torch.export.load(str(path)).module()
         self.state: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.held = 0
+        self.last_held: torch.Tensor | None = None
 
     def reset(self) -> None:
         self.state = None
@@ -220,7 +227,10 @@ class ExportedExecutor(ExportedPolicy):
             shape = self.executor["state"]
             self.state = (torch.zeros(batch, *shape["chunks"]), torch.full((batch, *shape["ages"]), -1))
         init = torch.zeros(batch, dtype=torch.bool) if is_init is None else torch.as_tensor(is_init).reshape(batch)
-        action, *self.state = self.step_program(*inputs, init.to(torch.bool), *self.state)
+        action, chunks, ages, *held = self.step_program(*inputs, init.to(torch.bool), *self.state)
+        self.state = (chunks, ages)
+        self.last_held = held[0] if held else torch.zeros(batch, dtype=torch.bool)
+        self.held += int(self.last_held.sum())
         return action
 
 

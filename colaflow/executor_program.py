@@ -3,7 +3,7 @@
 The eager executors (``ChunkExecutor``, ``TemporalEnsembleExecutor``) keep their state in Python; a robot
 computer with torch alone needs it in the program. ``ExecutorProgram`` runs one control step for a batch::
 
-    action, chunks, ages = program(*observations, is_init, chunks, ages)
+    action, chunks, ages, held = program(*observations, is_init, chunks, ages)
 
 - ``is_init`` [B] bool: the row starts an episode (its stored chunks are forgotten);
 - ``chunks`` [B, S, H, A]: the ``S`` newest (clipped) chunks, newest first; ``ages`` [B, S] long: steps since
@@ -14,17 +14,20 @@ runs on the whole batch inside ``torch.cond`` (a step without a re-plan does not
 exactly as ``TemporalEnsembleExecutor`` does, and the re-planning rows keep their new chunk. The executed
 action is the mean of the chunks covering the step, a prediction made ``a`` steps ago weighing
 ``exp(temporal_ensemble * a)``; with ``S = 1`` it is the newest chunk's entry (``ChunkExecutor``:
-one chunk open loop). Chunks are clipped to the action box first, like ``load_policy``'s ``ActionClip``.
-An episode start forgets the row's chunk values as well as their ages (an expired NaN weighs 0, but 0 x NaN
-is NaN), only live chunks enter the mean, and a non-finite new chunk drops the row's history: a NaN
-prediction reaches the caller as that step's action (the deploy loop stops the episode before acting) and
-never the next episode.
+one chunk open loop). Each new chunk passes ``load_policy``'s last stage (``ActionClip``) as the eager policy
+does: a chunk with a NaN or inf anywhere is replaced whole by the hold chunk (``hold_actions``: 0 in
+``zero_dims``, elsewhere the row's last executed action, entry ``replan_interval - 1`` of its previous chunk, 0
+at an episode start), then clipped to the action box. ``held`` [B] bool flags the rows replaced at this step,
+so the caller sees it (the deploy loop stops the episode); no non-finite action leaves the program. An
+episode start forgets the row's chunk values as well as their ages (0 x NaN is NaN), and only live chunks
+enter the mean.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -51,10 +54,11 @@ class ExecutorProgram(nn.Module):
         chunk: the chunk module (``colaflow.export.ChunkProgram``); n_inputs: how many observations it takes.
         executor: ``ExecutorConfig`` (checked); horizon: the chunk length H; action_dim: A.
         low, high: the action box the chunks are clipped to (None: unbounded).
+        zero_dims: action dimensions that are velocity/delta commands, held at 0 (``hold_actions``).
     """
 
     def __init__(self, chunk: nn.Module, n_inputs: int, executor: ExecutorConfig, horizon: int, action_dim: int,
-                 low: Tensor | None = None, high: Tensor | None = None):
+                 low: Tensor | None = None, high: Tensor | None = None, zero_dims: Sequence[int] = ()):
         super().__init__()
         check_inference(executor, horizon=horizon)
         self.chunk, self.n_inputs, self.executor, self.action_dim = chunk, int(n_inputs), executor, int(action_dim)
@@ -65,6 +69,9 @@ class ExecutorProgram(nn.Module):
         if self.clip:
             self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).reshape(-1))
             self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).reshape(-1))
+        zero = torch.zeros(self.action_dim, dtype=torch.bool)
+        zero[list(int(d) for d in zero_dims)] = True
+        self.register_buffer("zero_dims", zero)
 
     def initial_state(self, batch: int) -> tuple[Tensor, Tensor]:
         """``(chunks, ages)`` of a batch with no stored chunk."""
@@ -72,15 +79,15 @@ class ExecutorProgram(nn.Module):
                 torch.full((batch, self.slots), -1, dtype=torch.long))
 
     def _new_chunk(self, chunks: Tensor, *obs: Tensor) -> Tensor:
-        chunk = self.chunk(*obs)
-        if self.clip:
-            chunk = torch.maximum(torch.minimum(chunk, self.high), self.low)
-        return chunk.reshape(chunks[:, 0].shape)  # the same symbolic shape as the other branch
+        return self.chunk(*obs).reshape(chunks[:, 0].shape)  # the same symbolic shape as the other branch
+
+    def _clipped(self, x: Tensor) -> Tensor:
+        return torch.maximum(torch.minimum(x, self.high), self.low) if self.clip else x
 
     def _no_chunk(self, chunks: Tensor, *obs: Tensor) -> Tensor:
         return chunks[:, 0].clone()
 
-    def forward(self, *args: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, *args: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         obs, (is_init, chunks, ages) = args[: self.n_inputs], args[self.n_inputs:]
         h, r = self.horizon, self.replan_interval
         ages = torch.where(is_init.reshape(-1, 1), -1, ages)
@@ -88,9 +95,10 @@ class ExecutorProgram(nn.Module):
         newest = ages[:, 0]
         replan = (newest < 0) | (newest >= r)
         new = torch.cond(replan.any(), self._new_chunk, self._no_chunk, (chunks, *obs))
-        bad = replan & ~torch.isfinite(new).flatten(1).all(-1)  # a diverged prediction drops the row's history
-        ages = torch.where(bad[:, None], -1, ages)
-        chunks = torch.where(bad[:, None, None, None], 0.0, chunks)
+        held = replan & ~torch.isfinite(new).flatten(1).all(-1)  # ActionClip's rule: checked before clipping
+        last = torch.where((newest >= 0)[:, None], chunks[:, 0, min(r, h) - 1], 0.0)  # the last executed action
+        hold = self._clipped(torch.where(self.zero_dims, 0.0, last))
+        new = self._clipped(torch.where(held[:, None, None], hold.unsqueeze(1).expand_as(new), new))
         chunks = torch.where(replan[:, None, None, None], torch.cat([new.unsqueeze(1), chunks[:, :-1]], 1), chunks)
         shifted = torch.cat([torch.zeros_like(ages[:, :1]), ages[:, :-1]], 1)
         ages = torch.where(replan[:, None], shifted, ages)
@@ -101,4 +109,4 @@ class ExecutorProgram(nn.Module):
         weight = torch.where(live, torch.exp(self.temporal_ensemble * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
         action = (weight.unsqueeze(-1) * picked).sum(1) / weight.sum(1, keepdim=True)
         ages = torch.where(ages >= 0, ages + 1, ages)
-        return action, chunks, ages
+        return action, chunks, ages, held

@@ -8,13 +8,13 @@ exported outputs are equal for the same seed. The observation check (shapes, dty
 is data-dependent Python, so it is left to the loader (``colaflow.deployable``), which checks
 each input against the specs saved beside the program. ``executor.pt2`` is the whole executor the
 checkpoint was trained for (``colaflow.executor_program``: temporal ensemble or one chunk open loop,
-action clipping, the state as explicit inputs and outputs) around the same chunk policy. Both take
-any batch size.
+the hold of a non-finite chunk and action clipping as ``load_policy``'s ``ActionClip``, the state as explicit
+inputs and outputs, a ``held`` flag per row) around the same chunk policy. Both take any batch size.
 
 Files (``write_exported``)::
 
     OUT/policy.pt2     torch.export program (``torch.export.load``), inputs in ``spec["inputs"]`` order
-    OUT/executor.pt2   (*observations, is_init, chunks, ages) -> (action, chunks, ages); ``spec["executor"]``
+    OUT/executor.pt2   (*observations, is_init, chunks, ages) -> (action, chunks, ages, held); ``spec["executor"]``
     OUT/policy.json    input names/shapes/dtypes, action dim, horizon, executor and sampling settings, method, task
 
 See docs/deployment.md.
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -104,14 +105,16 @@ def export_chunk_policy(chunk_policy: TensorDictModuleBase, example: Sequence[to
     return exported, specs
 
 
-def executor_program(method, executor: ExecutorConfig, bounds: dict | None) -> ExecutorProgram:
-    """The method's whole executor (``colaflow.executor_program``) over its global-RNG chunk policy."""
+def executor_program(method, executor: ExecutorConfig, bounds: dict | None,
+                     zero_dims: Sequence[int] = ()) -> ExecutorProgram:
+    """The method's whole executor (``colaflow.executor_program``) over its global-RNG chunk policy; ``zero_dims``:
+    the action dims its hold after a non-finite chunk keeps at 0 (``TaskSpec.delta_dims``)."""
     policy = global_rng_policy(method)
     specs = input_specs(policy)
     low, high = (None, None) if bounds is None else (bounds["low"], bounds["high"])
     sm = method.shape_meta
     return ExecutorProgram(ChunkProgram(policy, list(specs)), len(specs), executor, sm.horizon, sm.action_dim,
-                           low, high).eval()
+                           low, high, zero_dims).eval()
 
 
 def export_executor(program: ExecutorProgram, specs: dict[str, ObsSpec]):
@@ -133,22 +136,32 @@ def executor_inputs(specs: dict[str, ObsSpec], steps: int, seed: int, batch: int
     return out
 
 
-def check_executor_equal(method, exported, specs: dict[str, ObsSpec], executor: ExecutorConfig,
-                         bounds: dict | None, seed: int = 0, tol: float = 1e-5) -> float:
-    """Max abs difference of the eager executor's actions (``chunk_executor`` over the clipped chunk policy, as
-    ``load_policy`` builds it) and the exported executor's, at batch 1 and 2 for ``horizon + 4`` steps."""
+def eager_executor(method, executor: ExecutorConfig, bounds: dict | None, zero_dims: Sequence[int] = ()):
+    """The eager executor ``load_policy`` builds (``chunk_executor`` over the chunk policy ending in an ``ActionClip``
+    to ``bounds``, unbounded when None), over the global-RNG chunk policy the programs are traced from."""
     from colaflow.policies.action_clip import ActionClip, with_action_clip
     from colaflow.policies.executor import chunk_executor
 
-    chunk = global_rng_policy(method)
-    if bounds is not None:
-        chunk = with_action_clip(chunk, ActionClip.from_bounds(bounds))
+    n, horizon = method.shape_meta.action_dim, method.shape_meta.horizon
+    box = bounds if bounds is not None else {"low": [-math.inf] * n, "high": [math.inf] * n}
+    clip = ActionClip.from_bounds(box, replan_interval=int(executor.replan_interval), zero_dims=zero_dims)
+    return chunk_executor(with_action_clip(global_rng_policy(method), clip), horizon, executor,
+                          zero_dims=tuple(zero_dims))
+
+
+def check_executor_equal(method, exported, specs: dict[str, ObsSpec], executor: ExecutorConfig,
+                         bounds: dict | None, seed: int = 0, tol: float = 1e-5, zero_dims: Sequence[int] = ()) -> float:
+    """Max abs difference of the eager executor's actions (``eager_executor``, as ``load_policy`` builds it) and the
+    exported executor's, at batch 1 and 2 for ``horizon + 4`` steps; both must replace as many non-finite chunks."""
+    from colaflow.policies.action_clip import held_chunks
+
     program = exported.module()
     n, horizon = method.shape_meta.action_dim, method.shape_meta.horizon
     slots = executor_slots(executor, horizon)
     diff = 0.0
     for batch in (1, 2):
-        eager = chunk_executor(chunk, horizon, executor)
+        eager = eager_executor(method, executor, bounds, zero_dims)
+        held = 0
         chunks = torch.zeros(batch, slots, horizon, n)
         ages = torch.full((batch, slots), -1, dtype=torch.long)
         torch.manual_seed(seed)
@@ -161,10 +174,14 @@ def check_executor_equal(method, exported, specs: dict[str, ObsSpec], executor: 
                 want = eager(td).get(keys.ACTION)
                 after_eager = torch.get_rng_state()
                 torch.set_rng_state(state)
-                got, chunks, ages = program(*obs, is_init, chunks, ages)
+                got, chunks, ages, flags = program(*obs, is_init, chunks, ages)
                 state = torch.get_rng_state()
                 if not torch.equal(state, after_eager):
                     raise RuntimeError("the exported executor draws noise at other steps than the eager one; not written")
+                held += int(flags.sum())
+                if held != held_chunks(eager):
+                    raise RuntimeError(f"the exported executor held {held} chunks, the eager one {held_chunks(eager)}; "
+                                       "not written")
                 diff = max(diff, float((want - got).abs().max()))
     if not diff <= tol:
         raise RuntimeError(f"exported executor's actions differ from the eager ones by {diff:.3g} (> {tol}); not written")
@@ -210,12 +227,13 @@ def check_equal(method, exported, specs: dict[str, ObsSpec], seed: int = 0, tol:
 
 def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None = None,
                    example: Sequence[torch.Tensor] | None = None, executor: ExecutorConfig | None = None,
-                   bounds: dict | None = None) -> Path:
+                   bounds: dict | None = None, zero_dims: Sequence[int] = ()) -> Path:
     """Export the method's chunk policy (``global_rng_policy``) and its whole executor to ``out_dir``
     (``policy.pt2``, ``executor.pt2`` + ``policy.json``).
 
     ``executor``: how the chunks are executed (default ``ExecutorConfig()``); ``bounds`` (``{"low", "high"}``): the
-    action box the executor clips chunks to (None: unbounded). ``policy.json`` records the executor by its
+    action box the executor clips chunks to (None: unbounded); ``zero_dims``: the action dims its hold after a
+    non-finite chunk keeps at 0 (``TaskSpec.delta_dims``; the others hold their last value). ``policy.json`` records the executor by its
     settings' names and the sampling settings the program was traced with (latent-flow methods; None otherwise).
     """
     out = Path(out_dir)
@@ -223,7 +241,7 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
     executor = executor or ExecutorConfig()
     sampling = sampling_of(method.config)
     exported, specs = export_chunk_policy(global_rng_policy(method), example)
-    program = export_executor(executor_program(method, executor, bounds), specs)
+    program = export_executor(executor_program(method, executor, bounds, zero_dims), specs)
     out.mkdir(parents=True, exist_ok=True)
     spec = {
         "format": EXPORT_FORMAT,
@@ -240,10 +258,12 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
     }
     spec["max_batch"] = None  # any batch size
     spec["executor"] = {**executor_spec(executor, sm.horizon, sm.action_dim), "action_bounds": bounds,
+                        "zero_dims": [int(d) for d in zero_dims],
                         "inputs": [i["key"] for i in spec["inputs"]] + ["is_init", "chunks", "ages"],
-                        "outputs": ["action", "chunks", "ages"]}
+                        "outputs": ["action", "chunks", "ages", "held"]}
     spec["check_max_abs_diff"] = check_equal(method, exported, specs)
-    spec["executor"]["check_max_abs_diff"] = check_executor_equal(method, program, specs, executor, bounds)
+    spec["executor"]["check_max_abs_diff"] = check_executor_equal(method, program, specs, executor, bounds,
+                                                                  zero_dims=zero_dims)
     torch.export.save(exported, str(out / "policy.pt2"))
     torch.export.save(program, str(out / "executor.pt2"))
     (out / "policy.json").write_text(json.dumps(spec, indent=2, sort_keys=True))
@@ -266,7 +286,8 @@ def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, *, task_s
                       **settings: Any) -> Path:
     """Export a trained checkpoint's chunk policy and the executor it was trained for (method, task and
     modalities go into ``policy.json``); ``settings`` (``replan_interval``, ``temporal_ensemble``) replace the
-    executor's as in ``load_policy``. Chunks are clipped to the checkpoint's action box (``checkpoint_action_bounds``)."""
+    executor's as in ``load_policy``. Chunks are clipped to the checkpoint's action box (``checkpoint_action_bounds``)
+    and a non-finite one held with its task spec's ``delta_dims`` at 0, as ``load_policy`` does."""
     from colaflow.io.checkpoint import load_checkpoint
     from colaflow.io.recorded import executor_of
 
@@ -277,7 +298,9 @@ def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, *, task_s
     method, _, meta = load_checkpoint(checkpoint_dir)
     executor = dataclasses.replace(executor_of(meta), **executor_given)
     check_inference(executor, horizon=method.shape_meta.horizon)
+    spec = recorded_task_spec(meta) or task_spec
     return write_exported(method, out_dir, executor=executor, bounds=checkpoint_action_bounds(meta, task_spec),
+                          zero_dims=spec.delta_dims if spec is not None else (),
                           meta={"method": meta["method"], "task": meta.get("task"),
                                 "modalities": meta.get("modalities", []),
                                 "checkpoint": str(Path(checkpoint_dir).resolve())})

@@ -68,6 +68,11 @@ class ExportedStep:
         self.executor = load_executor(folder)
         self.action_dim = self.executor.action_dim
 
+    @property
+    def held(self) -> int:
+        """Chunks the program replaced by its hold chunk (``hold_counters`` reads it: the loop stops the episode)."""
+        return self.executor.held
+
     def __call__(self, td):
         obs = {k: td.get(k).unsqueeze(0) for k in self.executor.input_keys}
         td.set(keys.ACTION, self.executor(obs, td.get(keys.IS_INIT).reshape(1)).squeeze(0))

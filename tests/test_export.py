@@ -46,7 +46,8 @@ torch.manual_seed(int(sys.argv[4]))
 actions = []
 for s in steps:
     with torch.no_grad():
-        action, chunks, ages = step(*[s[k] for k in names], s["is_init"], chunks, ages)
+        action, chunks, ages, held = step(*[s[k] for k in names], s["is_init"], chunks, ages)
+    assert not held.any()
     actions.append(action)
 torch.save(torch.stack(actions), sys.argv[3])
 print("LOADED", sorted(m for m in sys.modules if m.split(".")[0] in ("colaflow", "tensordict", "torchrl", "envs")))

@@ -207,11 +207,12 @@ def reset_clip_counts(policy: Any) -> None:
                 m.reset_counts()
 
 
-def hold_counters(policy: Any) -> list[torch.nn.Module]:
+def hold_counters(policy: Any) -> list[Any]:
     """The modules of ``policy`` that replace non-finite chunks and count them in ``held`` (its ``ActionClip``
-    stages and a ``TemporalEnsembleExecutor``)."""
+    stages and a ``TemporalEnsembleExecutor``); a policy that is no module but counts ``held`` itself (the exported
+    executor) is its own counter."""
     if not isinstance(policy, torch.nn.Module):
-        return []
+        return [policy] if isinstance(getattr(policy, "held", None), int) else []
     return [m for m in policy.modules() if isinstance(getattr(m, "held", None), int)]
 
 

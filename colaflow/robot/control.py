@@ -3,8 +3,8 @@
 Each control period: observe, stop if any reading is older than ``stale_after_s`` on the robot's
 clock (or has not advanced since the previous step), build the policy input
 (``ObservationBuilder``: NaN/inf stops the loop), run the policy (a ``ChunkExecutor``: a new chunk
-every ``replan_interval`` steps), stop on a non-finite action or when the policy's ``ActionClip``
-replaced a non-finite chunk by its hold chunk, clip the action into the configured box, send it,
+every ``replan_interval`` steps), stop on a non-finite action or when the policy (its ``ActionClip``, or
+the exported executor's ``held`` flag) replaced a non-finite chunk by its hold chunk, clip the action into the configured box, send it,
 then sleep to the next tick. Every stop calls ``robot.stop()`` (hold still) before the episode
 ends; so does a robot call or a policy that raises, whose error then ends the run (``RobotError``
 for the robot's). Per-step latency (observation read to
@@ -171,7 +171,7 @@ def _run_steps(robot: Robot, policy: Callable[[TensorDictBase], TensorDictBase],
             with torch.no_grad():
                 td = policy(td)
             if sum(m.held for m in counters) > held:
-                raise SafetyStop("the policy predicted a non-finite chunk (its ActionClip replaced it by the hold chunk)")
+                raise SafetyStop("the policy predicted a non-finite chunk (replaced by the hold chunk)")
             action = td.get(keys.ACTION).detach().cpu().numpy().astype(np.float32).reshape(-1)
             if action.shape != low.shape:
                 raise SafetyStop(f"policy gave a {action.shape[0]}-dim action, the robot takes {low.shape[0]}")
