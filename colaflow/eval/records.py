@@ -30,6 +30,8 @@ class EpisodeRecord:
     observations: list[TensorDictBase] | None = None  # recorded chunk-policy inputs (first episode)
     clipped_actions: int | None = None  # actions the policy's ActionClip stage had to clip (None: no such stage)
     counted_actions: int | None = None  # actions that stage saw (the executed part of each chunk)
+    held_chunks: int | None = None  # non-finite chunks replaced by the hold chunk (None: the policy cannot)
+    held_actions: int | None = None  # executed actions of those chunks (None: no ActionClip stage)
 
 
 @dataclass
@@ -58,6 +60,7 @@ class EvalResult:
         counted = [e for e in self.episodes if e.counted_actions]
         clip_fraction = (sum(e.clipped_actions for e in counted) / sum(e.counted_actions for e in counted)
                          if counted else None)
+        held = [e for e in self.episodes if e.held_chunks is not None]
         placed = [e.objects_placed for e in self.episodes if e.objects_placed is not None]
         stopped = [e.info.get("protective_stop") is not None for e in self.episodes]
         lat, pcd, roll = self.latency or {}, self.pcd_latency or {}, self.rollout_latency or {}
@@ -84,4 +87,9 @@ class EvalResult:
             "rollout_latency_ms_median": roll.get("median_ms"),
             "rollout_latency_ms_p95": roll.get("p95_ms"),
             "action_clip_fraction": clip_fraction,
+            "held_chunks": int(sum(e.held_chunks for e in held)) if held else None,
+            "held_actions": (int(sum(e.held_actions for e in held if e.held_actions is not None))
+                             if any(e.held_actions is not None for e in held) else None),
+            "held_episodes": int(sum(e.held_chunks > 0 for e in held)) if held else None,
+            "held_successes": int(sum(e.held_chunks > 0 and e.success for e in held)) if held else None,
         }

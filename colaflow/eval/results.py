@@ -89,6 +89,8 @@ def build_results(
                 "chunk_latency_ms": [round(t, 4) for t in e.chunk_latency_ms],
                 "clipped_actions": e.clipped_actions,
                 "counted_actions": e.counted_actions,
+                "held_chunks": e.held_chunks,
+                "held_actions": e.held_actions,
             }
         )
     return _clean(
@@ -124,6 +126,13 @@ def write_results(
     if result is not None:
         np.savez_compressed(out / "actions.npz", **{f"seed_{e.seed}": e.actions for e in result.episodes})
     return path
+
+
+def _held(a: Mapping[str, Any]) -> str:
+    """Held chunks, the episodes with one and the successes among them ('n/a' for files written before)."""
+    if a.get("held_chunks") is None:
+        return "n/a"
+    return f"{a['held_chunks']} in {a['held_episodes']} episodes, {a['held_successes']} of them successes"
 
 
 def validate_results(doc: Any, source: str = "results") -> dict[str, Any]:
@@ -209,6 +218,7 @@ def summary_table(doc: Mapping[str, Any]) -> str:
         ("mean sq. jerk (env units/s^3)^2", _fmt(a.get("jerk_phys_mean"), ".3g")),
         ("steps mean", _fmt(a.get("steps_mean"))),
         ("actions clipped to the spec", _pct(a.get("action_clip_fraction"))),
+        ("non-finite chunks held", _held(a)),
         ("objects placed mean", _fmt(a.get("objects_placed_mean"), ".2f")),
         ("protective stops / other failures", f"{a.get('protective_stops', 'n/a')} / {a.get('failures_other', 'n/a')}"),
         ("threads", str(doc.get("settings", {}).get("threads", "n/a"))),

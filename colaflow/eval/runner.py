@@ -58,7 +58,13 @@ from colaflow.eval.latency import (
 from colaflow.eval.metrics import MIN_STEPS, smoothness
 from colaflow.eval.records import EpisodeRecord, EvalResult
 from colaflow.eval.video import FrameSource
-from colaflow.policies.action_clip import clip_counts, clip_counts_per_row, reset_clip_counts
+from colaflow.policies.action_clip import (
+    clip_counts,
+    clip_counts_per_row,
+    held_actions,
+    held_chunks,
+    reset_clip_counts,
+)
 from colaflow.policies.row_noise import row_noise
 from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 
@@ -239,6 +245,7 @@ class EpisodeRunner:
         seed = int(seed)
         seed_everything(seed, self.policy)
         reset_clip_counts(self.policy)
+        held_before = held_chunks(self.policy)  # a temporal ensemble's count runs on over episodes
         self.env.set_seed(seed)
         times: list[float] = []
         observations: list[TensorDictBase] | None = [] if record_obs else None
@@ -259,8 +266,10 @@ class EpisodeRunner:
                 if bool(nxt.get(keys.DONE).any()):
                     break
                 td = step_mdp(td, keep_other=True)
-        clip = clip_counts(self.policy) or (None, None)
-        return self._record(seed, actions, flags, nxt, times, clip, self.env, frames, observations)
+        held = held_chunks(self.policy)
+        counts = (*(clip_counts(self.policy) or (None, None)), None if held is None else held - held_before,
+                  held_actions(self.policy))
+        return self._record(seed, actions, flags, nxt, times, counts, self.env, frames, observations)
 
     def _act(self, td: TensorDictBase, timer: CallTimer) -> TensorDictBase:
         inp = td.unsqueeze(0) if self.batched else td
@@ -304,7 +313,7 @@ class EpisodeRunner:
         actions: list[list[np.ndarray]] = [[] for _ in seeds]
         flags: list[list[bool]] = [[] for _ in seeds]
         last: list[Any] = [None] * k
-        clips: list[tuple[int, int] | None] = [None] * k
+        clips: list[tuple[int, ...] | None] = [None] * k
         for env, seed in zip(envs, seeds, strict=True):
             env.set_seed(seed)
         with torch.no_grad(), row_noise(seeds), CallTimer(self.target, device=self._device, times=call_times,
@@ -333,15 +342,15 @@ class EpisodeRunner:
                     if bool(nxt.get(keys.DONE).any()):
                         live[i] = False
                         if rows_clip is not None and len(rows_clip[0]) == k:
-                            clips[i] = (int(rows_clip[0][i]), int(rows_clip[1][i]))
+                            clips[i] = tuple(int(c[i]) for c in rows_clip)
                 if not any(live):
                     break
             if rows_clip is not None and len(rows_clip[0]) == k:
                 for i in range(k):
                     if live[i]:
-                        clips[i] = (int(rows_clip[0][i]), int(rows_clip[1][i]))
+                        clips[i] = tuple(int(c[i]) for c in rows_clip)
         return [
-            self._record(seed, actions[i], flags[i], last[i], times[i], clips[i] or (None, None), envs[i],
+            self._record(seed, actions[i], flags[i], last[i], times[i], clips[i] or (None,) * 4, envs[i],
                          frames[i], observations if i == 0 else None)
             for i, seed in enumerate(seeds)
         ]
@@ -367,9 +376,10 @@ class EpisodeRunner:
         return out
 
     def _record(self, seed: int, actions: list[np.ndarray], flags: list[bool], nxt: TensorDictBase,
-                times: list[float], clip: tuple[int | None, int | None], env: EnvBase,
+                times: list[float], counts: tuple[int | None, ...], env: EnvBase,
                 frames: list[np.ndarray] | None, observations: list[TensorDictBase] | None) -> EpisodeRecord:
-        """The record of one finished episode, as `run` writes it."""
+        """The record of one finished episode, as `run` writes it; ``counts``: the ActionClip's clipped and counted
+        actions, held chunks and held actions of the episode (None: not counted)."""
         acts = np.stack(actions).astype(np.float32)
         placed = nxt.get(keys.OBJECTS_PLACED, None)
         score = None
@@ -387,8 +397,10 @@ class EpisodeRunner:
             info=episode_info(env),
             frames=np.stack(frames) if frames is not None else None,
             observations=observations,
-            clipped_actions=clip[0],
-            counted_actions=clip[1],
+            clipped_actions=counts[0],
+            counted_actions=counts[1],
+            held_chunks=counts[2],
+            held_actions=counts[3],
         )
 
     def _success_flag(self, nxt: TensorDictBase) -> bool:

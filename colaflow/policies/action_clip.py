@@ -55,9 +55,10 @@ class ActionClip(TensorDictModuleBase):
     hold chunk of ``hold_actions`` (clamped into the box), every one of its actions the same hold action,
     since no entry of a chunk whose prediction diverged can be trusted. The hold uses the row's last
     executed action (entry ``replan_interval - 1`` of its previous chunk, the first entry without
-    ``replan_interval``). ``reset_counts()`` restarts the counts (the evaluation does so at every episode).
-    ``row_clipped``/``row_counted`` [B] keep the same two counts per row of a batch of B chunks (a call on
-    another batch size starts them anew), so episodes played in lockstep are counted apart.
+    ``replan_interval``); ``held_actions`` counts their counted (executed) actions. ``reset_counts()`` restarts the
+    counts (the evaluation does so at every episode). ``row_clipped``/``row_counted``/``row_held`` [B] keep the
+    clipped, seen and held counts per row of a batch of B chunks (a call on another batch size starts them anew),
+    so episodes played in lockstep are counted apart.
     """
 
     def __init__(self, low: Sequence[float] | torch.Tensor, high: Sequence[float] | torch.Tensor, *,
@@ -78,8 +79,11 @@ class ActionClip(TensorDictModuleBase):
         self.counted = 0
         self.clipped_dims = torch.zeros(low_t.shape[0], dtype=torch.long)
         self.held = 0
-        self.row_clipped: torch.Tensor | None = None  # [B] per batch row, as clipped / counted
+        self.held_actions = 0
+        self.row_clipped: torch.Tensor | None = None  # [B] per batch row, as clipped / counted / held
         self.row_counted: torch.Tensor | None = None
+        self.row_held: torch.Tensor | None = None
+        self.row_held_actions: torch.Tensor | None = None
         self._last: torch.Tensor | None = None  # [..., A] last executed action per row (NaN: none yet)
 
     @classmethod
@@ -103,9 +107,9 @@ class ActionClip(TensorDictModuleBase):
         return bool(torch.isfinite(self.low).any() or torch.isfinite(self.high).any())
 
     def reset_counts(self) -> None:
-        self.clipped, self.counted, self.held = 0, 0, 0
+        self.clipped, self.counted, self.held, self.held_actions = 0, 0, 0, 0
         self.clipped_dims = torch.zeros_like(self.clipped_dims)
-        self.row_clipped, self.row_counted = None, None
+        self.row_clipped, self.row_counted, self.row_held, self.row_held_actions = None, None, None, None
 
     def reset(self) -> None:
         """Forget the last executed actions (every row starts an episode)."""
@@ -121,14 +125,19 @@ class ActionClip(TensorDictModuleBase):
             last = torch.where(init.reshape(like.shape[:-1] + (1,)).to(torch.bool), torch.nan, last)
         return last.to(like)
 
-    def _count_rows(self, outside: torch.Tensor) -> None:
-        """Add the call's clipped and seen actions per batch row (``outside`` [..., T], batch dims flattened)."""
+    def _count_rows(self, outside: torch.Tensor, held: torch.Tensor) -> None:
+        """Add the call's clipped and seen actions and held chunks per batch row (``outside`` [..., T], ``held``
+        [...], batch dims flattened)."""
         rows = outside.reshape(-1, outside.shape[-1]).cpu()
         if self.row_clipped is None or self.row_clipped.shape[0] != rows.shape[0]:
             self.row_clipped = torch.zeros(rows.shape[0], dtype=torch.long)
             self.row_counted = torch.zeros(rows.shape[0], dtype=torch.long)
+            self.row_held = torch.zeros(rows.shape[0], dtype=torch.long)
+            self.row_held_actions = torch.zeros(rows.shape[0], dtype=torch.long)
         self.row_clipped += rows.sum(-1)
         self.row_counted += rows.shape[-1]
+        self.row_held += held.reshape(-1).cpu().long()
+        self.row_held_actions += held.reshape(-1).cpu().long() * rows.shape[-1]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         key = self.in_keys[0]
@@ -143,11 +152,12 @@ class ActionClip(TensorDictModuleBase):
         self.clipped += int(outside.sum())
         self.counted += outside.numel()
         self.clipped_dims += per_dim.reshape(-1, per_dim.shape[-1]).sum(0).cpu()
-        self._count_rows(outside)
+        rows = bad.any(-1).any(-1)  # [...]: the chunk held a non-finite value somewhere
+        self._count_rows(outside, rows)
         out = torch.maximum(torch.minimum(x, high), low)
-        if bool(bad.any()):
-            rows = bad.any(-1).any(-1)  # [...]: the chunk held a non-finite value somewhere
+        if bool(rows.any()):
             self.held += int(rows.sum())
+            self.held_actions += int(rows.sum()) * per_dim.shape[-2]
             hold = hold_actions(self._last_actions(td, x[..., 0, :]), x[..., 0, :], self.zero_dims)
             hold = torch.maximum(torch.minimum(hold, high), low).unsqueeze(-2).expand_as(out)
             out = torch.where(rows[..., None, None], hold, out)
@@ -174,9 +184,9 @@ def clip_counts(policy: Any) -> tuple[int, int] | None:
     return sum(m.clipped for m in stages), sum(m.counted for m in stages)
 
 
-def clip_counts_per_row(policy: Any) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """``(clipped [B], counted [B])`` per batch row, summed over the ``ActionClip`` stages of ``policy`` (zeros
-    before any call); None without a stage."""
+def clip_counts_per_row(policy: Any) -> tuple[torch.Tensor, ...] | None:
+    """``(clipped, counted, held chunks, held actions)``, each ``[B]`` per batch row, summed over the
+    ``ActionClip`` stages of ``policy`` (empty before any call); None without a stage."""
     if not isinstance(policy, torch.nn.Module):
         return None
     stages = [m for m in policy.modules() if isinstance(m, ActionClip)]
@@ -184,8 +194,9 @@ def clip_counts_per_row(policy: Any) -> tuple[torch.Tensor, torch.Tensor] | None
         return None
     seen = [m for m in stages if m.row_clipped is not None]
     if not seen:
-        return torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
-    return sum(m.row_clipped for m in seen), sum(m.row_counted for m in seen)
+        return tuple(torch.zeros(0, dtype=torch.long) for _ in range(4))
+    names = ("row_clipped", "row_counted", "row_held", "row_held_actions")
+    return tuple(sum(getattr(m, n) for m in seen) for n in names)
 
 
 def clip_counts_per_dim(policy: Any) -> tuple[list[int], int] | None:
@@ -214,6 +225,14 @@ def hold_counters(policy: Any) -> list[Any]:
     if not isinstance(policy, torch.nn.Module):
         return [policy] if isinstance(getattr(policy, "held", None), int) else []
     return [m for m in policy.modules() if isinstance(getattr(m, "held", None), int)]
+
+
+def held_actions(policy: Any) -> int | None:
+    """Executed actions of the chunks that ``policy``'s ``ActionClip`` stages replaced by a hold chunk; None without one."""
+    if not isinstance(policy, torch.nn.Module):
+        return None
+    stages = [m for m in policy.modules() if isinstance(m, ActionClip)]
+    return sum(m.held_actions for m in stages) if stages else None
 
 
 def held_chunks(policy: Any) -> int | None:
