@@ -42,6 +42,7 @@ from colaflow.errors import ConfigError, RunFolderError, report_user_errors
 from colaflow.eval.config import EvalConfig
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.policies.inference_config import ExecutorConfig
+from colaflow.resolvers import check_recipe_config
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 from colaflow.training.config_schema import check_command_line
 from colaflow.training.resume import check_resume
@@ -189,6 +190,7 @@ def finished_run(cfg: DictConfig) -> dict | None:
 
 
 def run(cfg: DictConfig) -> dict:
+    check_recipe_config(cfg)  # before any value is read: ${oc.env:X} would copy the environment into the run's files
     spec = run_task_spec(cfg)  # reads data.dir's meta.json; nothing is written
     validate_run_config(OmegaConf.to_container(cfg, resolve=True), spec)  # before any folder is made
     if spec is not None and not spec.simulated:

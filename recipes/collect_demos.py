@@ -15,12 +15,14 @@ from omegaconf import DictConfig
 
 from colaflow.errors import report_user_errors
 from colaflow.loggers import close_logger, log_scalars, make_logger
+from colaflow.resolvers import check_recipe_config
 from envs.collect import collect
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="collect_demos")
 @report_user_errors
 def main(cfg: DictConfig) -> None:
+    check_recipe_config(cfg)  # before any value is read: ${oc.env:X} would copy the environment into the dataset
     meta = collect(cfg.task, cfg.episodes, cfg.out, overwrite=cfg.overwrite, max_attempts=cfg.max_attempts,
                    seed0=cfg.seed0, episode_len=cfg.episode_len, modalities=list(cfg.modalities),
                    n_points=cfg.n_points, focus_points=cfg.focus_points, focus_radius=cfg.focus_radius,

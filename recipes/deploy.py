@@ -40,6 +40,7 @@ from colaflow.policies.action_clip import ActionClip, with_action_clip
 from colaflow.policies.executor import ChunkExecutor, chunk_executor
 from colaflow.policies.inference_config import ExecutorConfig
 from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+from colaflow.resolvers import check_recipe_config
 from colaflow.robot.control import EpisodeRecorder, LoopConfig, RobotError, run_episode
 from colaflow.robot.observation import ObservationBuilder
 from colaflow.task_spec import TaskSpec, recorded_task_spec
@@ -188,6 +189,7 @@ def action_box(cfg: DictConfig, robot) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run(cfg: DictConfig) -> dict:
+    check_recipe_config(cfg)  # before any value is read: ${oc.env:X} would copy the environment into deploy.json
     check_settings(cfg)
     torch.set_num_threads(int(cfg.threads))
     meta = read_meta(cfg.checkpoint)

@@ -32,6 +32,7 @@ from colaflow.eval.config import EvalConfig
 from colaflow.eval.recipe import evaluate_checkpoint, evaluate_expert
 from colaflow.loggers import close_logger, log_scalars, make_logger
 from colaflow.policies.inference_config import check_settings
+from colaflow.resolvers import check_recipe_config
 from colaflow.training.config_schema import check_command_line
 from colaflow.training.run_config import check_int, check_logger
 from colaflow.training.train_state import trained_steps
@@ -61,6 +62,7 @@ def check_options(cfg: DictConfig) -> None:
 
 
 def run(cfg: DictConfig) -> dict:
+    check_recipe_config(cfg)  # before any value is read: ${oc.env:X} would copy the environment into results.json
     check_options(cfg)
     torch.set_num_threads(int(cfg.threads))
     eval_cfg = EvalConfig.from_dict(cfg.eval, episodes=cfg.episodes, seed0=cfg.seed0, threads=cfg.threads)

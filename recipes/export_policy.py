@@ -19,11 +19,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 import envs
+from colaflow.errors import report_user_errors
 from colaflow.export import export_checkpoint
 from colaflow.io.checkpoint import read_meta
+from colaflow.resolvers import check_recipe_config
 
 
 def run(cfg: DictConfig) -> Path:
+    check_recipe_config(cfg)  # before any value is read: ${oc.env:X} would copy the environment into policy.json
     if not cfg.checkpoint:
         raise ValueError("checkpoint=DIR is required (a folder written by training)")
     torch.set_num_threads(int(cfg.threads))
@@ -38,6 +41,7 @@ def run(cfg: DictConfig) -> Path:
 
 
 @hydra.main(version_base=None, config_path="configs", config_name="export_policy")
+@report_user_errors
 def main(cfg: DictConfig) -> None:
     run(cfg)
 

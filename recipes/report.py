@@ -65,8 +65,8 @@ from colaflow.eval.sweep import (
     LAUNCHES,
     expected_runs,
     find_results,
+    launch_jobs,
     missing_runs,
-    sweep_jobs,
     time_left,
 )
 from colaflow.io.recorded import run_executor
@@ -630,14 +630,9 @@ def launch_commands(sweep: Path) -> dict[tuple[str, str, int], str]:
     for path in sorted((sweep / LAUNCHES).glob("*.yaml")) + [sweep / "multirun.yaml"]:
         if not path.is_file():
             continue
-        cfg = OmegaConf.load(path)
-        overrides = [str(o) for o in cfg.hydra.overrides.task]
-        params = OmegaConf.to_container(cfg.hydra.sweeper.params, resolve=False) if cfg.hydra.sweeper.get("params") else {}
+        overrides, jobs = launch_jobs(path)  # the command line's text, nothing resolved (no environment read)
         command = "python recipes/colaflow_offline.py -m " + " ".join(shlex.quote(o) for o in overrides)
-        for job in sweep_jobs(overrides, params):
-            values = {k.lstrip("+"): v for k, v in (o.split("=", 1) for o in job)}
-            key = (values.get("method", str(cfg.hydra.runtime.choices.get("method"))), values.get("task", str(cfg.task)),
-                   int(values.get("seed", cfg.seed)))
+        for key, _ in jobs:
             commands.setdefault(key, command)
     return commands
 

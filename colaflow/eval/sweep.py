@@ -124,19 +124,36 @@ class RecordLaunch(Callback):
         OmegaConf.save(config, folder / f"{stamp}-{os.getpid()}.yaml")
 
 
-def _launch_runs(path: Path) -> list[tuple[str, str, int]]:
+def launch_jobs(path: Path) -> tuple[list[str], list[tuple[tuple[str, str, int], list[str]]]]:
+    """``(overrides, [((method, task, seed), job overrides), ...])`` of a launch config (``launches/*.yaml``,
+    ``multirun.yaml``), read as written: the overrides are the command line's text, never resolved (an
+    ``${oc.env:X}`` in them would read the reader's environment), and the defaults ``task``/``seed`` resolve only
+    the file's own keys (``colaflow.resolvers``). A method, task or seed that is no plain value is a ``ConfigError``."""
+    from colaflow.errors import ConfigError
+    from colaflow.resolvers import check_resolvers
+
     cfg = OmegaConf.load(path)
-    hydra = cfg.hydra
-    params = OmegaConf.to_container(hydra.sweeper.params, resolve=False) if hydra.sweeper.get("params") else {}
-    jobs = sweep_jobs(list(hydra.overrides.task), params)
-    default_method = str(hydra.runtime.choices.get("method"))
-    runs = []
-    for job in jobs:
-        values = dict(o.split("=", 1) for o in job)
-        values = {k.lstrip("+"): v for k, v in values.items()}
-        runs.append((values.get("method", default_method), values.get("task", str(cfg.task)),
-                     int(values.get("seed", cfg.seed))))
-    return runs
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    hydra = raw.get("hydra") or {}
+    overrides = [str(o) for o in (hydra.get("overrides") or {}).get("task") or []]
+    params = (hydra.get("sweeper") or {}).get("params") or {}
+    fix = "launch the sweep with the value itself"
+    check_resolvers({"task": raw.get("task"), "seed": raw.get("seed")}, str(path), fix=fix)
+    defaults = {"method": str((hydra.get("runtime") or {}).get("choices", {}).get("method")),
+                "task": str(cfg.task), "seed": cfg.seed}
+    jobs = []
+    for job in sweep_jobs(overrides, params):
+        values = {**defaults, **{k.lstrip("+"): v for k, v in (o.split("=", 1) for o in job)}}
+        for name in ("method", "task", "seed"):
+            if "${" in str(values[name]):
+                raise ConfigError(f"{path}: the launch sets {name}={values[name]!r}, which the report reads without "
+                                  f"resolving anything; {fix}")
+        jobs.append(((values["method"], values["task"], int(values["seed"])), job))
+    return overrides, jobs
+
+
+def _launch_runs(path: Path) -> list[tuple[str, str, int]]:
+    return [run for run, _ in launch_jobs(path)[1]]
 
 
 def expected_runs(sweep_dir: str | os.PathLike) -> list[tuple[str, str, int]] | None:

@@ -46,6 +46,7 @@ from colaflow.io.recorded import (
 from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.policies.base import PolicyMethod
 from colaflow.policies.registry import build_method, registry_id
+from colaflow.resolvers import check_resolvers as check_resolvers_in
 from colaflow.version import __version__
 
 CHECKPOINT_FORMAT = "colaflow-checkpoint"
@@ -202,46 +203,12 @@ def _decode_interpolated(node: DictConfig | ListConfig, resolved: Any) -> Any:
     return resolved
 
 
-SAFE_RESOLVERS = ("oc.select",)
-"""Resolvers a checkpoint's ``config.yaml`` may use: they read the file's own values only. Any other
-(``oc.env`` reads the environment, ``oc.decode``/custom resolvers run code on strings) is refused."""
-
-
-def _resolvers(value: str) -> list[str]:
-    """The resolver names an interpolation string calls (``${oc.env:A,${b}}`` -> ``['oc.env']``)."""
-    from omegaconf.grammar.gen.OmegaConfGrammarParser import OmegaConfGrammarParser
-    from omegaconf.grammar_parser import parse
-
-    found: list[str] = []
-
-    def walk(node) -> None:
-        if isinstance(node, OmegaConfGrammarParser.InterpolationResolverContext):
-            found.append(node.resolverName().getText())
-        for child in node.getChildren() if hasattr(node, "getChildren") else ():
-            walk(child)
-
-    walk(parse(value))
-    return found
-
-
-def check_resolvers(raw: Any, file: Path, where: str = "") -> None:
+def check_resolvers(raw: Any, file: Path) -> None:
     """Refuse any interpolation in ``raw`` (the unresolved config) that calls a resolver outside
-    ``SAFE_RESOLVERS``: a config read from a file never copies the environment into results or logs."""
-    items = raw.items() if isinstance(raw, dict) else enumerate(raw) if isinstance(raw, list) else ()
-    for key, value in items:
-        name = f"{where}.{key}" if where else str(key)
-        if isinstance(value, (dict, list)):
-            check_resolvers(value, file, name)
-        elif isinstance(value, str) and "${" in value:
-            try:
-                bad = [r for r in _resolvers(value) if r not in SAFE_RESOLVERS]
-            except Exception as err:  # omegaconf's grammar error
-                raise CheckpointError(f"{file}: {name}={value!r} is not a valid interpolation ({err}); {DAMAGED}") from None
-            if bad:
-                raise CheckpointError(
-                    f"{file}: {name}={value!r} calls the resolver {bad[0]!r}, which reads outside the file (a checkpoint's "
-                    f"config may only refer to its own keys, ${{key}}, or {', '.join(SAFE_RESOLVERS)}); write the value "
-                    "itself into config.yaml")
+    ``colaflow.resolvers.SAFE_RESOLVERS``: a config read from a file never copies the environment into
+    results or logs."""
+    check_resolvers_in(raw, str(file), error=CheckpointError,
+                       fix="a checkpoint's config may only refer to its own keys; write the value itself into config.yaml")
 
 
 def read_config(path: str | Path) -> dict[str, Any]:
