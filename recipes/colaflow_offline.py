@@ -158,7 +158,7 @@ def train_config(train: dict, seed: int) -> TrainConfig:
 
 
 def check_checkpoint(cfg: DictConfig, ckpt: Path, run_cfg: dict, fingerprint: str, stages: tuple[str, ...],
-                     n_windows: int) -> None:
+                     n_windows: int, fields_fingerprint: str | None = None) -> None:
     """Before training: a checkpoint in ``out=`` is resumed only if it is this run (same settings and
     dataset; a stage not yet finished may change its budget), else the run stops naming the differences."""
     if not ckpt.exists() and not ckpt.with_name(ckpt.name + ".old").exists():
@@ -166,7 +166,8 @@ def check_checkpoint(cfg: DictConfig, ckpt: Path, run_cfg: dict, fingerprint: st
     if not cfg.train.resume:
         raise RunFolderError(f"{ckpt} exists and train.resume=false; remove it or choose another out=")
     note = check_resume(ckpt, run_cfg, fingerprint,
-                        lambda train: {s: train_config(dict(train), cfg.seed).stage_steps(s, n_windows) for s in stages})
+                        lambda train: {s: train_config(dict(train), cfg.seed).stage_steps(s, n_windows) for s in stages},
+                        dataset_fields_fingerprint=fields_fingerprint)
     if note:
         print(note)
 
@@ -218,7 +219,8 @@ def _run(cfg: DictConfig, device, eval_cfg: EvalConfig, spec: TaskSpec | None) -
     tcfg = train_config(OmegaConf.to_container(cfg.train, resolve=True), cfg.seed)
     place(device, tr.method, tr.train, tr.val)  # nothing moves on the CPU
     ckpt = out / "checkpoint"
-    check_checkpoint(cfg, ckpt, run_cfg, tr.meta["dataset_fingerprint"], tuple(tr.method.stages), len(tr.train))
+    check_checkpoint(cfg, ckpt, run_cfg, tr.meta["dataset_fingerprint"], tuple(tr.method.stages), len(tr.train),
+                     tr.meta["dataset_fields_fingerprint"])
     probe = make_probe(cfg, tr.meta["modalities"], tr.val)
     logger = make_logger(cfg.logger, out / "logs", "train", config=run_cfg)  # logger=csv|tensorboard|wandb
     t_train = time.perf_counter()

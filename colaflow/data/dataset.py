@@ -364,7 +364,9 @@ class DemoDataset(BaseDatasetExperienceReplay):
     """A complete demonstration dataset as a TorchRL replay buffer over its memmap storage.
 
     ``sampler`` may be any TorchRL sampler, e.g.
-    ``SliceSampler(slice_len=n_obs_steps + 16, traj_key="episode", strict_length=False)``.
+    ``SliceSampler(slice_len=n_obs_steps + 16, traj_key="episode", strict_length=False)``. ``fields_fingerprint``
+    is the hash of every field (``fields_fingerprint``): recorded in ``meta.json``, or computed for a dataset older
+    than it (whose clouds and images nothing recorded, so only a later change is caught: the run records it).
     """
 
     def __init__(
@@ -390,12 +392,17 @@ class DemoDataset(BaseDatasetExperienceReplay):
                 f"{data_dir} does not match the fingerprint in {self._root / 'meta.json'} (episodes, actions or "
                 "agent positions changed); the dataset is damaged: collect it again"
             )
-        if "files" not in self.meta and "fields_fingerprint" in self.meta \
-                and fields_fingerprint(data) != self.meta["fields_fingerprint"]:
-            raise DatasetError(
-                f"{data_dir} does not match fields_fingerprint in {self._root / 'meta.json'} (a field changed: point "
-                "clouds, images or another key); the dataset is damaged: collect it again"
-            )
+        # the hash of every field: recorded (its files' checksums vouch for it), else computed (the oldest layout
+        # records none, so a run trained on it records this and a resume on changed clouds or images is refused)
+        self.fields_fingerprint = self.meta.get("fields_fingerprint")
+        if "files" not in self.meta or self.fields_fingerprint is None:
+            computed = fields_fingerprint(data)
+            if self.fields_fingerprint is not None and computed != self.fields_fingerprint:
+                raise DatasetError(
+                    f"{data_dir} does not match fields_fingerprint in {self._root / 'meta.json'} (a field changed: point "
+                    "clouds, images or another key); the dataset is damaged: collect it again"
+                )
+            self.fields_fingerprint = computed
         super().__init__(
             storage=TensorStorage(data),
             sampler=sampler if sampler is not None else RandomSampler(),

@@ -69,6 +69,7 @@ def check_resume(
     run_cfg: Mapping[str, Any],
     dataset_fingerprint: str,
     stage_steps: Callable[[Mapping[str, Any]], Mapping[str, int]],
+    dataset_fields_fingerprint: str | None = None,
 ) -> str | None:
     """Refuse to resume ``ckpt_dir`` for another run; say what happens when it may resume.
 
@@ -77,6 +78,8 @@ def check_resume(
         run_cfg: the resolved config of the run about to start.
         dataset_fingerprint: the fingerprint of the dataset it trains on.
         stage_steps: ``train config -> {stage: steps}`` (the trainer's budget rule for this dataset).
+        dataset_fields_fingerprint: the dataset's hash of every field (``DemoDataset.fields_fingerprint``), compared
+            with the checkpoint's when it records one (checkpoints written before it: the three fields only).
 
     Returns a line for the log (resuming, and any budget change), or None for a fresh run.
     Raises ``ResumeError`` naming the differing settings and how to start fresh.
@@ -91,6 +94,10 @@ def check_resume(
     diffs = config_differences(old_cfg, complete_run_config(run_cfg))  # old_cfg: read_config upgraded it
     if meta.get("dataset_fingerprint") != dataset_fingerprint:
         diffs.append(f"dataset fingerprint: {meta.get('dataset_fingerprint')!r} -> {dataset_fingerprint!r}")
+    recorded = meta.get("dataset_fields_fingerprint")
+    if recorded is not None and dataset_fields_fingerprint is not None and recorded != dataset_fields_fingerprint:
+        diffs.append(f"dataset fields fingerprint (point clouds, images, every field): {recorded!r} -> "
+                     f"{dataset_fields_fingerprint!r}")
     if diffs:
         raise ResumeError(f"{ckpt_dir} was trained by another run ({'; '.join(diffs)}); resuming would mix the two: {fresh}")
     stages, at, step = checkpoint_position(meta)

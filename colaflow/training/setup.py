@@ -97,6 +97,7 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
     train = WindowIndex(frames, obs_keys, n_obs_steps, shape_meta.horizon, episodes=train_eps)
     val = WindowIndex(frames, obs_keys, n_obs_steps, shape_meta.horizon, episodes=val_eps) if val_eps else None
     meta = {"dataset": str(root), "dataset_fingerprint": dataset.meta["fingerprint"],
+            "dataset_fields_fingerprint": dataset.fields_fingerprint,
             "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys),
             META_KEY: spec.to_dict(), "action_spec": spec.action_bounds}
     if "point_cloud_crop" in dataset.meta:  # the box the training clouds were cropped to (checked at load_policy)
