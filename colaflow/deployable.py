@@ -39,10 +39,18 @@ returns no ``held`` flag and passes a non-finite chunk through (the caller must 
 _DTYPES = {"uint8": torch.uint8, "float32": torch.float32}
 
 
-_RECORDS = re.compile(r"^(archive_format|archive_version|byteorder|\.data/version|\.data/serialization_id|"
-                      r"models/model\.json|data/weights/(weight_\d+|model_weights_config\.json)|"
-                      r"data/constants/(tensor_\d+|model_constants_config\.json)|data/sample_inputs/model\.pt)$")
-"""Every record ``torch.export.save`` writes for a plain exported program (no pickles, no AOTInductor)."""
+_TEXT_RECORDS = {"archive_format": "pt2", "archive_version": "0", "byteorder": None, ".data/version": None,
+                 ".data/serialization_id": None}
+"""Short text records (the value each must hold, None: any short line of letters and digits): the archive layout
+this module vouches for is ``archive_format`` pt2, ``archive_version`` 0; another is refused, not guessed."""
+_CONFIGS = {"data/weights/model_weights_config.json": ("data/weights/", "weight_"),
+            "data/constants/model_constants_config.json": ("data/constants/", "tensor_")}
+"""Payload configs: each entry names a raw tensor record (``use_pickle`` false) under the folder, by the prefix."""
+_PAYLOAD_KEYS = frozenset({"path_name", "is_param", "use_pickle", "tensor_meta"})
+_RAW = re.compile(r"^data/(weights/weight_\d+|constants/tensor_\d+)$")
+_OTHER_RECORDS = ("models/model.json", "data/sample_inputs/model.pt")
+"""With the text records, the configs and the raw tensors they declare: every record ``torch.export.save`` writes
+for a plain exported program (no pickles, no AOTInductor)."""
 _TARGETS = ("torch.ops.aten.", "torch.ops.higher_order.cond", "_operator.")
 """Operators an exported colaflow policy calls (ATen ops, the executor's ``torch.cond``, ``operator.mul``...)."""
 _GUARD_INPUT = re.compile(r"L(\['[A-Za-z_]\w*'\]|\[\d+\])+(\.(size|stride)\(\)\[\d+\]|\.storage_offset\(\))?")
@@ -87,28 +95,66 @@ def _walk(node: Any, path: str = ""):
             yield from _walk(v, f"{path}/{i}")
 
 
+def _json_record(reader: Any, name: str, path: Path, fix: str) -> Any:
+    try:
+        return json.loads(bytes(reader.get_record(name)).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        raise UnsafeProgramError(f"{path}: {name} is no JSON document; {fix}") from None
+
+
 def check_archive(path: str | Path) -> None:
     """Refuse a ``.pt2`` archive that ``torch.export.load`` would unpickle from or run code from (module
-    docstring): unknown records (AOTInductor libraries, custom or opaque objects, legacy ``.pt`` weights),
-    payloads marked ``use_pickle``, sample inputs that need more than ``torch.load(weights_only=True)``,
-    ``guards_code`` other than input-size comparisons, symbolic expressions other than sympy's numbers and
-    symbols, operators other than ATen's and ``operator``'s, and names that are not identifiers.
-    Raises ``UnsafeProgramError`` naming the record; reads only."""
+    docstring), whatever a torch version makes of its records: every record must be one this function vouches
+    for, so the check does not rest on one version's loader. Allowed: the short text records of the layout it
+    knows (``_TEXT_RECORDS``), ``models/model.json``, the two payload configs, whose every entry has exactly the
+    known keys, ``use_pickle`` false and names a raw tensor record, those raw tensor records (each named by
+    an entry, aliased weights by several: read as bytes, never unpickled), and sample inputs that ``torch.load(weights_only=True)``
+    reads. Refused: any other record (AOTInductor libraries, custom or opaque objects, legacy ``.pt`` weights, a
+    tensor record no config names, which a loader reading weights from disk would ``torch.load``), a text record
+    holding anything but a short line (a pickle opcode stream), ``guards_code`` other than input-size comparisons,
+    symbolic expressions other than sympy's numbers and symbols, operators other than ATen's and ``operator``'s,
+    and names that are not identifiers. Raises ``UnsafeProgramError`` naming the record; reads only."""
     path = Path(path)
     try:
         reader = torch._C.PyTorchFileReader(str(path))  # the reader torch.export.load uses
         records = list(reader.get_all_records())
     except RuntimeError as err:
         raise UnsafeProgramError(f"{path} is not a torch.export archive ({err}); export it again") from None
+    except AttributeError:
+        raise UnsafeProgramError(f"this torch {torch.__version__} has no torch._C.PyTorchFileReader, so {path} cannot be "
+                                 "checked before loading; run it with the torch it was exported with") from None
     fix = "it is not a program colaflow.export writes; export the checkpoint again (recipes/export_policy.py)"
+    if len(set(records)) != len(records):
+        raise UnsafeProgramError(f"{path} holds a record twice; {fix}")
+    declared: set[str] = set()
+    for config, (folder, prefix) in _CONFIGS.items():
+        if config not in records:
+            continue
+        doc = _json_record(reader, config, path, fix)
+        entries = doc.get("config") if isinstance(doc, dict) and set(doc) == {"config"} else None
+        if not isinstance(entries, dict):
+            raise UnsafeProgramError(f"{path}: {config} is not the payload config this module knows; {fix}")
+        for fqn, payload in entries.items():
+            if not isinstance(payload, dict) or set(payload) != _PAYLOAD_KEYS or payload["use_pickle"] is not False:
+                what = sorted(payload) if isinstance(payload, dict) else type(payload).__name__
+                raise UnsafeProgramError(f"{path}: {fqn} in {config} is not declared a raw tensor (use_pickle false, "
+                                         f"keys {sorted(_PAYLOAD_KEYS)}; got {what}), so a loader may unpickle it; {fix}")
+            name = f"{folder}{payload['path_name']}"
+            if not (isinstance(payload["path_name"], str) and payload["path_name"].startswith(prefix)
+                    and _RAW.match(name) and name in records):
+                raise UnsafeProgramError(f"{path}: {fqn} in {config} names the record {payload['path_name']!r}, which is "
+                                         f"no raw tensor record of the archive; {fix}")
+            declared.add(name)
     for name in records:
-        if not _RECORDS.match(name):
-            raise UnsafeProgramError(f"{path} holds {name!r}, which torch.export.load would unpickle or load as code; {fix}")
-    for config in ("data/weights/model_weights_config.json", "data/constants/model_constants_config.json"):
-        if config in records:
-            for fqn, payload in json.loads(reader.get_record(config).decode())["config"].items():
-                if payload.get("use_pickle"):
-                    raise UnsafeProgramError(f"{path}: {fqn} in {config} is pickled; {fix}")
+        if name in _TEXT_RECORDS:
+            text = bytes(reader.get_record(name))
+            want = _TEXT_RECORDS[name]
+            if not re.fullmatch(rb"[A-Za-z0-9_.]{1,64}\n?", text) or (want is not None and text.strip() != want.encode()):
+                raise UnsafeProgramError(f"{path}: {name} holds {text[:40]!r}, not the "
+                                         f"{'layout ' + repr(want) if want else 'short line'} this module vouches for; {fix}")
+        elif not (name in declared or name in _CONFIGS or name in _OTHER_RECORDS):
+            raise UnsafeProgramError(f"{path} holds {name!r}, which torch.export.load would unpickle or load as code, or "
+                                     f"which no payload config declares a raw tensor; {fix}")
     if "data/sample_inputs/model.pt" in records:
         try:  # torch.export.load retries a failed restricted load without restriction: never let it get there
             torch.load(io.BytesIO(reader.get_record("data/sample_inputs/model.pt")), weights_only=True)
@@ -117,7 +163,7 @@ def check_archive(path: str | Path) -> None:
                                      f"weights_only=True refuses it); {fix}") from None
     if "models/model.json" not in records:
         raise UnsafeProgramError(f"{path} holds no models/model.json; {fix}")
-    doc = json.loads(reader.get_record("models/model.json").decode())
+    doc = _json_record(reader, "models/model.json", path, fix)
     for guard in doc.get("guards_code") or []:
         if not isinstance(guard, str) or not _safe_guard(guard):
             raise UnsafeProgramError(f"{path}: models/model.json carries guards_code {str(guard)[:80]!r}, which loading "
