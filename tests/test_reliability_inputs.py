@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -156,6 +157,56 @@ def test_an_exported_program_that_would_unpickle_or_run_code_is_refused(tiny_che
     with pytest.raises(CheckpointError, match="model.safetensors is not a readable safetensors file"):
         load_checkpoint(ckpt)
     assert not marker.exists()
+
+
+def test_an_exported_archive_is_vouched_for_record_by_record_whatever_the_torch_version(tiny_checkpoint, tmp_path):
+    """Crafted ``executor.pt2`` archives that torch 2.14's loader happens not to unpickle, but another layout or
+    loader would: a weight entry without ``use_pickle`` (a loader defaulting to pickle), a tensor record no config
+    names (a loader reading weights from disk ``torch.load``s it), a pickle stream in a text record, another
+    archive version. Each is refused naming the record; nothing runs."""
+    import io
+    import zipfile
+
+    from colaflow.deployable import UnsafeProgramError, check_archive, load_executor
+    from colaflow.export import export_checkpoint
+
+    good = export_checkpoint(tiny_checkpoint, tmp_path / "exported") / "executor.pt2"
+    check_archive(good)
+    marker = tmp_path / "RAN"
+    payload = io.BytesIO()
+    torch.save(RunsCommand(marker), payload)
+    pickled = payload.getvalue()
+
+    def crafted(name: str, edit, extra: dict[str, bytes] | None = None) -> Path:
+        folder = tmp_path / name
+        shutil.copytree(good.parent, folder)
+        with zipfile.ZipFile(good) as zin, zipfile.ZipFile(folder / "executor.pt2", "w") as zout:
+            for info in zin.infolist():
+                zout.writestr(info.filename, edit(info.filename.split("/", 1)[1], zin.read(info.filename)))
+            for record, data in (extra or {}).items():
+                zout.writestr(f"executor/{record}", data)
+        return folder
+
+    def no_use_pickle(n: str, d: bytes) -> bytes:
+        if n == "data/weights/model_weights_config.json":
+            doc = json.loads(d)
+            del next(iter(doc["config"].values()))["use_pickle"]
+            return json.dumps(doc).encode()
+        return pickled if n == "data/weights/weight_0" else d
+
+    cases = {
+        "no_use_pickle": (crafted("no_use_pickle", no_use_pickle), "is not declared a raw tensor"),
+        "undeclared": (crafted("undeclared", lambda n, d: d, {"data/weights/weight_999": pickled}),
+                       "'data/weights/weight_999', which .* no payload config declares a raw tensor"),
+        "text": (crafted("text", lambda n, d: pickled if n == ".data/serialization_id" else d),
+                 r"\.data/serialization_id holds .*, not the short line"),
+        "version": (crafted("version", lambda n, d: b"1" if n == "archive_version" else d),
+                    "archive_version holds b'1', not the layout '0'"),
+    }
+    for name, (folder, match) in cases.items():
+        with pytest.raises(UnsafeProgramError, match=match):
+            load_executor(folder)
+        assert not marker.exists(), name
 
 
 # --- 2. a half-finished LeRobot import resumes ---------------------------------------------------
@@ -348,6 +399,100 @@ def test_a_policy_with_nan_weights_holds_still_and_counts_it(tiny_checkpoint, tm
         assert held_chunks(policy) >= 1
 
 
+def test_an_evaluation_counts_the_held_chunks_per_episode_and_old_results_still_load(tiny_checkpoint, tmp_path):
+    """A policy that predicts NaN "plays" its episodes on hold chunks: results.json says how many chunks and
+    executed actions were held per episode and in total; a results.json written before these fields loads."""
+    import envs
+    from colaflow.eval.config import EvalConfig
+    from colaflow.eval.recipe import evaluate_checkpoint
+    from colaflow.eval.results import load_results, summary_table
+
+    ckpt = _nan_checkpoint(tiny_checkpoint, tmp_path / "nan" / "checkpoint", ensemble=True)
+    doc = evaluate_checkpoint(ckpt, EvalConfig(episodes=2, latency_calls=2, progress=False, plots=False),
+                              simulator=envs, out_dir=tmp_path / "eval", env_overrides={"episode_len": 10}, verbose=False)
+    eps = load_results(tmp_path / "eval")["per_episode"]
+    assert [(e["steps"], e["held_chunks"], e["held_actions"]) for e in eps] == [(10, 10, 10)] * 2  # a chunk a step
+    a = doc["aggregated"]
+    assert (a["held_chunks"], a["held_actions"], a["held_episodes"], a["held_successes"]) == (20, 20, 2, 0)
+    assert re.search(r"non-finite chunks held +20 in 2 episodes, 0 of them successes\n", summary_table(doc))
+
+    old = json.loads((tmp_path / "eval" / "results.json").read_text())
+    for e in old["per_episode"]:
+        del e["held_chunks"], e["held_actions"]
+    for k in ("held_chunks", "held_actions", "held_episodes", "held_successes"):
+        del old["aggregated"][k]
+    (tmp_path / "eval" / "results.json").write_text(json.dumps(old))
+    assert re.search(r"non-finite chunks held +n/a\n", summary_table(load_results(tmp_path / "eval")))
+
+
+def test_the_exported_executor_holds_a_non_finite_chunk_like_the_eager_policy_and_flags_it(tiny_checkpoint, tmp_path):
+    """``executor.pt2`` of a checkpoint predicting NaN, and of a finite one fed agent_pos=1e30 (finite, absurd) at one
+    step: the eager policy's actions bit for bit (the hold: 0 in the delta dims, the rest at its last value),
+    never NaN, and the held rows flagged in the program's outputs, as many as the eager stage counts."""
+    import dataclasses
+
+    import colaflow
+    from colaflow.deployable import load_executor
+    from colaflow.export import (
+        eager_executor,
+        example_inputs,
+        executor_program,
+        export_checkpoint,
+        export_executor,
+        global_rng_policy,
+        input_specs,
+    )
+    from colaflow.io.checkpoint import load_checkpoint
+    from colaflow.io.recorded import executor_of
+    from colaflow.policies.action_clip import held_chunks
+
+    box, zero = {"low": [-1.0] * 4, "high": [1.0] * 4}, (0, 1, 2)  # door-open's box and delta dims
+    nan = _nan_checkpoint(tiny_checkpoint, tmp_path / "nan" / "checkpoint", ensemble=False)
+    for settings, every in (({}, 8), ({"temporal_ensemble": 0.0, "replan_interval": 1}, 1)):
+        # NaN weights: the export's own equality check refuses such a checkpoint, so the program is traced directly
+        method, _, meta = load_checkpoint(nan)
+        executor = dataclasses.replace(executor_of(meta), **settings)
+        specs = input_specs(global_rng_policy(method))
+        program = export_executor(executor_program(method, executor, box, zero), specs).module()
+        eager = colaflow.load_policy(nan, **settings)
+        state = executor_program(method, executor, box, zero).initial_state(1)
+        flags = []
+        for t in range(10):
+            obs = example_inputs(specs, batch=1, seed=t)
+            with torch.no_grad():
+                action, *state, held = program(*obs, torch.tensor([t == 0]), *state)
+                td = TensorDict(dict(zip(specs, obs, strict=True)), batch_size=[1]).set(keys.IS_INIT,
+                                                                                          torch.tensor([[t == 0]]))
+                want = eager(td).get(keys.ACTION)
+            assert torch.isfinite(action).all() and torch.equal(action, want), (settings, t)
+            flags.append(bool(held))
+        assert flags == [t % every == 0 for t in range(10)] and sum(flags) == held_chunks(eager) > 0
+
+        # a finite checkpoint, exported as a user exports it, run by the checked loader: 1e30 at a re-planning step
+        folder = export_checkpoint(tiny_checkpoint, tmp_path / f"exported{every}", **settings)
+        assert json.loads((folder / "policy.json").read_text())["executor"]["outputs"][-1] == "held"
+        step = load_executor(folder)
+        method, _, meta = load_checkpoint(tiny_checkpoint)
+        twin = eager_executor(method, dataclasses.replace(executor_of(meta), **settings), box, zero)
+        got, want, flags, absurd_at = [], [], [], 3 if every == 1 else 8
+        for run in ("exported", "eager"):
+            torch.manual_seed(0)
+            for t in range(10):
+                obs = list(example_inputs(specs, batch=1, seed=t))
+                if t == absurd_at:
+                    obs[0] = torch.full_like(obs[0], 1e30)
+                with torch.no_grad():
+                    if run == "exported":
+                        got.append(step(dict(zip(specs, obs, strict=True)), torch.tensor([t == 0])))
+                        flags.append(bool(step.last_held))
+                    else:
+                        td = TensorDict(dict(zip(specs, obs, strict=True)), batch_size=[1])
+                        want.append(twin(td.set(keys.IS_INIT, torch.tensor([[t == 0]]))).get(keys.ACTION))
+        assert torch.isfinite(torch.stack(got)).all() and torch.equal(torch.stack(got), torch.stack(want))
+        assert [t for t, f in enumerate(flags) if f] == [absurd_at]
+        assert step.held == 1 == held_chunks(twin)
+
+
 class AbsurdStateRobot:
     """Deploy's sim robot whose proprioception reads 1e30 at step 3 of its first episode (finite, absurd)."""
 
@@ -378,9 +523,13 @@ class AbsurdStateRobot:
         return _Robot(task, **kw)
 
 
+@pytest.mark.parametrize("exported", [False, True], ids=["eager", "exported"])
 def test_deploy_ends_an_episode_with_a_nan_prediction_safely_and_runs_the_next(tiny_checkpoint, tmp_path,
-                                                                                  monkeypatch):
+                                                                                  monkeypatch, exported):
+    """Eager, and with the exported executor (its ``held`` flag, not a NaN action, stops the episode)."""
     from omegaconf import OmegaConf
+
+    from colaflow.export import export_checkpoint
 
     ckpt = tmp_path / "ens" / "checkpoint"
     shutil.copytree(tiny_checkpoint, ckpt)
@@ -394,10 +543,13 @@ def test_deploy_ends_an_episode_with_a_nan_prediction_safely_and_runs_the_next(t
     cfg = OmegaConf.merge(cfg, {"checkpoint": str(ckpt), "robot": "test_reliability_inputs:AbsurdStateRobot",
                                 "episodes": 2, "max_steps": 8, "realtime": False, "out": str(tmp_path / "out"),
                                 "logger": "none"})
+    if exported:
+        cfg.exported = str(export_checkpoint(ckpt, tmp_path / "exported"))
     cfg.robot_kwargs = {"episode_len": 8}
     doc = load_script("recipes/deploy.py").run(cfg)
     first, second = doc["episodes"]
-    assert first["stop_reason"].startswith("safety: the policy predicted a non-finite chunk") and first["steps"] == 3
+    assert first["stop_reason"] == "safety: the policy predicted a non-finite chunk (replaced by the hold chunk)"
+    assert first["steps"] == 3
     assert second["steps"] == 8 and second["stop_reason"] == "done", "the NaN of episode 0 stopped episode 1"
     assert log.read_text() == "stop in episode 1\n" and doc["ended"] == "complete"
     assert DemoDataset(tmp_path / "out" / "episodes").meta["episode_lengths"] == [3, 8]
@@ -555,6 +707,43 @@ def test_bad_deploy_inputs_are_one_line_with_nothing_written(tiny_checkpoint, tm
         assert not out.exists(), bad
 
 
+# --- 7. no config copies the environment into a file -------------------------------------------
+def test_an_environment_variable_in_a_launch_is_refused_and_never_copied_into_a_file(tiny_checkpoint, tmp_path,
+                                                                                      monkeypatch):
+    """``out=.../${oc.env:VAR}/run`` on a real multirun: the run refuses it in one line before making anything, so the
+    variable's value is in no file or folder name; the sweep's launch yaml keeps the text, and the report reads the
+    expected runs and their command without the variable set (nothing resolves it)."""
+    from colaflow.eval.sweep import expected_runs
+
+    secret = "colaflow-test-secret-value"
+    (tmp_path / "no_demos").write_text("not a dataset")
+    sweep = tmp_path / "sweep"
+    proc = recipe("colaflow_offline.py", "-m", "task=adroit/door", "train.steps.flow=3", f"sweep.dir={sweep}",
+                  f"data.dir={tmp_path / 'no_demos'}", "seed=0", f"out={tmp_path}/${{oc.env:COLAFLOW_TEST_DIR}}/run",
+                  cwd=tmp_path, env={"COLAFLOW_TEST_DIR": secret})
+    out = proc.stdout + proc.stderr
+    assert "out='" in out and "calls the resolver 'oc.env', which reads outside the config" in out, out[-3000:]
+    assert secret not in out
+    for path in tmp_path.rglob("*"):
+        assert secret not in str(path)
+        assert not path.is_file() or secret.encode() not in path.read_bytes(), path
+    monkeypatch.delenv("COLAFLOW_TEST_DIR", raising=False)
+    assert expected_runs(sweep) == [("colaflow_nowrist", "adroit/door", 0)]
+    commands = load_script("recipes/report.py").launch_commands(sweep)
+    assert "${oc.env:COLAFLOW_TEST_DIR}" in commands[("colaflow_nowrist", "adroit/door", 0)]
+
+    from omegaconf import OmegaConf
+
+    # deploy (in-process): refused before reading the checkpoint or writing out/
+    cfg = OmegaConf.load(ROOT / "recipes/configs/deploy.yaml")
+    del cfg["hydra"], cfg["defaults"]
+    cfg = OmegaConf.merge(cfg, {"checkpoint": str(tiny_checkpoint), "robot": "sim", "logger": "none",
+                                "out": str(tmp_path / "${oc.env:HOME}")})
+    with pytest.raises(ConfigError, match=r"the run config: out='.*\$\{oc.env:HOME\}' calls the resolver 'oc.env'"):
+        load_script("recipes/deploy.py").run(cfg)
+    assert not any(p.name == Path.home().name for p in tmp_path.iterdir())
+
+
 # --- 9. the older dataset layout is checked whole ------------------------------------------------
 def test_a_dataset_without_a_file_list_is_checked_on_every_field(tiny_dataset, tmp_path):
     ds = tmp_path / "older"
@@ -569,6 +758,37 @@ def test_a_dataset_without_a_file_list_is_checked_on_every_field(tiny_dataset, t
     cloud.write_bytes(bytes(raw))
     with pytest.raises(DatasetError, match="does not match fields_fingerprint .* point clouds"):
         DemoDataset(ds)
+
+
+def test_a_run_resumed_on_a_changed_dataset_of_the_oldest_layout_is_refused(tiny_dataset, tiny_checkpoint, tmp_path):
+    """A dataset with neither file list nor fields_fingerprint loads (nothing recorded its clouds), but its every
+    field is hashed: the checkpoint trained on it records that hash, and a resume on changed clouds is refused."""
+    from colaflow.io.checkpoint import read_config, read_meta
+    from colaflow.training.resume import ResumeError, check_resume
+
+    ds = tmp_path / "oldest"
+    shutil.copytree(tiny_dataset, ds)
+    meta = json.loads((ds / "meta.json").read_text())
+    del meta["files"], meta["fields_fingerprint"]  # the layout written before either
+    (ds / "meta.json").write_text(json.dumps(meta))
+    done = read_meta(tiny_checkpoint)["progress"]["done_steps"]
+
+    def resume(dataset: DemoDataset):
+        return check_resume(tiny_checkpoint, read_config(tiny_checkpoint), dataset.meta["fingerprint"],
+                            lambda train: {s: int(n) for s, n in done.items()},
+                            dataset_fields_fingerprint=dataset.fields_fingerprint)
+
+    same = DemoDataset(ds)
+    assert same.fields_fingerprint == read_meta(tiny_checkpoint)["dataset_fields_fingerprint"]
+    resume(same)  # the same data: resumes
+    cloud = ds / "data" / "td" / "point_cloud.memmap"
+    raw = bytearray(cloud.read_bytes())
+    raw[4000:4004] = np.float32(0.5).tobytes()  # one coordinate of one point moved
+    cloud.write_bytes(bytes(raw))
+    changed = DemoDataset(ds)  # still loads: this layout recorded nothing of its clouds
+    assert changed.meta["fingerprint"] == same.meta["fingerprint"]  # episodes, actions and agent_pos unchanged
+    with pytest.raises(ResumeError, match=r"dataset fields fingerprint \(point clouds, images, every field\)"):
+        resume(changed)
 
 
 # --- 11. another thread count; what a killed run leaves -----------------------------------------
