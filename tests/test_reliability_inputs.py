@@ -159,18 +159,27 @@ def test_an_exported_program_that_would_unpickle_or_run_code_is_refused(tiny_che
     assert not marker.exists()
 
 
-def test_an_exported_archive_is_vouched_for_record_by_record_whatever_the_torch_version(tiny_checkpoint, tmp_path):
-    """Crafted ``executor.pt2`` archives that torch 2.14's loader happens not to unpickle, but another layout or
-    loader would: a weight entry without ``use_pickle`` (a loader defaulting to pickle), a tensor record no config
-    names (a loader reading weights from disk ``torch.load``s it), a pickle stream in a text record, another
-    archive version. Each is refused naming the record; nothing runs."""
+def test_an_exported_archive_is_vouched_for_record_by_record_whatever_the_torch_version(tmp_path):
+    """Crafted ``.pt2`` archives that torch 2.14's loader happens not to unpickle, but another layout or loader
+    would: a weight entry without ``use_pickle`` (a loader defaulting to pickle), a tensor record no config names
+    (a loader reading weights from disk ``torch.load``s it), a pickle stream in a text record, another archive
+    version. Each is refused naming the record; nothing runs. (A small program: the records are those of any.)"""
     import io
     import zipfile
 
-    from colaflow.deployable import UnsafeProgramError, check_archive, load_executor
-    from colaflow.export import export_checkpoint
+    from colaflow.deployable import UnsafeProgramError, check_archive
 
-    good = export_checkpoint(tiny_checkpoint, tmp_path / "exported") / "executor.pt2"
+    class Small(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.linear = torch.nn.Linear(3, 2)
+            self.register_buffer("scale", torch.tensor([2.0, 3.0]))
+
+        def forward(self, x):
+            return self.linear(x) * self.scale
+
+    good = tmp_path / "good.pt2"
+    torch.export.save(torch.export.export(Small(), (torch.rand(2, 3),)), str(good))
     check_archive(good)
     marker = tmp_path / "RAN"
     payload = io.BytesIO()
@@ -178,14 +187,14 @@ def test_an_exported_archive_is_vouched_for_record_by_record_whatever_the_torch_
     pickled = payload.getvalue()
 
     def crafted(name: str, edit, extra: dict[str, bytes] | None = None) -> Path:
-        folder = tmp_path / name
-        shutil.copytree(good.parent, folder)
-        with zipfile.ZipFile(good) as zin, zipfile.ZipFile(folder / "executor.pt2", "w") as zout:
+        out = tmp_path / f"{name}.pt2"
+        with zipfile.ZipFile(good) as zin, zipfile.ZipFile(out, "w") as zout:
+            top = zin.namelist()[0].split("/", 1)[0]
             for info in zin.infolist():
                 zout.writestr(info.filename, edit(info.filename.split("/", 1)[1], zin.read(info.filename)))
             for record, data in (extra or {}).items():
-                zout.writestr(f"executor/{record}", data)
-        return folder
+                zout.writestr(f"{top}/{record}", data)
+        return out
 
     def no_use_pickle(n: str, d: bytes) -> bytes:
         if n == "data/weights/model_weights_config.json":
@@ -203,9 +212,9 @@ def test_an_exported_archive_is_vouched_for_record_by_record_whatever_the_torch_
         "version": (crafted("version", lambda n, d: b"1" if n == "archive_version" else d),
                     "archive_version holds b'1', not the layout '0'"),
     }
-    for name, (folder, match) in cases.items():
+    for name, (archive, match) in cases.items():
         with pytest.raises(UnsafeProgramError, match=match):
-            load_executor(folder)
+            check_archive(archive)
         assert not marker.exists(), name
 
 
@@ -468,13 +477,15 @@ def test_the_exported_executor_holds_a_non_finite_chunk_like_the_eager_policy_an
             flags.append(bool(held))
         assert flags == [t % every == 0 for t in range(10)] and sum(flags) == held_chunks(eager) > 0
 
+        if settings:
+            continue  # the exported ensemble on an absurd state: test_deploy_ends_an_episode_with_a_nan_prediction...
         # a finite checkpoint, exported as a user exports it, run by the checked loader: 1e30 at a re-planning step
-        folder = export_checkpoint(tiny_checkpoint, tmp_path / f"exported{every}", **settings)
+        folder = export_checkpoint(tiny_checkpoint, tmp_path / "exported")
         assert json.loads((folder / "policy.json").read_text())["executor"]["outputs"][-1] == "held"
         step = load_executor(folder)
         method, _, meta = load_checkpoint(tiny_checkpoint)
         twin = eager_executor(method, dataclasses.replace(executor_of(meta), **settings), box, zero)
-        got, want, flags, absurd_at = [], [], [], 3 if every == 1 else 8
+        got, want, flags, absurd_at = [], [], [], 8
         for run in ("exported", "eager"):
             torch.manual_seed(0)
             for t in range(10):
