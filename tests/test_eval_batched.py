@@ -45,7 +45,8 @@ def _same_per_seed(serial, batched):
     assert [e.seed for e in batched.episodes] == [e.seed for e in serial.episodes] == SEEDS
     for a, b in zip(serial.episodes, batched.episodes, strict=True):
         assert (a.success, a.steps, a.success_steps) == (b.success, b.steps, b.success_steps)
-        assert (a.clipped_actions, a.counted_actions) == (b.clipped_actions, b.counted_actions)
+        assert (a.clipped_actions, a.counted_actions, a.held_chunks, a.held_actions) == (
+            b.clipped_actions, b.counted_actions, b.held_chunks, b.held_actions)
         np.testing.assert_allclose(b.actions, a.actions, atol=ATOL, rtol=0)
         assert (a.smoothness is None) == (b.smoothness is None)
         if a.smoothness is not None:
