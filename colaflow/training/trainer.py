@@ -119,8 +119,120 @@ def _rng_state(gen: torch.Generator) -> dict[str, torch.Tensor]:
     return {"torch": torch.get_rng_state(), "sampler": gen.get_state()}
 
 
-def _save(ckpt_dir, method, run_cfg, meta, ema: ParamEMA, opt, gen, progress_info: dict, ema_weights: bool) -> None:
+@dataclass
+class _Progress:
+    """What the run has done across stages; checkpointed as the train state's ``progress``."""
+
+    stage_index: int = 0  # the stage the run starts (or resumes) in
+    step: int = 0  # the step it resumes at inside that stage
+    global_step: int = 0
+    done_steps: dict[str, int] = field(default_factory=dict)
+    train_s: float = 0.0  # optimisation time so far (the budget's clock)
+    summary: dict[str, float] = field(default_factory=dict)
+
+    def info(self, stages: tuple[str, ...], stage_index: int, step: int) -> dict[str, Any]:
+        """The ``progress`` record of a checkpoint taken at ``step`` of stage ``stage_index``."""
+        return {"stage_index": stage_index, "step": step, "done_steps": dict(self.done_steps),
+                "summary": dict(self.summary), "stages": list(stages), "train_s": self.train_s}
+
+
+@dataclass
+class _Stage:
+    """One stage being trained: its parameters, optimizer, EMA and schedule, and the step it is at."""
+
+    index: int
+    name: str
+    total: int
+    params: list[torch.nn.Parameter]
+    opt: torch.optim.Optimizer
+    ema: ParamEMA
+    sched: Any
+    step: int
+    probing: bool  # the learning-curve probe runs in this stage (the last one)
+
+
+def _resume(method: PolicyMethod, ckpt_dir: Path, gen: torch.Generator) -> tuple[_Progress, dict | None]:
+    """The progress so far and the train state of ``ckpt_dir`` (live weights and RNG states restored), or a fresh
+    start when it holds none (``load_train_state`` also finds the .old copy of an interrupted write)."""
+    state = load_train_state(ckpt_dir)
+    if state is None:
+        return _Progress(), None
+    method.load_state_dict(state["live"])
+    torch.set_rng_state(state["rng"]["torch"])
+    gen.set_state(state["rng"]["sampler"])
+    saved = state["progress"]
+    done = dict(saved.get("done_steps", {}))
+    return _Progress(saved["stage_index"], saved["step"], sum(done.values()) + saved["step"], done,
+                     float(saved.get("train_s", 0.0)), dict(saved.get("summary", {}))), state
+
+
+def _begin_stage(method: PolicyMethod, train_windows: WindowIndex, cfg: TrainConfig, si: int,
+                 resumed: dict | None, probe) -> _Stage:
+    """Set up stage ``si``: ``begin_stage``, only its parameters trainable, a fresh AdamW and EMA (those of
+    ``resumed``, the train state of a run stopped inside this stage), the lr schedule."""
+    stage = method.stages[si]
+    total = cfg.stage_steps(stage, len(train_windows))
+    method.train()
+    method.begin_stage(stage, train_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False))
+    trainable = {id(p) for p in method.stage_parameters(stage)}
+    named = [(n, p) for n, p in method.named_parameters() if id(p) in trainable]
+    for _, p in method.named_parameters():
+        p.requires_grad_(id(p) in trainable)
+    lr = cfg.stage_lr.get(stage) or cfg.lr
+    opt = torch.optim.AdamW([p for _, p in named], lr=lr, weight_decay=cfg.weight_decay)
+    ema = ParamEMA(named, cfg.ema_decay, cfg.ema_power, cfg.ema_max)
+    step = 0
+    if resumed is not None and resumed["progress"]["step"] > 0:
+        optimizer_from_safetensors(opt, *resumed["optimizer"])
+        ema.load_state_dict(resumed["ema"])
+        step = resumed["progress"]["step"]
+    sched = lr_scheduler(opt, cfg, total, step) if cfg.lr_schedule != "constant" or cfg.warmup_steps else None
+    probing = probe is not None and probe.enabled and si == len(method.stages) - 1
+    return _Stage(si, stage, total, [p for _, p in named], opt, ema, sched, step, probing)
+
+
+def _draw_batch(train_windows: WindowIndex, batch_size: int, gen: torch.Generator, augment) -> TensorDictBase:
+    """``batch_size`` windows drawn with replacement by the sampler's generator, augmented when asked."""
+    idx = torch.randint(len(train_windows), (batch_size,), generator=gen)
+    batch = train_windows.get(idx)
+    return augment(batch, gen) if augment is not None else batch
+
+
+def _train_step(method: PolicyMethod, st: _Stage, batch: TensorDictBase, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """One optimisation step of stage ``st`` on ``batch``: loss, clipped gradient, AdamW, schedule, EMA."""
+    with _autocast(method, cfg.amp):
+        losses = method.compute_loss(st.name, batch)
+    loss = sum(losses.values())
+    if not torch.isfinite(loss):
+        bad = {k: float(v) for k, v in losses.items()}
+        raise FloatingPointError(f"non-finite loss at stage {st.name!r} step {st.step}: {bad}; lower train.lr")
+    st.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(st.params, cfg.grad_clip)
+    st.opt.step()
+    if st.sched is not None:
+        st.sched.step()
+    st.ema.update(st.step + 1)
+    st.step += 1
+    return losses
+
+
+def _log_step(logger, bar, st: _Stage, cfg: TrainConfig, losses: dict[str, torch.Tensor], last: dict[str, float],
+              global_step: int) -> None:
+    """Every ``log_every`` steps and at the stage's last: the losses and lr to the logger, the loss to the bar."""
+    if st.step % cfg.log_every == 0 or st.step == st.total:
+        if logger is not None:
+            for k, v in last.items():
+                logger.log_scalar(f"{st.name}/{k}", v, step=global_step)
+            logger.log_scalar(f"{st.name}/lr", float(st.opt.param_groups[0]["lr"]), step=global_step)
+        bar.set_postfix(loss=f"{float(sum(losses.values()).detach()):.4g}")
+    bar.update(1)
+
+
+def _save(ckpt_dir: Path, method: PolicyMethod, run_cfg: dict[str, Any], meta: dict[str, Any], st: _Stage,
+          gen: torch.Generator, progress_info: dict, ema_weights: bool) -> None:
     """Checkpoint: EMA weights (mid-stage) or live weights (stage end) plus the full train state."""
+    ema, opt = st.ema, st.opt
     live = method.state_dict()
     weights = dict(live)
     if ema_weights:
@@ -157,6 +269,50 @@ def _run_probe(probe, ema: ParamEMA, method: PolicyMethod, logger, stage: str, s
                 logger.log_scalar(f"curve/{k}", point[k], step=global_step)
 
 
+def _between_steps(method: PolicyMethod, st: _Stage, run: _Progress, cfg: TrainConfig, logger, probe,
+                   out_of_time: bool, save: Callable[[_Stage, int, int, bool], None], stop_after: int | None,
+                   bar) -> None:
+    """The hooks after a step inside a stage: a learning-curve point when due, a checkpoint every
+    ``checkpoint_every`` steps, and ``stop_after``'s stop (a checkpoint, then ``TrainingInterrupted``)."""
+    if st.probing and st.step < st.total and not out_of_time and probe.due(st.step, run.train_s):
+        _run_probe(probe, st.ema, method, logger, st.name, st.step, run.global_step, run.train_s)
+    if st.step % cfg.checkpoint_every == 0 and st.step < st.total:
+        save(st, st.index, st.step, True)
+    if stop_after is not None and run.global_step >= stop_after and st.step < st.total:
+        save(st, st.index, st.step, True)
+        bar.close()
+        raise TrainingInterrupted(f"stopped after {run.global_step} steps (stop_after); resume to continue")
+
+
+def _end_stage(method: PolicyMethod, st: _Stage, run: _Progress, cfg: TrainConfig, n_windows: int,
+               val_windows: WindowIndex | None, logger, probe, last: dict[str, float], s0: int, elapsed: float) -> None:
+    """The stage's figures into the summary, the end probe, the EMA weights handed to the next stage, the
+    validation metrics and the stage's log (its final losses were logged at its last step)."""
+    stage, step = st.name, st.step
+    if step > s0:
+        run.summary[f"{stage}/samples_per_s"] = (step - s0) * cfg.batch_size / max(elapsed, 1e-9)
+    run.summary.update({f"{stage}/{k}": v for k, v in last.items()})
+    run.summary[f"{stage}/steps_run"] = step
+    run.summary[f"{stage}/epochs_run"] = step * cfg.batch_size / n_windows  # equal-epoch comparisons
+    if cfg.budget_s is not None:
+        run.summary["train_s"] = run.train_s
+    if st.probing and step > 0:  # the end point: the weights this stage hands over
+        _run_probe(probe, st.ema, method, logger, stage, step, run.global_step, run.train_s)
+    st.ema.copy_to_model()
+    run.done_steps[stage] = step if cfg.budget_s is not None else st.total
+    method.eval()
+    if val_windows is not None and len(val_windows):
+        with torch.no_grad():
+            vals = [method.validation_metrics(stage, b)
+                    for b in val_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
+        for k in vals[0] if vals else []:
+            run.summary[f"{stage}/val_{k}"] = float(sum(v[k] for v in vals) / len(vals))
+    if logger is not None:
+        for k, v in run.summary.items():
+            if k.startswith(f"{stage}/") and k.removeprefix(f"{stage}/") not in last:
+                logger.log_scalar(k, v, step=run.global_step)
+
+
 def fit(
     method: PolicyMethod,
     train_windows: WindowIndex,
@@ -187,113 +343,31 @@ def fit(
     ckpt_dir = Path(ckpt_dir)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
-    state = load_train_state(ckpt_dir)  # also finds the .old copy of an interrupted write
-    start_stage, start_step, summary = 0, 0, {}
-    if state is not None:
-        method.load_state_dict(state["live"])
-        torch.set_rng_state(state["rng"]["torch"])
-        gen.set_state(state["rng"]["sampler"])
-        start_stage = state["progress"]["stage_index"]
-        start_step = state["progress"]["step"]
-        summary = dict(state["progress"].get("summary", {}))
-    global_step = sum(state["progress"].get("done_steps", {}).values()) + start_step if state else 0
-    done_steps: dict[str, int] = dict(state["progress"].get("done_steps", {})) if state else {}
-    train_s = float(state["progress"].get("train_s", 0.0)) if state else 0.0  # optimisation time so far
+    run, resumed = _resume(method, ckpt_dir, gen)
     # cpu: this process's CPU seconds, which other jobs on a shared machine do not inflate (threads=1)
     clock = time.process_time if cfg.budget_clock == "cpu" else time.perf_counter
 
-    for si in range(start_stage, len(method.stages)):
-        stage = method.stages[si]
-        total = cfg.stage_steps(stage, len(train_windows))
-        method.train()
-        method.begin_stage(stage, train_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False))
-        trainable = {id(p) for p in method.stage_parameters(stage)}
-        named = [(n, p) for n, p in method.named_parameters() if id(p) in trainable]
-        for _, p in method.named_parameters():
-            p.requires_grad_(id(p) in trainable)
-        lr = cfg.stage_lr.get(stage) or cfg.lr
-        opt = torch.optim.AdamW([p for _, p in named], lr=lr, weight_decay=cfg.weight_decay)
-        ema = ParamEMA(named, cfg.ema_decay, cfg.ema_power, cfg.ema_max)
-        step = 0
-        if state is not None and si == start_stage and start_step > 0:
-            optimizer_from_safetensors(opt, *state["optimizer"])
-            ema.load_state_dict(state["ema"])
-            step = start_step
-        state = None
-        sched = lr_scheduler(opt, cfg, total, step) if cfg.lr_schedule != "constant" or cfg.warmup_steps else None
-        last_stage = si == len(method.stages) - 1
-        probing = probe is not None and probe.enabled and last_stage
+    def save(st: _Stage, stage_index: int, step: int, ema_weights: bool) -> None:  # a checkpoint at that point
+        _save(ckpt_dir, method, run_cfg, meta, st, gen, run.info(method.stages, stage_index, step), ema_weights)
 
-        def progress_info(stage_index: int, step_in_stage: int, seconds: float) -> dict:
-            return {"stage_index": stage_index, "step": step_in_stage, "done_steps": dict(done_steps),
-                    "summary": dict(summary), "stages": list(method.stages), "train_s": seconds}
-
-        bar = tqdm(total=total, initial=step, desc=f"train[{stage}]", disable=not progress)
-        t0, s0, last = time.perf_counter(), step, {}
-        out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
-        while step < total and not out_of_time:
+    for si in range(run.stage_index, len(method.stages)):
+        st = _begin_stage(method, train_windows, cfg, si, resumed, probe)
+        resumed = None
+        bar = tqdm(total=st.total, initial=st.step, desc=f"train[{st.name}]", disable=not progress)
+        t0, s0, last = time.perf_counter(), st.step, {}
+        out_of_time = cfg.budget_s is not None and run.train_s >= cfg.budget_s
+        while st.step < st.total and not out_of_time:
             t_step, c_step = clock(), time.process_time()
-            idx = torch.randint(len(train_windows), (cfg.batch_size,), generator=gen)
-            batch = train_windows.get(idx)
-            if augment is not None:
-                batch = augment(batch, gen)
-            with _autocast(method, cfg.amp):
-                losses = method.compute_loss(stage, batch)
-            loss = sum(losses.values())
-            if not torch.isfinite(loss):
-                bad = {k: float(v) for k, v in losses.items()}
-                raise FloatingPointError(f"non-finite loss at stage {stage!r} step {step}: {bad}; lower train.lr")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_([p for _, p in named], cfg.grad_clip)
-            opt.step()
-            if sched is not None:
-                sched.step()
-            ema.update(step + 1)
-            step += 1
-            global_step += 1
-            train_s += clock() - t_step
-            summary["train_cpu_s"] = summary.get("train_cpu_s", 0.0) + time.process_time() - c_step
-            out_of_time = cfg.budget_s is not None and train_s >= cfg.budget_s
+            losses = _train_step(method, st, _draw_batch(train_windows, cfg.batch_size, gen, augment), cfg)
+            run.global_step += 1
+            run.train_s += clock() - t_step
+            run.summary["train_cpu_s"] = run.summary.get("train_cpu_s", 0.0) + time.process_time() - c_step
+            out_of_time = cfg.budget_s is not None and run.train_s >= cfg.budget_s
             last = {k: float(v.detach()) for k, v in losses.items()}
-            if step % cfg.log_every == 0 or step == total:
-                if logger is not None:
-                    for k, v in last.items():
-                        logger.log_scalar(f"{stage}/{k}", v, step=global_step)
-                    logger.log_scalar(f"{stage}/lr", float(opt.param_groups[0]["lr"]), step=global_step)
-                bar.set_postfix(loss=f"{float(loss.detach()):.4g}")
-            bar.update(1)
-            if probing and step < total and not out_of_time and probe.due(step, train_s):
-                _run_probe(probe, ema, method, logger, stage, step, global_step, train_s)
-            if step % cfg.checkpoint_every == 0 and step < total:
-                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step, train_s), True)
-            if stop_after is not None and global_step >= stop_after and step < total:
-                _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si, step, train_s), True)
-                bar.close()
-                raise TrainingInterrupted(f"stopped after {global_step} steps (stop_after); resume to continue")
+            _log_step(logger, bar, st, cfg, losses, last, run.global_step)
+            _between_steps(method, st, run, cfg, logger, probe, out_of_time, save, stop_after, bar)
         bar.close()
-        elapsed = time.perf_counter() - t0
-        if step > s0:
-            summary[f"{stage}/samples_per_s"] = (step - s0) * cfg.batch_size / max(elapsed, 1e-9)
-        summary.update({f"{stage}/{k}": v for k, v in last.items()})
-        summary[f"{stage}/steps_run"] = step
-        summary[f"{stage}/epochs_run"] = step * cfg.batch_size / len(train_windows)  # equal-epoch comparisons
-        if cfg.budget_s is not None:
-            summary["train_s"] = train_s
-        if probing and step > 0:
-            _run_probe(probe, ema, method, logger, stage, step, global_step, train_s)  # the end point: the weights this stage hands over
-        ema.copy_to_model()
-        done_steps[stage] = step if cfg.budget_s is not None else total
-        method.eval()
-        if val_windows is not None and len(val_windows):
-            with torch.no_grad():
-                vals = [method.validation_metrics(stage, b)
-                        for b in val_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
-            for k in vals[0] if vals else []:
-                summary[f"{stage}/val_{k}"] = float(sum(v[k] for v in vals) / len(vals))
-        if logger is not None:  # the stage's figures; its final losses were logged at its last step
-            for k, v in summary.items():
-                if k.startswith(f"{stage}/") and k.removeprefix(f"{stage}/") not in last:
-                    logger.log_scalar(k, v, step=global_step)
-        _save(ckpt_dir, method, run_cfg, meta, ema, opt, gen, progress_info(si + 1, 0, train_s), False)
-    return summary
+        _end_stage(method, st, run, cfg, len(train_windows), val_windows, logger, probe, last, s0,
+                   time.perf_counter() - t0)
+        save(st, si + 1, 0, False)
+    return run.summary
