@@ -47,19 +47,7 @@ from omegaconf import OmegaConf
 
 from colaflow.config_tree import flatten, under
 from colaflow.eval.plots import plot_group_bars, plot_report
-from colaflow.eval.results import (
-    BENCHMARK_NAMES,
-    GROUP_NAMES,
-    benchmark_of,
-    common_runs,
-    group_stats,
-    group_table,
-    load_results,
-    paired_table,
-    paper_table,
-    seed_group_stats,
-    task_table,
-)
+from colaflow.eval.results import load_results
 from colaflow.eval.sweep import (
     IGNORED_KEYS,
     LAUNCHES,
@@ -68,6 +56,18 @@ from colaflow.eval.sweep import (
     launch_jobs,
     missing_runs,
     time_left,
+)
+from colaflow.eval.tables import (
+    BENCHMARK_NAMES,
+    GROUP_NAMES,
+    benchmark_of,
+    common_runs,
+    group_stats,
+    group_table,
+    paired_table,
+    paper_table,
+    seed_group_stats,
+    task_table,
 )
 from colaflow.io.recorded import run_executor
 from colaflow.training.run_folder import run_folder_state

@@ -7,17 +7,8 @@ import pytest
 
 from colaflow.eval.plots import plot_actions, plot_report, plot_smoothness_hist
 from colaflow.eval.records import EpisodeRecord, EvalResult
-from colaflow.eval.results import (
-    SCHEMA_VERSION,
-    build_results,
-    group_stats,
-    load_actions,
-    load_results,
-    paper_table,
-    summary_line,
-    summary_table,
-    write_results,
-)
+from colaflow.eval.results import SCHEMA_VERSION, build_results, load_actions, load_results, write_results
+from colaflow.eval.tables import group_stats, paper_table, summary_line, summary_table
 
 
 def _record(seed, success, steps, score):

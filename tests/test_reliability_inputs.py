@@ -414,7 +414,8 @@ def test_an_evaluation_counts_the_held_chunks_per_episode_and_old_results_still_
     import envs
     from colaflow.eval.config import EvalConfig
     from colaflow.eval.recipe import evaluate_checkpoint
-    from colaflow.eval.results import load_results, summary_table
+    from colaflow.eval.results import load_results
+    from colaflow.eval.tables import summary_table
 
     ckpt = _nan_checkpoint(tiny_checkpoint, tmp_path / "nan" / "checkpoint", ensemble=True)
     doc = evaluate_checkpoint(ckpt, EvalConfig(episodes=2, latency_calls=2, progress=False, plots=False),

@@ -16,9 +16,9 @@ from conftest import load_script
 from omegaconf import OmegaConf
 
 import envs
-from colaflow.eval.results import (
-    REQUIRED_AGGREGATED,
-    SCHEMA_VERSION,
+from colaflow.eval.results import REQUIRED_AGGREGATED, SCHEMA_VERSION
+from colaflow.eval.sweep import config_differences, expected_runs, finished_results, sweep_jobs
+from colaflow.eval.tables import (
     common_runs,
     group_table,
     incomplete_seeds,
@@ -26,7 +26,6 @@ from colaflow.eval.results import (
     seed_group_stats,
     task_table,
 )
-from colaflow.eval.sweep import config_differences, expected_runs, finished_results, sweep_jobs
 from colaflow.training.run_folder import MARKER
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,8 +4,9 @@ from colaflow.eval.config import EvalConfig
 from colaflow.eval.latency import measure_env_transforms, measure_latency
 from colaflow.eval.metrics import freq_score, jerk_score, normalize_actions, smoothness
 from colaflow.eval.records import EpisodeRecord, EvalResult
-from colaflow.eval.results import SCHEMA_VERSION, build_results, load_results, paper_table, write_results
+from colaflow.eval.results import SCHEMA_VERSION, build_results, load_results, write_results
 from colaflow.eval.runner import EpisodeRunner, evaluate
+from colaflow.eval.tables import paper_table
 
 __all__ = [
     "SCHEMA_VERSION",

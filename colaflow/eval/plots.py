@@ -149,7 +149,7 @@ def plot_group_bars(
 ) -> Path:
     """Grouped bars: suite groups on the x axis, one bar per method, error bars = std over seeds.
 
-    ``stats[method][group] = (mean, std, n_seeds)`` (`colaflow.eval.results.seed_group_stats`); the
+    ``stats[method][group] = (mean, std, n_seeds)`` (`colaflow.eval.tables.seed_group_stats`); the
     report draws the paper's smoothness figure with it (lower is smoother).
     """
     if not stats:

@@ -17,8 +17,9 @@ from typing import Any, Protocol
 from colaflow import keys
 from colaflow.eval.config import EvalConfig
 from colaflow.eval.plots import plot_actions, plot_smoothness_hist
-from colaflow.eval.results import build_results, summary_line, summary_table, write_results
+from colaflow.eval.results import build_results, write_results
 from colaflow.eval.runner import EvalResult, evaluate
+from colaflow.eval.tables import summary_line, summary_table
 from colaflow.eval.video import write_video
 from colaflow.policies.inference_config import split_settings
 from colaflow.task_spec import TaskSpec, TaskSpecError, recorded_task_spec
