@@ -10,9 +10,9 @@ from colaflow.device import OnDevice, resolve_device
 from colaflow.env_transforms import env_transforms
 from colaflow.io.checkpoint import CheckpointError, check_compatible, load_checkpoint, read_meta
 from colaflow.io.recorded import executor_of
-from colaflow.policies.action_clip import ActionClip, with_action_clip
-from colaflow.policies.executor import chunk_executor
-from colaflow.policies.inference_config import check_inference, sampling_of, split_settings
+from colaflow.runtime.action_clip import ActionClip, with_action_clip
+from colaflow.runtime.executor import chunk_executor
+from colaflow.runtime.inference_config import check_inference, sampling_of, split_settings
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 
 
@@ -36,7 +36,7 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, seed: int | None = None
     docs/reliability.md).
 
     ``settings`` replace the checkpoint's inference settings, by their names in the run config
-    (``colaflow.policies.inference_config``): the executor's ``replan_interval`` (actions of each chunk executed
+    (``colaflow.runtime.inference_config``): the executor's ``replan_interval`` (actions of each chunk executed
     before the next is predicted, 1 to 16) and ``temporal_ensemble`` (ACT's weight coefficient, 0 the plain
     mean; ``None`` executes one chunk open loop, the paper's executor), and, for the latent-flow methods, the
     sampling options ``sample_steps``, ``sampler``, ``noise_scale``, ``candidates``, ``select`` and

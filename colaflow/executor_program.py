@@ -32,7 +32,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from colaflow.policies.inference_config import ExecutorConfig, check_inference
+from colaflow.runtime.inference_config import ExecutorConfig, check_inference
 
 
 def executor_slots(executor: ExecutorConfig, horizon: int) -> int:

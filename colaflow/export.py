@@ -37,8 +37,8 @@ from torch import nn
 from colaflow import keys
 from colaflow.deployable import EXPORT_FORMAT, EXPORT_VERSION
 from colaflow.executor_program import ExecutorProgram, executor_slots, executor_spec
-from colaflow.policies.inference_config import ExecutorConfig, check_inference, sampling_of, split_settings
-from colaflow.policies.stages import Beside, ObservationCheck, ObsSpec
+from colaflow.runtime.inference_config import ExecutorConfig, check_inference, sampling_of, split_settings
+from colaflow.runtime.stages import Beside, ObservationCheck, ObsSpec
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 
 
@@ -139,8 +139,8 @@ def executor_inputs(specs: dict[str, ObsSpec], steps: int, seed: int, batch: int
 def eager_executor(method, executor: ExecutorConfig, bounds: dict | None, zero_dims: Sequence[int] = ()):
     """The eager executor ``load_policy`` builds (``chunk_executor`` over the chunk policy ending in an ``ActionClip``
     to ``bounds``, unbounded when None), over the global-RNG chunk policy the programs are traced from."""
-    from colaflow.policies.action_clip import ActionClip, with_action_clip
-    from colaflow.policies.executor import chunk_executor
+    from colaflow.runtime.action_clip import ActionClip, with_action_clip
+    from colaflow.runtime.executor import chunk_executor
 
     n, horizon = method.shape_meta.action_dim, method.shape_meta.horizon
     box = bounds if bounds is not None else {"low": [-math.inf] * n, "high": [math.inf] * n}
@@ -153,7 +153,7 @@ def check_executor_equal(method, exported, specs: dict[str, ObsSpec], executor: 
                          bounds: dict | None, seed: int = 0, tol: float = 1e-5, zero_dims: Sequence[int] = ()) -> float:
     """Max abs difference of the eager executor's actions (``eager_executor``, as ``load_policy`` builds it) and the
     exported executor's, at batch 1 and 2 for ``horizon + 4`` steps; both must replace as many non-finite chunks."""
-    from colaflow.policies.action_clip import held_chunks
+    from colaflow.runtime.action_clip import held_chunks
 
     program = exported.module()
     n, horizon = method.shape_meta.action_dim, method.shape_meta.horizon

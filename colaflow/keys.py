@@ -27,7 +27,7 @@ CENTER_FEATURE = "pcd_center_feature"  # [F_c]
 WRIST_FEATURE = "wrist_feature"  # [F_w]
 OBS_FEATURE = "obs_feature"  # [F] global conditioning vector for baselines (DP3-style)
 
-# Intermediate keys of the CoLA-Flow chunk policy (colaflow/policies/stages.py)
+# Intermediate keys of the CoLA-Flow chunk policy (colaflow/runtime/stages.py)
 AGENT_POS_NORM = "agent_pos_norm"  # [To, S] agent_pos min-max normalised to [-1, 1]
 ACTION_CHUNK_NORM = "action_chunk_norm"  # [16, A] normalised chunk (decoder output / VAE target)
 LATENT_MEAN = "latent_mean"  # [K, Dz] posterior mean of the latent action encoder

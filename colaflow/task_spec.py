@@ -117,7 +117,7 @@ class TaskSpec:
     @property
     def delta_dims(self) -> tuple[int, ...]:
         """The action dims that are end-effector deltas, where 0 holds the robot still (the hold after a non-finite
-        prediction, ``colaflow.policies.action_clip.hold_actions``): every dim but the gripper's where
+        prediction, ``colaflow.runtime.action_clip.hold_actions``): every dim but the gripper's where
         ``agent_pos_xyz`` says actions are deltas; none for joint targets or an unknown layout (those hold their
         last value)."""
         if self.agent_pos_xyz is None:

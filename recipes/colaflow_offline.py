@@ -41,8 +41,8 @@ from colaflow.device import place, resolve_device
 from colaflow.errors import ConfigError, RunFolderError, report_user_errors
 from colaflow.eval.config import EvalConfig
 from colaflow.loggers import close_logger, log_scalars, make_logger
-from colaflow.policies.inference_config import ExecutorConfig
 from colaflow.resolvers import check_recipe_config
+from colaflow.runtime.inference_config import ExecutorConfig
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 from colaflow.training.config_schema import check_command_line
 from colaflow.training.resume import check_resume

@@ -36,13 +36,13 @@ from colaflow.data.dataset import DatasetExistsError, dataset_state
 from colaflow.errors import ConfigError, report_user_errors
 from colaflow.io.checkpoint import check_compatible, read_meta
 from colaflow.loggers import close_logger, log_scalars, make_logger
-from colaflow.policies.action_clip import ActionClip, with_action_clip
-from colaflow.policies.executor import ChunkExecutor, chunk_executor
-from colaflow.policies.inference_config import ExecutorConfig
-from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
 from colaflow.resolvers import check_recipe_config
 from colaflow.robot.control import EpisodeRecorder, LoopConfig, RobotError, run_episode
 from colaflow.robot.observation import ObservationBuilder
+from colaflow.runtime.action_clip import ActionClip, with_action_clip
+from colaflow.runtime.executor import ChunkExecutor, chunk_executor
+from colaflow.runtime.inference_config import ExecutorConfig
+from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 from colaflow.training.run_config import check_int, check_logger, check_number
 

@@ -31,8 +31,8 @@ from colaflow.errors import ConfigError, report_user_errors
 from colaflow.eval.config import EvalConfig
 from colaflow.eval.recipe import evaluate_checkpoint, evaluate_expert
 from colaflow.loggers import close_logger, log_scalars, make_logger
-from colaflow.policies.inference_config import check_settings
 from colaflow.resolvers import check_recipe_config
+from colaflow.runtime.inference_config import check_settings
 from colaflow.training.config_schema import check_command_line
 from colaflow.training.run_config import check_int, check_logger
 from colaflow.training.train_state import trained_steps

@@ -80,7 +80,7 @@ def seeded_loss(method, stage: str, batch) -> float:
 
 @pytest.mark.parametrize("cfg_id", list(TINY))
 def test_baseline_trains_predicts_and_steps_a_real_env(cfg_id, data, env):
-    from colaflow.policies.executor import ChunkExecutor
+    from colaflow.runtime.executor import ChunkExecutor
 
     torch.manual_seed(0)
     stats, batch = data

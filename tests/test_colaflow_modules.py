@@ -27,9 +27,9 @@ from colaflow.objectives.latent_action_loss import LatentActionLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import ShapeMeta, config_from_dict
 from colaflow.policies.colaflow import ColaFlowConfig, ColaFlowMethod
-from colaflow.policies.executor import ChunkExecutor
 from colaflow.policies.latent_flow import COND_KEYS
-from colaflow.policies.stages import (
+from colaflow.runtime.executor import ChunkExecutor
+from colaflow.runtime.stages import (
     ConsistencyFlowSample,
     FiLMDecode,
     Normalize,
@@ -503,7 +503,7 @@ def test_channels_last_wrist_encoder_equals_the_nchw_layout_to_float_rounding():
 def test_wrist_encoder_beside_the_flow_on_a_second_thread_gives_the_sequential_chunk():
     import threading
 
-    from colaflow.policies.stages import Beside, WristEncode
+    from colaflow.runtime.stages import Beside, WristEncode
 
     obs = synthetic_batch(2).exclude(keys.ACTION_CHUNK, keys.ACTION_IS_PAD)
     obs.set(keys.WRIST_IMAGE, torch.randint(0, 255, (2, TO, 3, 84, 84), dtype=torch.uint8))

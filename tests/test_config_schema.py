@@ -13,8 +13,8 @@ from conftest import ROOT
 from omegaconf import OmegaConf
 
 from colaflow.errors import ConfigError
-from colaflow.policies.inference_config import ExecutorConfig, SamplingConfig
 from colaflow.policies.registry import method_class, registry_id
+from colaflow.runtime.inference_config import ExecutorConfig, SamplingConfig
 from colaflow.training.config_schema import CONFIGS, check_command_line, check_schema, compose
 
 METHOD_YAMLS = sorted(p.stem for p in (CONFIGS / "method").glob("*.yaml"))

@@ -14,8 +14,8 @@ import envs
 from colaflow import keys
 from colaflow.api import load_policy, policy_env_kwargs
 from colaflow.eval import EvalConfig, evaluate
-from colaflow.policies.executor import chunk_executor
-from colaflow.policies.inference_config import ExecutorConfig
+from colaflow.runtime.executor import chunk_executor
+from colaflow.runtime.inference_config import ExecutorConfig
 
 ATOL = 1e-5  # actions of a row against its serial episode: float rounding of batched kernels only (measured:
 # below 1e-6 for both methods; a row drawing another episode's noise differs by 1e-3 and more)

@@ -28,7 +28,7 @@ for seed in (0, 1):
     torch.manual_seed(seed)
     outs.append(policy(obs))
 torch.save(torch.stack(outs), sys.argv[3])
-loaded = [m for m in ("colaflow.training", "colaflow.policies", "tensordict", "torchrl") if m in sys.modules]
+loaded = [m for m in ("colaflow.training", "colaflow.policies", "colaflow.runtime", "tensordict", "torchrl") if m in sys.modules]
 print("LOADED", loaded)
 """
 
@@ -75,7 +75,7 @@ def test_exported_policy_equals_eager_on_a_real_observation_in_a_fresh_process(t
     proc = subprocess.run([sys.executable, "-c", RUNNER, str(exported), str(tmp_path / "obs.pt"), str(tmp_path / "out.pt")],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "LOADED []" in proc.stdout  # neither training code, policies, TensorDict nor TorchRL
+    assert "LOADED []" in proc.stdout  # neither training code, policies, the runtime, TensorDict nor TorchRL
     got = torch.load(tmp_path / "out.pt", weights_only=True)
 
     method, _, _ = load_checkpoint(tiny_checkpoint)

@@ -150,7 +150,7 @@ def test_markdown_table_sums_seeds_per_method_and_task():
 def test_action_clip_counts_the_clipped_actions_per_dimension():
     from tensordict import TensorDict
 
-    from colaflow.policies.action_clip import ActionClip, clip_counts_per_dim
+    from colaflow.runtime.action_clip import ActionClip, clip_counts_per_dim
 
     clip = ActionClip([-1.0] * 4, [1.0] * 4, replan_interval=8)
     chunk = torch.zeros(2, 16, 4)

@@ -15,8 +15,8 @@ import envs
 from colaflow import keys
 from colaflow.io.recorded import LEGACY_FLOW_DEFAULTS, upgrade_run_config
 from colaflow.modules.consistency_flow import ConsistencyFlow
-from colaflow.policies.chunk_select import ChunkSelect
-from colaflow.policies.inference_config import (
+from colaflow.runtime.chunk_select import ChunkSelect
+from colaflow.runtime.inference_config import (
     SAMPLERS,
     SELECTS,
     ExecutorConfig,
@@ -24,7 +24,7 @@ from colaflow.policies.inference_config import (
     check_inference,
     check_settings,
 )
-from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 
 
 @pytest.mark.parametrize("values, message", [

@@ -11,7 +11,7 @@ import colaflow
 import envs
 from colaflow import keys
 from colaflow.io.checkpoint import CheckpointError
-from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 
 
 def test_load_policy_works_with_env_rollout(tiny_checkpoint):
@@ -100,7 +100,7 @@ def test_load_policy_refuses_a_checkpoint_for_another_action_size(tiny_checkpoin
 
 
 def test_sample_steps_reaches_the_flow_sampler(tiny_checkpoint):
-    from colaflow.policies.stages import ConsistencyFlowSample
+    from colaflow.runtime.stages import ConsistencyFlowSample
 
     policy = colaflow.load_policy(tiny_checkpoint, sample_steps=3)
     samplers = [m for m in policy.chunk_policy.module if isinstance(m, ConsistencyFlowSample)]
@@ -184,7 +184,7 @@ def test_a_checkpoint_executes_the_chunks_as_its_run_config_said(tiny_dataset, t
     from conftest import TASK, TINY_COLAFLOW
 
     from colaflow.io.checkpoint import read_config
-    from colaflow.policies.inference_config import ExecutorConfig
+    from colaflow.runtime.inference_config import ExecutorConfig
     from colaflow.training.setup import build_run
     from colaflow.training.trainer import TrainConfig, fit
 
@@ -245,7 +245,7 @@ def test_coherent_select_keeps_the_candidate_that_continues_the_executed_chunk()
     from tensordict.nn import TensorDictModule
 
     from colaflow.modules.normalizer import MinMaxNormalizer
-    from colaflow.policies.chunk_select import ChunkSelect
+    from colaflow.runtime.chunk_select import ChunkSelect
 
     h, a = 16, 2
     norm = MinMaxNormalizer({keys.ACTION: (torch.full((a,), -2.0), torch.full((a,), 2.0))})  # unnormalised = 2 x normalised
@@ -294,7 +294,7 @@ def test_coherent_select_keeps_the_candidate_that_continues_the_executed_chunk()
 def test_candidates_reach_a_rollout_and_each_replan_keeps_the_most_coherent_chunk(tiny_checkpoint):
     """Through ``load_policy`` and TorchRL's chunk executor on a real env, every re-plan after the first step sees
     the cached chunk and its counter and keeps the candidate of lowest score."""
-    from colaflow.policies.chunk_select import ChunkSelect
+    from colaflow.runtime.chunk_select import ChunkSelect
 
     kwargs = colaflow.policy_env_kwargs(tiny_checkpoint)
     env = envs.make_env(**kwargs, episode_len=40)

@@ -349,7 +349,7 @@ def _step(policy, pos: torch.Tensor, first: bool) -> torch.Tensor:
 
 
 def test_a_nan_chunk_in_the_temporal_ensemble_does_not_reach_the_next_episode():
-    from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+    from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 
     def chunk(pos):  # a policy that diverges when the state is absurd, else predicts a ramp from the state
         out = pos[..., -1:, :1].expand(*pos.shape[:-2], 16, 4) + torch.arange(16.0)[:, None] / 100
@@ -393,7 +393,7 @@ def _nan_checkpoint(tiny_checkpoint: Path, out: Path, *, ensemble: bool) -> Path
 def test_a_policy_with_nan_weights_holds_still_and_counts_it(tiny_checkpoint, tmp_path):
     import colaflow
     import envs
-    from colaflow.policies.action_clip import held_chunks
+    from colaflow.runtime.action_clip import held_chunks
 
     ckpt = _nan_checkpoint(tiny_checkpoint, tmp_path / "nan" / "checkpoint", ensemble=False)
     for ensemble in (None, 0.0):
@@ -454,7 +454,7 @@ def test_the_exported_executor_holds_a_non_finite_chunk_like_the_eager_policy_an
     )
     from colaflow.io.checkpoint import load_checkpoint
     from colaflow.io.recorded import executor_of
-    from colaflow.policies.action_clip import held_chunks
+    from colaflow.runtime.action_clip import held_chunks
 
     box, zero = {"low": [-1.0] * 4, "high": [1.0] * 4}, (0, 1, 2)  # door-open's box and delta dims
     nan = _nan_checkpoint(tiny_checkpoint, tmp_path / "nan" / "checkpoint", ensemble=False)

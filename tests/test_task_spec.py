@@ -94,7 +94,7 @@ def test_collection_records_the_task_spec_and_the_control_rate_the_lerobot_expor
 def test_a_dataset_and_a_checkpoint_from_before_task_specs_get_one_from_their_task(tiny_dataset, tiny_checkpoint,
                                                                                   tmp_path):
     import colaflow
-    from colaflow.policies.action_clip import ActionClip
+    from colaflow.runtime.action_clip import ActionClip
     from colaflow.training.config_schema import compose_method_config
     from colaflow.training.setup import build_run
 

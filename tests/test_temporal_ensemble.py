@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from torchrl.envs import SerialEnv
 
 import envs
-from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 
 torch.set_num_threads(1)
 TASK, A, S, TO = "metaworld/reach-v3", 4, 9, 2

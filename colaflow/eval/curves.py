@@ -22,8 +22,8 @@ from torchrl.envs import EnvBase
 from colaflow.data.windows import WindowIndex
 from colaflow.eval.runner import EpisodeRunner, latency_target
 from colaflow.policies.base import PolicyMethod
-from colaflow.policies.executor import chunk_executor
-from colaflow.policies.inference_config import ExecutorConfig
+from colaflow.runtime.executor import chunk_executor
+from colaflow.runtime.inference_config import ExecutorConfig
 
 
 @dataclass

@@ -31,7 +31,7 @@ from torchrl.envs.utils import step_mdp
 
 from colaflow import keys
 from colaflow.eval.runner import seed_everything
-from colaflow.policies.action_clip import clip_counts_per_dim, reset_clip_counts
+from colaflow.runtime.action_clip import clip_counts_per_dim, reset_clip_counts
 
 CLASSES = ("success", "missed_approach", "closed_too_early", "never_closed", "dropped", "placed_wrong")
 LABELS = {"success": "success", "missed_approach": "missed approach", "closed_too_early": "closed too early",

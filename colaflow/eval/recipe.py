@@ -21,7 +21,7 @@ from colaflow.eval.results import build_results, write_results
 from colaflow.eval.runner import EvalResult, evaluate
 from colaflow.eval.tables import summary_line, summary_table
 from colaflow.eval.video import write_video
-from colaflow.policies.inference_config import split_settings
+from colaflow.runtime.inference_config import split_settings
 from colaflow.task_spec import TaskSpec, TaskSpecError, recorded_task_spec
 
 

@@ -16,7 +16,7 @@ kept per episode as raw data.
 
 ``batch_episodes=K`` plays K seeded episodes in lockstep instead (`EpisodeRunner.run_batch`): K envs, each
 seeded as in the serial path, and one policy call per step on the stacked batch. Each row's base noise comes
-from streams seeded with its own episode's seed (`colaflow.policies.row_noise`), the executors and the
+from streams seeded with its own episode's seed (`colaflow.runtime.row_noise`), the executors and the
 ``ActionClip`` stage keep their state and counts per row and reset a row at its episode start, and an
 episode that ends early rides along (its last outputs fed back, never stepped) until the batch ends, so every
 chunk call covers the whole batch and each episode matches its serial run up to the float rounding of batched
@@ -58,15 +58,15 @@ from colaflow.eval.latency import (
 from colaflow.eval.metrics import MIN_STEPS, smoothness
 from colaflow.eval.records import EpisodeRecord, EvalResult
 from colaflow.eval.video import FrameSource
-from colaflow.policies.action_clip import (
+from colaflow.runtime.action_clip import (
     clip_counts,
     clip_counts_per_row,
     held_actions,
     held_chunks,
     reset_clip_counts,
 )
-from colaflow.policies.row_noise import row_noise
-from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+from colaflow.runtime.row_noise import row_noise
+from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 
 Policy = Callable[[TensorDictBase], TensorDictBase]
 SuccessMode = Literal["any", "final"]

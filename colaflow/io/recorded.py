@@ -16,9 +16,9 @@ from collections.abc import Mapping
 from typing import Any
 
 from colaflow.policies.base import ShapeMeta
-from colaflow.policies.inference_config import ExecutorConfig
 from colaflow.policies.latent_flow import LatentFlowConfig
 from colaflow.policies.registry import method_class, registry_id
+from colaflow.runtime.inference_config import ExecutorConfig
 
 LEGACY_EXECUTOR = ExecutorConfig(replan_interval=8, temporal_ensemble=None)
 """What a run executed before its executor was recorded: 8 actions of each chunk, one chunk open loop."""

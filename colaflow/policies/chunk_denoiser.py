@@ -26,7 +26,7 @@ from colaflow.modules.unet1d import ConditionalUnet1D
 from colaflow.objectives.diffusion_loss import DiffusionLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta, check_positive
-from colaflow.policies.stages import ObservationCheck, base_noise
+from colaflow.runtime.stages import ObservationCheck, base_noise
 
 
 def obs_history(obs: TensorDictBase, key: str, n_obs_steps: int, frame_dims: int) -> Tensor:

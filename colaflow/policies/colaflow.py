@@ -27,7 +27,7 @@ from colaflow.modules.normalizer import MinMaxNormalizer
 from colaflow.objectives.latent_action_loss import LatentActionLoss
 from colaflow.policies.base import ShapeMeta
 from colaflow.policies.latent_flow import LatentFlowConfig, LatentFlowMethod, gripper_options, gripper_targets
-from colaflow.policies.stages import LatentEncode
+from colaflow.runtime.stages import LatentEncode
 
 
 @dataclass

@@ -30,9 +30,9 @@ from colaflow.objectives.consistency_flow_loss import ConsistencyFlowLoss
 from colaflow.objectives.dispersive_loss import DispersiveLoss
 from colaflow.objectives.loss_module import loss_input
 from colaflow.policies.base import PolicyMethod, ShapeMeta
-from colaflow.policies.chunk_select import ChunkSelect
-from colaflow.policies.inference_config import SAMPLING_SETTINGS, SamplingConfig, check_settings
-from colaflow.policies.stages import (
+from colaflow.runtime.chunk_select import ChunkSelect
+from colaflow.runtime.inference_config import SAMPLING_SETTINGS, SamplingConfig, check_settings
+from colaflow.runtime.stages import (
     Beside,
     ConsistencyFlowSample,
     FiLMDecode,

@@ -28,9 +28,9 @@ from tensordict import TensorDict, TensorDictBase
 from colaflow import keys
 from colaflow.data.dataset import DemoWriter
 from colaflow.errors import ColaflowError
-from colaflow.policies.action_clip import hold_counters
 from colaflow.robot.interface import Robot, RobotObservation
 from colaflow.robot.observation import ObservationBuilder, ObservationError
+from colaflow.runtime.action_clip import hold_counters
 
 
 class SafetyStop(RuntimeError):

@@ -29,8 +29,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from colaflow.errors import ConfigError
 from colaflow.io.recorded import RETIRED
-from colaflow.policies.inference_config import ExecutorConfig, SamplingConfig
 from colaflow.policies.registry import METHODS, method_class, registry_id
+from colaflow.runtime.inference_config import ExecutorConfig, SamplingConfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "recipes" / "configs"
 """The recipes' config folder (``recipes/configs``)."""

@@ -142,7 +142,7 @@ def validate_run_config(cfg: Mapping[str, Any], spec: TaskSpec | None = None) ->
         raise ConfigError(f"env.focus_radius={radius!r} must be a positive number of metres (the ball around the "
                           "gripper that env.focus_points are sampled in)")
     from colaflow.io.recorded import method_config
-    from colaflow.policies.inference_config import ExecutorConfig, check_inference, sampling_of
+    from colaflow.runtime.inference_config import ExecutorConfig, check_inference, sampling_of
 
     try:
         check_inference(ExecutorConfig(**_get(cfg, "executor")), sampling_of(method_config(_get(cfg, "method"))),

@@ -19,6 +19,7 @@ import contextlib
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from tensordict import TensorDictBase
@@ -29,9 +30,8 @@ from colaflow import keys
 from colaflow.modules.consistency_flow import ConsistencyFlow
 from colaflow.modules.latent_vae import LatentStandardizer
 from colaflow.modules.normalizer import MinMaxNormalizer
-from colaflow.policies.base import ShapeMeta
-from colaflow.policies.inference_config import check_settings
-from colaflow.policies.row_noise import active_row_noise
+from colaflow.runtime.inference_config import check_settings
+from colaflow.runtime.row_noise import active_row_noise
 
 # ---------------------------------------------------------------------------------------------
 # Observation check
@@ -50,6 +50,18 @@ PROVIDERS: dict[str, str] = {
 }
 
 
+class Shapes(Protocol):
+    """The shapes an observation check reads, as a method's ``ShapeMeta`` (``colaflow.policies.base``) holds them."""
+
+    n_obs_steps: int
+    agent_pos_dim: int
+    n_points: int
+    wrist_size: int
+    pixels_size: int
+    horizon: int
+    action_dim: int
+
+
 @dataclass(frozen=True)
 class ObsSpec:
     """Expected trailing shape (``None`` = any size) and dtype of one key, and what provides it."""
@@ -59,7 +71,7 @@ class ObsSpec:
     provider: str = "the env or the dataset"
 
 
-def obs_specs(shape_meta: ShapeMeta, obs_keys: Sequence[str]) -> dict[str, ObsSpec]:
+def obs_specs(shape_meta: Shapes, obs_keys: Sequence[str]) -> dict[str, ObsSpec]:
     """The specs of ``obs_keys`` for a method built for ``shape_meta`` (history dim first)."""
     to = shape_meta.n_obs_steps
     table = {
@@ -94,7 +106,7 @@ class ObservationCheck(TensorDictModuleBase):
         self.out_keys = []
 
     @classmethod
-    def from_shape_meta(cls, shape_meta: ShapeMeta, obs_keys: Sequence[str]) -> ObservationCheck:
+    def from_shape_meta(cls, shape_meta: Shapes, obs_keys: Sequence[str]) -> ObservationCheck:
         return cls(obs_specs(shape_meta, obs_keys))
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:

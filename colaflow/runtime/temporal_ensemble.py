@@ -25,9 +25,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from colaflow import keys
-from colaflow.policies.action_clip import hold_actions
-from colaflow.policies.inference_config import check_settings
-from colaflow.policies.stepwise import step_batched
+from colaflow.runtime.action_clip import hold_actions
+from colaflow.runtime.inference_config import check_settings
+from colaflow.runtime.stepwise import step_batched
 
 
 class TemporalEnsembleExecutor(TensorDictModuleBase):

@@ -20,9 +20,9 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from colaflow import keys
-from colaflow.policies.inference_config import ExecutorConfig, check_inference
-from colaflow.policies.stepwise import step_batched
-from colaflow.policies.temporal_ensemble import TemporalEnsembleExecutor
+from colaflow.runtime.inference_config import ExecutorConfig, check_inference
+from colaflow.runtime.stepwise import step_batched
+from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 
 
 class ChunkExecutor(TensorDictModuleBase):
