@@ -13,6 +13,7 @@ import torch
 import colaflow
 import envs
 from colaflow import keys
+from colaflow.deployable import EXPORT_VERSION
 from colaflow.export import export_checkpoint
 from colaflow.io.checkpoint import load_checkpoint
 
@@ -62,7 +63,7 @@ def exported(tiny_checkpoint, tmp_path_factory) -> Path:
 def test_exported_policy_equals_eager_on_a_real_observation_in_a_fresh_process(tiny_checkpoint, exported, tmp_path):
     spec = json.loads((exported / "policy.json").read_text())
     assert [i["key"] for i in spec["inputs"]] == [keys.AGENT_POS, keys.POINT_CLOUD]
-    assert spec["horizon"] == 16 and spec["action_dim"] == 4 and spec["version"] == 2
+    assert spec["horizon"] == 16 and spec["action_dim"] == 4 and spec["version"] == EXPORT_VERSION == 3
     # the checkpoint's executor (the paper's: 8 of 16, one chunk open loop) and the sampling the program was traced with
     assert (spec["executor"]["replan_interval"], spec["executor"]["temporal_ensemble"]) == (8, None)
     assert spec["sampling"]["sample_steps"] == 1 and spec["sampling"]["noise_scale"] == 1.0
