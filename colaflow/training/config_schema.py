@@ -142,24 +142,21 @@ class RunConfig:
     suite: Any = None
 
 
-@dataclass
-class ExecutorOverrides:
-    """``recipes/evaluate.py``'s replacements of the checkpoint's ``ExecutorConfig`` (``???``: the checkpoint's)."""
+def _overrides_of(settings: type, name: str, doc: str) -> type:
+    """A structured config with the fields of ``settings`` (their types), each ``???`` (keep the checkpoint's), so
+    the evaluate recipe's overrides cannot drift from the settings they replace."""
+    hints = typing.get_type_hints(settings)
+    return dataclasses.make_dataclass(name, [(f.name, hints[f.name], field(default=MISSING))
+                                             for f in dataclasses.fields(settings)],
+                                      namespace={"__doc__": doc, "__module__": __name__})
 
-    replan_interval: int = MISSING
-    temporal_ensemble: float | None = MISSING
 
-
-@dataclass
-class SamplingOverrides:
-    """``recipes/evaluate.py``'s replacements of a latent-flow checkpoint's ``SamplingConfig`` (``???``: its own)."""
-
-    sample_steps: int = MISSING
-    sampler: str = MISSING
-    noise_scale: float = MISSING
-    candidates: int = MISSING
-    select: str = MISSING
-    coherence_decay: float = MISSING
+ExecutorOverrides = _overrides_of(
+    ExecutorConfig, "ExecutorOverrides",
+    "``recipes/evaluate.py``'s replacements of the checkpoint's ``ExecutorConfig`` (``???``: the checkpoint's).")
+SamplingOverrides = _overrides_of(
+    SamplingConfig, "SamplingOverrides",
+    "``recipes/evaluate.py``'s replacements of a latent-flow checkpoint's ``SamplingConfig`` (``???``: its own).")
 
 
 @dataclass
@@ -205,9 +202,6 @@ class EvaluateConfig:
     env: EvaluateEnv = field(default_factory=EvaluateEnv)
     eval: EvaluateEval = field(default_factory=EvaluateEval)
 
-
-assert [f.name for f in dataclasses.fields(ExecutorOverrides)] == [f.name for f in dataclasses.fields(ExecutorConfig)]
-assert [f.name for f in dataclasses.fields(SamplingOverrides)] == [f.name for f in dataclasses.fields(SamplingConfig)]
 
 
 @functools.cache
