@@ -67,14 +67,15 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.keep or Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
-        for line in doc_commands():
+        lines = doc_commands()
+        for line in lines:
             start = time.perf_counter()
             proc = subprocess.run(runnable(line), cwd=folder, env=env, capture_output=True, text=True)
             print(f"rc={proc.returncode} {time.perf_counter() - start:6.1f} s  {line}", flush=True)
             if proc.returncode != 0:
                 print(proc.stdout[-2000:] + proc.stderr[-4000:])
                 return 1
-    print(f"all {len(doc_commands())} commands of {DOC.name}, {HEADING!r} ran")
+    print(f"all {len(lines)} commands of {DOC.name}, {HEADING!r} ran")
     return 0
 
 
