@@ -5,6 +5,8 @@
 Rebuilds the run's train/validation split (``data.val_fraction``, ``seed``) from its config and
 reports ``method.validation_metrics`` per stage (CoLA-Flow: stage-1 reconstruction MSE of the
 posterior mean, stage-2 one-step chunk MSE; normalised actions, padded steps excluded).
+``--split train`` reports the same metrics on the training episodes: a small gap to the held-out
+figure means the stage under-fits, a large one that it over-fits.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from colaflow.io.checkpoint import load_checkpoint
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
+    p.add_argument("--split", choices=("val", "train"), default="val",
+                   help="the episodes scored: held out (default) or trained on")
     args = p.parse_args()
     method, cfg, meta = load_checkpoint(args.checkpoint)
     if not hasattr(method, "validation_metrics"):
@@ -29,12 +33,13 @@ def main() -> None:
     ds = DemoDataset(cfg["data"]["dir"])
     if ds.meta["fingerprint"] != meta.get("dataset_fingerprint"):
         raise SystemExit("the dataset at data.dir is not the one this checkpoint was trained on (fingerprint differs)")
-    _, val_eps = split_episodes(ds.meta["n_episodes"], cfg["data"]["val_fraction"], seed=cfg["seed"])
+    train_eps, val_eps = split_episodes(ds.meta["n_episodes"], cfg["data"]["val_fraction"], seed=cfg["seed"])
     frames, extra = apply_frame_transforms(ds.frames.select(*method.obs_keys, "action", "episode"),
                                            method.frame_transforms())
+    episodes = val_eps if args.split == "val" else train_eps
     val = WindowIndex(frames, list(method.obs_keys) + extra, method.shape_meta.n_obs_steps,
-                      method.shape_meta.horizon, episodes=val_eps)
-    out = {"checkpoint": args.checkpoint, "val_episodes": val_eps, "val_windows": len(val)}
+                      method.shape_meta.horizon, episodes=episodes)
+    out = {"checkpoint": args.checkpoint, "split": args.split, "episodes": episodes, "windows": len(val)}
     with torch.no_grad():
         for stage in method.stages:
             vals = [method.validation_metrics(stage, b)
