@@ -181,7 +181,7 @@ AGGREGATE_KEYS = ("kind", "scope", "study", "method", "variant", "executor", "se
                   "source", "config_hash")
 NAMES = {"colaflow_nowrist": "CoLA-Flow", "colaflow": "CoLA-Flow (wrist camera)", "colaflow_dp3enc": "CoLA-Flow (DP3 encoder)",
          "dp3": "DP3", "idp3": "iDP3", "flowpolicy": "Flow Policy", "vqflow": "VQ-Flow", "dp": "Diffusion Policy",
-         "rdp": "RDP", "rdp_vq": "RDP (VQ)"}
+         "rdp": "RDP", "rdp_vq": "RDP (VQ)", "mp1": "MP1"}
 EXECUTORS = {"paper": "the paper's (8 of each 16-action chunk, then a new chunk)",
              "ensemble": "ACT's temporal ensemble (a chunk every step, the mean of those covering it executed)"}
 HASH_IGNORED = frozenset(IGNORED_KEYS | {"task", "seed", "data.dir", "eval.num_envs", "eval.progress", "hydra"})
