@@ -1,12 +1,13 @@
 """Held-out metrics of a trained checkpoint on the episodes its run did not train on.
 
-    python benchmarks/heldout_metrics.py outputs/trial1/checkpoint
+    python benchmarks/heldout_metrics.py outputs/trial1/checkpoint [--split train] [--data DIR]
 
 Rebuilds the run's train/validation split (``data.val_fraction``, ``seed``) from its config and
 reports ``method.validation_metrics`` per stage (CoLA-Flow: stage-1 reconstruction MSE of the
 posterior mean, stage-2 one-step chunk MSE; normalised actions, padded steps excluded).
 ``--split train`` reports the same metrics on the training episodes: a small gap to the held-out
-figure means the stage under-fits, a large one that it over-fits.
+figure means the stage under-fits, a large one that it over-fits. ``--data`` reads the demonstrations
+from another folder than the checkpoint's ``data.dir`` (a moved dataset).
 """
 
 from __future__ import annotations
@@ -26,17 +27,25 @@ def main() -> None:
     p.add_argument("checkpoint")
     p.add_argument("--split", choices=("val", "train"), default="val",
                    help="the episodes scored: held out (default) or trained on")
+    p.add_argument("--data", default=None, help="the demonstrations (default: the checkpoint's data.dir)")
     args = p.parse_args()
     method, cfg, meta = load_checkpoint(args.checkpoint)
     if not hasattr(method, "validation_metrics"):
         raise SystemExit(f"method {meta['method']!r} reports no validation metrics")
-    ds = DemoDataset(cfg["data"]["dir"])
+    data_cfg = cfg.get("data") or {}
+    data = args.data if args.data is not None else data_cfg.get("dir")
+    if data is None:
+        raise SystemExit(f"{args.checkpoint}: the checkpoint records no data.dir; pass the demonstrations with --data DIR")
+    ds = DemoDataset(data)
     if ds.meta["fingerprint"] != meta.get("dataset_fingerprint"):
         raise SystemExit("the dataset at data.dir is not the one this checkpoint was trained on (fingerprint differs)")
-    train_eps, val_eps = split_episodes(ds.meta["n_episodes"], cfg["data"]["val_fraction"], seed=cfg["seed"])
+    train_eps, val_eps = split_episodes(ds.meta["n_episodes"], data_cfg.get("val_fraction", 0.0), seed=cfg["seed"])
     frames, extra = apply_frame_transforms(ds.frames.select(*method.obs_keys, "action", "episode"),
                                            method.frame_transforms())
     episodes = val_eps if args.split == "val" else train_eps
+    if not episodes:
+        raise SystemExit(f"{args.checkpoint}: its run held out no episodes (data.val_fraction=0), so there is no "
+                         "held-out split to score; use --split train, or train with data.val_fraction > 0")
     val = WindowIndex(frames, list(method.obs_keys) + extra, method.shape_meta.n_obs_steps,
                       method.shape_meta.horizon, episodes=episodes)
     out = {"checkpoint": args.checkpoint, "split": args.split, "episodes": episodes, "windows": len(val)}

@@ -437,3 +437,21 @@ def test_sampler_steps_reevaluates_each_run_once_with_euler_steps_and_tabulates_
     assert "3 steps, select 4 vs 1 step:" in text and "3 steps vs 1 step:" in text
     with pytest.raises(SystemExit, match="counts >= 1"):
         tool.main([str(tmp_path / "sweep"), "--steps", "1", "3", "--candidates", "0"])
+
+
+def test_heldout_metrics_scores_the_training_episodes_and_refuses_a_missing_held_out_split(
+        tiny_dataset, tiny_checkpoint, capsys, monkeypatch) -> None:
+    tool = load_script("benchmarks/heldout_metrics.py")
+    argv = ["heldout_metrics.py", str(tiny_checkpoint), "--data", str(tiny_dataset)]
+    monkeypatch.setattr("sys.argv", [*argv, "--split", "train"])
+    tool.main()
+    train = json.loads(capsys.readouterr().out)
+    # the tiny run held nothing out: its training split is all 3 demos, each stage scored on them
+    assert train["split"] == "train" and train["episodes"] == [0, 1, 2] and train["windows"] > 0
+    assert all(math.isfinite(train[k]) and train[k] > 0 for k in ("latent/recon_mse", "flow/chunk_mse"))
+    monkeypatch.setattr("sys.argv", [*argv, "--split", "val"])
+    with pytest.raises(SystemExit, match="held out no episodes"):
+        tool.main()
+    monkeypatch.setattr("sys.argv", argv[:2])
+    with pytest.raises(SystemExit, match="records no data.dir"):
+        tool.main()
