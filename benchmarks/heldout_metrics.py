@@ -38,7 +38,7 @@ def main() -> None:
         raise SystemExit(f"{args.checkpoint}: the checkpoint records no data.dir; pass the demonstrations with --data DIR")
     ds = DemoDataset(data)
     if ds.meta["fingerprint"] != meta.get("dataset_fingerprint"):
-        raise SystemExit("the dataset at data.dir is not the one this checkpoint was trained on (fingerprint differs)")
+        raise SystemExit(f"the dataset at {data} is not the one this checkpoint was trained on (fingerprint differs)")
     train_eps, val_eps = split_episodes(ds.meta["n_episodes"], data_cfg.get("val_fraction", 0.0), seed=cfg["seed"])
     frames, extra = apply_frame_transforms(ds.frames.select(*method.obs_keys, "action", "episode"),
                                            method.frame_transforms())
@@ -46,13 +46,13 @@ def main() -> None:
     if not episodes:
         raise SystemExit(f"{args.checkpoint}: its run held out no episodes (data.val_fraction=0), so there is no "
                          "held-out split to score; use --split train, or train with data.val_fraction > 0")
-    val = WindowIndex(frames, list(method.obs_keys) + extra, method.shape_meta.n_obs_steps,
+    windows = WindowIndex(frames, list(method.obs_keys) + extra, method.shape_meta.n_obs_steps,
                       method.shape_meta.horizon, episodes=episodes)
-    out = {"checkpoint": args.checkpoint, "split": args.split, "episodes": episodes, "windows": len(val)}
+    out = {"checkpoint": args.checkpoint, "split": args.split, "episodes": episodes, "windows": len(windows)}
     with torch.no_grad():
         for stage in method.stages:
             vals = [method.validation_metrics(stage, b)
-                    for b in val.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
+                    for b in windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
             for k in vals[0]:
                 out[f"{stage}/{k}"] = sum(v[k] for v in vals) / len(vals)
     print(json.dumps(out, indent=1))
