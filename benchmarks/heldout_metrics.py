@@ -18,8 +18,8 @@ import json
 import torch
 
 from colaflow.data.dataset import DemoDataset
-from colaflow.data.windows import WindowIndex, apply_frame_transforms, split_episodes
 from colaflow.io.checkpoint import load_checkpoint
+from colaflow.training.setup import split_windows
 
 
 def main() -> None:
@@ -39,16 +39,13 @@ def main() -> None:
     ds = DemoDataset(data)
     if ds.meta["fingerprint"] != meta.get("dataset_fingerprint"):
         raise SystemExit(f"the dataset at {data} is not the one this checkpoint was trained on (fingerprint differs)")
-    train_eps, val_eps = split_episodes(ds.meta["n_episodes"], data_cfg.get("val_fraction", 0.0), seed=cfg["seed"])
-    frames, extra = apply_frame_transforms(ds.frames.select(*method.obs_keys, "action", "episode"),
-                                           method.frame_transforms())
-    episodes = val_eps if args.split == "val" else train_eps
-    if not episodes:
+    train, val = split_windows(method, ds.frames, ds.meta["n_episodes"], data_cfg.get("val_fraction", 0.0),
+                               cfg["seed"])
+    windows = val if args.split == "val" else train
+    if windows is None:
         raise SystemExit(f"{args.checkpoint}: its run held out no episodes (data.val_fraction=0), so there is no "
                          "held-out split to score; use --split train, or train with data.val_fraction > 0")
-    windows = WindowIndex(frames, list(method.obs_keys) + extra, method.shape_meta.n_obs_steps,
-                      method.shape_meta.horizon, episodes=episodes)
-    out = {"checkpoint": args.checkpoint, "split": args.split, "episodes": episodes, "windows": len(windows)}
+    out = {"checkpoint": args.checkpoint, "split": args.split, "episodes": windows.episodes, "windows": len(windows)}
     with torch.no_grad():
         for stage in method.stages:
             vals = [method.validation_metrics(stage, b)

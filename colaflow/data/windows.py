@@ -48,6 +48,7 @@ class WindowIndex:
         self.frames = frames.select(*self.obs_keys, keys.ACTION, keys.EPISODE).to_tensordict()
         ep = self.frames.get(keys.EPISODE)
         wanted = torch.unique(ep) if episodes is None else torch.as_tensor(list(episodes), dtype=torch.int64)
+        self.episodes = [int(e) for e in wanted.tolist()]  # the episodes the windows are cut from
         obs_idx, act_idx, pad = [], [], []
         for e in wanted.tolist():
             where = torch.nonzero(ep == e).flatten()

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tensordict import TensorDictBase
+
 from colaflow import keys
 from colaflow.data.dataset import DatasetError, DemoDataset, check_dataset_keys
 from colaflow.data.windows import WindowIndex, apply_frame_transforms, minmax_stats, split_episodes
@@ -50,6 +52,22 @@ def gripper_dims_of(meta: Mapping[str, Any], spec: TaskSpec | None = None) -> tu
     return spec.gripper_dims if spec is not None else ()
 
 
+def split_windows(method: PolicyMethod, frames: TensorDictBase, n_episodes: int, val_fraction: float,
+                  seed: int) -> tuple[WindowIndex, WindowIndex | None]:
+    """The train and validation windows of a run: episodes split by ``val_fraction`` with ``seed``, the method's
+    ``frame_transforms`` run once over ``frames``, windows of its ``obs_keys`` (validation None when none is held
+    out). Training and the held-out metrics of a finished run (``benchmarks/heldout_metrics.py``) both call it."""
+    train_eps, val_eps = split_episodes(n_episodes, val_fraction, seed=seed)
+    obs_keys = list(method.obs_keys)
+    frames, extra = apply_frame_transforms(frames.select(*obs_keys, keys.ACTION, keys.EPISODE),
+                                           method.frame_transforms())
+    obs_keys += extra
+    n_obs, horizon = method.shape_meta.n_obs_steps, method.shape_meta.horizon
+    train = WindowIndex(frames, obs_keys, n_obs, horizon, episodes=train_eps)
+    val = WindowIndex(frames, obs_keys, n_obs, horizon, episodes=val_eps) if val_eps else None
+    return train, val
+
+
 def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: int, val_fraction: float = 0.0,
               seed: int = 0, task_spec: TaskSpec | None = None) -> TrainingRun:
     """The method of ``method_cfg`` and its train/validation windows on the dataset at ``root``.
@@ -72,7 +90,6 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
         raise DatasetError(f"data.dir={root} records no task spec (it predates them); pass task_spec= "
                            "(envs.fill_task_spec(meta) for a benchmark task, data_task_spec(meta, frames) otherwise), "
                            "or train it with recipes/colaflow_offline.py, which fills it")
-    train_eps, val_eps = split_episodes(dataset.meta["n_episodes"], val_fraction, seed=seed)
     shape_meta = ShapeMeta(
         action_dim=frames.get(keys.ACTION).shape[-1],
         agent_pos_dim=frames.get(keys.AGENT_POS).shape[-1],
@@ -89,13 +106,8 @@ def build_run(method_cfg: Mapping[str, Any], root: str | Path, *, n_obs_steps: i
         check_dataset_keys(root, dataset.meta, [keys.POINT_CLOUD])  # the cloud's bounds come from the dataset
     stat_keys = [k for k in (keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD) if k in frames.keys()]
     method = build_method(method_cfg, shape_meta, MinMaxNormalizer(minmax_stats(frames, stat_keys)))
-    obs_keys = list(method.obs_keys)
-    check_dataset_keys(root, dataset.meta, obs_keys)
-    frames, extra = apply_frame_transforms(frames.select(*obs_keys, keys.ACTION, keys.EPISODE),
-                                           method.frame_transforms())
-    obs_keys += extra
-    train = WindowIndex(frames, obs_keys, n_obs_steps, shape_meta.horizon, episodes=train_eps)
-    val = WindowIndex(frames, obs_keys, n_obs_steps, shape_meta.horizon, episodes=val_eps) if val_eps else None
+    check_dataset_keys(root, dataset.meta, list(method.obs_keys))
+    train, val = split_windows(method, frames, dataset.meta["n_episodes"], val_fraction, seed)
     meta = {"dataset": str(root), "dataset_fingerprint": dataset.meta["fingerprint"],
             "dataset_fields_fingerprint": dataset.fields_fingerprint,
             "modalities": [k for k in method.obs_keys if k in RENDERED], "obs_keys": list(method.obs_keys),
