@@ -7,6 +7,7 @@
     python benchmarks/benchmark_latency.py --methods colaflow_nowrist --exported     # eager vs torch.export
     python benchmarks/benchmark_latency.py --methods colaflow_nowrist colaflow_nowrist:vel_hidden_dim=512  # an ablation
     python benchmarks/benchmark_latency.py --methods colaflow colaflow:wrist_channels_last=false flowpolicy --exported
+    python benchmarks/benchmark_latency.py --methods colaflow_nowrist mp1 flowpolicy dp3 --add-records "STUDY"
 
 Each method is built from ``recipes/configs/method/<id>.yaml`` with freshly initialised weights
 (latency does not depend on the weight values; latent statistics are fitted on random chunks so
@@ -23,6 +24,9 @@ and loaded back with ``colaflow.deployable`` (its input check included), timed i
 ``--compile-wrist`` adds ``<id>:compiled-wrist`` for a method with a wrist camera: its ResNet-18 under
 ``torch.compile`` (compiled before the timing). The wrist options are method options, e.g.
 ``colaflow:wrist_channels_last=false`` or ``colaflow:wrist_thread=true`` (docs/findings.md, "Channels-last convolutions ...").
+``--add-records STUDY`` appends one record per timed policy to ``benchmarks/results`` (``recipes/report.py
+--render`` turns them into the study's table in docs/results.md): the method, the ablation's options as its
+variant, the median and p95, and the measurement (``--measurement``, or ``exported`` / ``ResNet-18 compiled``).
 """
 
 from __future__ import annotations
@@ -251,6 +255,36 @@ def write_section(path: Path, widths: str, text: str) -> None:
     path.write_text(new)
 
 
+def latency_records(results: dict, study: str, *, widths: str, measurement: str | None, command: str, code: str,
+                    budget: str, task: str) -> list[dict]:
+    """One run record per timed policy of ``results`` (``main``'s), for ``colaflow.eval.result_records``."""
+    from colaflow.eval.result_records import config_hash
+
+    suffixes = {":exported": "exported", ":compiled-wrist": "ResNet-18 compiled"}
+    plain = measurement or ("CPU widths" if widths == "cpu" else "papers' widths")
+    out = []
+    for name, r in results.items():
+        spec, what = next(((name[: -len(s)], m) for s, m in suffixes.items() if name.endswith(s)), (name, plain))
+        method, _, variant = spec.partition(":")
+        out.append({"kind": "run", "study": study, "method": method, "variant": variant, "executor": None,
+                    "task": task, "seed": None, "success": None, "measurement": what,
+                    "latency_ms": round(r["median_ms"], 2), "latency_p95_ms": round(r["p95_ms"], 2),
+                    "params_m": round(r["params"] / 1e6, 2), "budget": budget, "code": code, "command": command,
+                    "source": "benchmarks/benchmark_latency.py --add-records, one run",
+                    "config_hash": config_hash({"method": method_config(spec, widths)})})
+    return out
+
+
+def _git_head() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        raise SystemExit("--add-records: no git commit to record as the code version here") from None
+
+
 def main(argv: list[str] | None = None) -> dict:
     from colaflow.eval.latency import summarize_ms
 
@@ -269,7 +303,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--compile-wrist", action="store_true",
                    help="also time each wrist method with its ResNet-18 under torch.compile (<id>:compiled-wrist)")
     p.add_argument("--device", default="cpu", help="auto | cpu | cuda (default cpu: the tables above)")
+    p.add_argument("--add-records", metavar="STUDY", default=None,
+                   help="append the timings to benchmarks/results as the records of STUDY (its heading in docs/results.md)")
+    p.add_argument("--measurement", default=None, help="the records' measurement (default: the widths)")
+    p.add_argument("--records", type=Path, default=ROOT / "benchmarks" / "results", help="records folder")
     args = p.parse_args(argv)
+    if args.add_records is not None and (args.profile or not args.add_records.strip()):
+        raise SystemExit("--add-records needs a study name and the timing table (not --profile)")
     from colaflow.device import resolve_device
 
     device = resolve_device(args.device)
@@ -328,6 +368,16 @@ def main(argv: list[str] | None = None) -> dict:
     print(text)
     if args.write is not None:
         write_section(args.write, args.widths, text)
+    if args.add_records is not None:
+        from colaflow.eval.result_records import append_records
+
+        budget = (f"freshly initialised weights, one real {args.task.split('/')[-1]} observation, batch 1, "
+                  f"{args.threads} torch thread(s), {args.warmup} warm-up and {args.rounds} interleaved calls per "
+                  f"method; load average {load0[0]:.1f}-{load1[0]:.1f} on {os.cpu_count()} cores")
+        records = latency_records(results, args.add_records, widths=args.widths, measurement=args.measurement,
+                                  command=cmd.strip(), code=_git_head(), budget=budget, task=args.task)
+        path = append_records(args.records, args.add_records, records)
+        print(f"{path}: {len(records)} records added; render the docs with python recipes/report.py --render")
     return results
 
 

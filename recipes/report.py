@@ -33,8 +33,6 @@ recorded (same method, task, seed and config hash) is skipped, so adding a sweep
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import re
 import shlex
 import subprocess
@@ -45,11 +43,11 @@ from typing import Any
 import numpy as np
 from omegaconf import OmegaConf
 
-from colaflow.config_tree import flatten, under
+from colaflow.eval import result_records
 from colaflow.eval.plots import plot_group_bars, plot_report
+from colaflow.eval.result_records import append_records, config_hash
 from colaflow.eval.results import load_results
 from colaflow.eval.sweep import (
-    IGNORED_KEYS,
     LAUNCHES,
     expected_runs,
     find_results,
@@ -175,18 +173,11 @@ RECORDS = ROOT / "benchmarks" / "results"
 RESULTS_DOC = ROOT / "docs" / "results.md"
 README = ROOT / "README.md"
 README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
-RUN_KEYS = ("kind", "study", "method", "variant", "executor", "task", "seed", "success", "budget", "code", "command",
-            "source", "config_hash")
-AGGREGATE_KEYS = ("kind", "scope", "study", "method", "variant", "executor", "seeds", "budget", "code", "command",
-                  "source", "config_hash")
 NAMES = {"colaflow_nowrist": "CoLA-Flow", "colaflow": "CoLA-Flow (wrist camera)", "colaflow_dp3enc": "CoLA-Flow (DP3 encoder)",
          "dp3": "DP3", "idp3": "iDP3", "flowpolicy": "Flow Policy", "vqflow": "VQ-Flow", "dp": "Diffusion Policy",
          "rdp": "RDP", "rdp_vq": "RDP (VQ)", "mp1": "MP1"}
 EXECUTORS = {"paper": "the paper's (8 of each 16-action chunk, then a new chunk)",
              "ensemble": "ACT's temporal ensemble (a chunk every step, the mean of those covering it executed)"}
-HASH_IGNORED = frozenset(IGNORED_KEYS | {"task", "seed", "data.dir", "eval.num_envs", "eval.progress", "hydra"})
-"""Config keys left out of a record's config hash: where a run was written or how it was scheduled, and the
-task and seed, which the record names itself."""
 README_METHODS = ("colaflow_nowrist", "dp3", "flowpolicy", "vqflow")
 README_COLUMNS = (  # header, study, metric, suite (latency: the measurement), benchmark (None: the Avg. column)
     ("quick suite, equal CPU time", "Quick suite at equal CPU time", "success", "quick", None),
@@ -209,23 +200,8 @@ Arm = tuple[str, str, str]  # method, variant, executor
 
 
 def load_records(folder: Path = RECORDS) -> list[dict[str, Any]]:
-    """Every record of ``folder/*.jsonl`` in file and line order, each checked for the keys of its kind."""
-    records = []
-    for path in sorted(Path(folder).glob("*.jsonl")):
-        for i, line in enumerate(path.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise SystemExit(f"{path.name}:{i} is not a JSON record ({e}); fix or delete that line") from None
-            need = {"run": RUN_KEYS, "aggregate": AGGREGATE_KEYS}.get(r.get("kind"))
-            if need is None:
-                raise SystemExit(f"{path.name}:{i}: kind must be 'run' or 'aggregate', not {r.get('kind')!r}")
-            if missing := [k for k in need if k not in r]:
-                raise SystemExit(f"{path.name}:{i} lacks {', '.join(missing)}; a {r['kind']} record needs {', '.join(need)}")
-            records.append({**r, "file": path.name})
-    return records
+    """Every record of ``folder`` (default: the repository's), checked (``colaflow.eval.result_records``)."""
+    return result_records.load_records(folder)
 
 
 def _arm(r: Mapping[str, Any]) -> Arm:
@@ -618,12 +594,6 @@ def budget_of(config: Mapping[str, Any], stages: Sequence[str] | None = None) ->
     return held + (f", {episodes} demonstrations" if episodes else "")
 
 
-def config_hash(config: Mapping[str, Any]) -> str:
-    """12 hex digits of the run's settings that change results (`HASH_IGNORED` left out)."""
-    flat = {k: v for k, v in flatten(config).items() if not under(k, HASH_IGNORED)}
-    return hashlib.sha1(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
-
-
 def launch_commands(sweep: Path) -> dict[tuple[str, str, int], str]:
     """``(method, task, seed) -> command`` from the sweep's launches (``launches/`` and ``multirun.yaml``)."""
     commands: dict[tuple[str, str, int], str] = {}
@@ -673,15 +643,6 @@ def record_of(doc: Mapping[str, Any], *, study: str, command: str, code: str, so
     return {k: v for k, v in record.items() if v is not None or k in ("seed", "success")}
 
 
-def _study_file(folder: Path, study: str, records: Sequence[Mapping[str, Any]]) -> Path:
-    """The study's records file, or a new one numbered after the last."""
-    if existing := next((r["file"] for r in records if r["study"] == study), None):
-        return folder / existing
-    numbers = [int(m.group(1)) for p in folder.glob("*.jsonl") if (m := re.match(r"(\d+)-", p.name))]
-    slug = re.sub(r"[^a-z0-9]+", "-", study.lower()).strip("-")[:48].rstrip("-")
-    return folder / f"{max(numbers, default=0) + 1:02d}-{slug}.jsonl"
-
-
 def add_records(paths: Sequence[str], study: str, folder: Path = RECORDS, *, command: str | None = None,
                 code: str | None = None, variant: str | None = None, control: bool = False) -> tuple[Path, int, int]:
     """Append the finished runs under ``paths`` (sweep folders or results files) to the study's records file;
@@ -689,9 +650,7 @@ def add_records(paths: Sequence[str], study: str, folder: Path = RECORDS, *, com
     config hash)."""
     if not study.strip():
         raise SystemExit("--add-records needs the study's name (its heading in docs/results.md)")
-    folder.mkdir(parents=True, exist_ok=True)
-    records = load_records(folder)
-    path = _study_file(folder, study, records)
+    records = load_records(folder) if folder.is_dir() else []
     seen = {(r["method"], r.get("variant") or "", r["task"], r["seed"], r["config_hash"])
             for r in records if r["study"] == study and r["kind"] == "run"}
     code = code or _git_head()
@@ -718,9 +677,7 @@ def add_records(paths: Sequence[str], study: str, folder: Path = RECORDS, *, com
                 continue
             seen.add(key)
             new.append(r)
-    with path.open("a") as out:
-        for r in new:
-            out.write(json.dumps(r, sort_keys=True, ensure_ascii=False) + "\n")
+    path = append_records(folder, study, new)
     return path, len(new), skipped
 
 

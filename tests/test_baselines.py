@@ -258,3 +258,15 @@ def test_latency_benchmark_times_every_method_and_keeps_other_doc_sections(tmp_p
     assert "kept section" in text and "| flowpolicy |" in text and "torch threads = 1" in text
     benchmark_latency.main(argv)  # rewriting replaces the block instead of appending a second one
     assert doc.read_text().count("<!-- latency:begin cpu -->") == 1
+    # --add-records: one record per timed policy, which the report reads and renders as the study's table
+    report = load_script("recipes/report.py")
+    folder = tmp_path / "records"
+    res = benchmark_latency.main(["--methods", "colaflow_nowrist", abl, "--rounds", "2", "--warmup", "1",
+                                  "--add-records", "Latency check", "--records", str(folder)])
+    records = report.load_records(folder)
+    assert [(r["method"], r["variant"], r["measurement"]) for r in records] == [
+        ("colaflow_nowrist", "", "CPU widths"), ("colaflow_nowrist", "vel_blocks=2,group_size=8", "CPU widths")]
+    assert [r["latency_ms"] for r in records] == [round(res[n]["median_ms"], 2) for n in ("colaflow_nowrist", abl)]
+    assert records[0]["config_hash"] != records[1]["config_hash"] and "--add-records" in records[0]["command"]
+    text = report.render_results(records)
+    assert "## Latency check" in text and f"| {records[1]['latency_ms']:.2f}" in text
