@@ -68,6 +68,7 @@ from colaflow.eval.tables import (
     task_table,
 )
 from colaflow.io.recorded import run_executor
+from colaflow.policies.registry import method_class, registry_id
 from colaflow.training.run_folder import run_folder_state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -419,6 +420,8 @@ def _study_table(view: StudyView) -> str:
     metrics = [("smoothness", "smoothness", ".4f")] if suites else []
     header += [m[0] for m in metrics]
     header += [t.removeprefix("metaworld/").removesuffix("-v3") for t in tasks]
+    placing = [t for t in tasks if any(r.get("objects_placed") is not None and r["task"] == t for r in view.runs)]
+    header += [f"{t.split('/')[-1]}: objects placed" for t in placing]  # a multi-object task's progress
     if control:
         header += [f"Δ{'' if k == '*' else f' {k}'} (pairs)" for k in paired_keys]
     most = {a: max((c[2] for t in tasks if (c := view.task_value(a, t, "success"))), default=0) for a in view.arms}
@@ -429,6 +432,7 @@ def _study_table(view: StudyView) -> str:
         row += [_cell(view.suite_success(arm, s, b)) for s, b in columns]
         row += [_cell(view.suite_metric(arm, suites[0], key), spec, of=n) for _, key, spec in metrics]
         row += [_cell(view.task_value(arm, t, "success"), of=most[arm]) for t in tasks]
+        row += [_cell(view.task_value(arm, t, "objects_placed"), ".2f", of=most[arm]) for t in placing]
         for k in paired_keys if control else []:
             p = None if arm == control else view.paired(arm, control, k)
             row.append("—" if p is None else f"{p[1]:+.1f}{'' if p[2] is None else f'±{p[2]:.1f}'}"
@@ -615,10 +619,16 @@ def _git_head() -> str:
         raise SystemExit("no git commit to record as the runs' code version here; pass --code SHA") from None
 
 
-def trained_stages(train_summary: Mapping[str, Any]) -> list[str] | None:
-    """The stages a run trained (``<stage>/steps_run`` of its train summary), None if it recorded none."""
+def trained_stages(train_summary: Mapping[str, Any], method_cfg: Mapping[str, Any] | None = None) -> list[str] | None:
+    """The stages a run trained (``<stage>/steps_run`` of its train summary); for a run that records none (an
+    evaluation of another run's checkpoint) the stages of its method, None when that is unknown too."""
     stages = [k.split("/")[0] for k in train_summary if k.endswith("/steps_run")]
-    return stages or None
+    if stages or not method_cfg:
+        return stages or None
+    try:
+        return list(method_class(registry_id(method_cfg)).stages)
+    except (KeyError, ValueError):
+        return None
 
 
 def record_of(doc: Mapping[str, Any], *, study: str, command: str, code: str, source: str,
@@ -636,7 +646,8 @@ def record_of(doc: Mapping[str, Any], *, study: str, command: str, code: str, so
               "executor": executor_of(config), "task": doc["task"], "suite": (config.get("suite") or {}).get("name"),
               "seed": doc["seed"], "n_episodes": doc["n_episodes"], "success": agg["pc_success"],
               "latency_ms": agg.get("latency_ms_median"), "smoothness": agg.get("smoothness_mean"),
-              "budget": budget_of(config, trained_stages(ts)), "policy_epochs": summary("epochs_run"), "train_cpu_s": summary("train_cpu_s"),
+              "objects_placed": agg.get("objects_placed_mean"),
+              "budget": budget_of(config, trained_stages(ts, config.get("method"))), "policy_epochs": summary("epochs_run"), "train_cpu_s": summary("train_cpu_s"),
               "code": code, "command": command, "source": source, "config_hash": config_hash(config)}
     if control:
         record["control"] = True

@@ -67,6 +67,15 @@ def test_a_tiny_study_renders_table_ii_per_task_cells_and_the_seed_paired_change
     assert len(mismatches) == 1 and "runs 50.00 ± 10.00, transcribed 45.0" in mismatches[0]
 
 
+def test_a_multi_object_task_shows_its_objects_placed_beside_its_success(tmp_path):
+    s, long = "Long", "longhorizon/pick-place-3"
+    _write(tmp_path, "01-long.jsonl", [_run(s, "colaflow_nowrist", long, 0, 0.0, objects_placed=1.5),
+                                        _run(s, "colaflow_nowrist", long, 1, 20.0, objects_placed=2.0)])
+    lines = report.render_results(report.load_records(tmp_path)).splitlines()
+    assert "arm | longhorizon/pick-place-3 | pick-place-3: objects placed" in lines
+    assert "CoLA-Flow | 10.0±10.0 | 1.75±0.25" in lines
+
+
 def test_a_damaged_record_stops_with_its_file_and_line(tmp_path):
     _write(tmp_path, "01-x.jsonl", [_run("S", "dp3", "adroit/door", 0, 1.0)])
     with (tmp_path / "01-x.jsonl").open("a") as f:
@@ -146,3 +155,7 @@ def test_a_records_budget_names_only_the_stages_its_method_trained():
     assert report.record_of(doc, study="s", command="c", code="abc1234", source="x")["budget"] == (
         "1500 main steps, 30 demonstrations")
     assert report.budget_of(config) == "4000 latent steps + 1500 flow steps + 1500 main steps, 30 demonstrations"
+    # an evaluation of another run's checkpoint trains nothing: the budget is its method's stages
+    doc = {**doc, "train_summary": {}, "config": {**config, "method": {"id": "colaflow_nowrist", "variant_of": "colaflow"}}}
+    assert report.record_of(doc, study="s", command="c", code="abc1234", source="x")["budget"] == (
+        "4000 latent steps + 1500 flow steps, 30 demonstrations")
