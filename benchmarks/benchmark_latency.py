@@ -35,6 +35,7 @@ import argparse
 import datetime as dt
 import os
 import platform
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -337,7 +338,7 @@ def main(argv: list[str] | None = None) -> dict:
                 name = f"{cfg_id}:compiled-wrist"
                 policies[name] = compiled_wrist_policy(methods[cfg_id], obs[cfg_id])
                 obs[name], params[name] = obs[cfg_id], params[cfg_id]
-    cmd = "python benchmarks/benchmark_latency.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = "python benchmarks/benchmark_latency.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     if args.profile:
         blocks = [f"Per-module time (forward hooks, mean of {args.rounds} calls after 3 warm-ups, "
                   f"`--widths {args.widths}`, torch threads = {torch.get_num_threads()}, load average "
