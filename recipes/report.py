@@ -453,8 +453,8 @@ def _short_command(command: str) -> str:
 RESULTS_INTRO = """# Results
 
 Rendered by `python recipes/report.py --render` from the records in `benchmarks/results/` (one JSON object per
-run); a sweep adds records (`--add-records STUDY`), and `tests/test_report.py` fails when this page is out of
-date. What the tables show and rule out: [findings.md](findings.md).
+run, added by `--add-records STUDY`); `tests/test_report.py` fails when this page is out of date. What the tables
+show and rule out: [findings.md](findings.md).
 
 One row per arm. Suite columns are the paper's Table II (per training seed the mean success, %, over each
 benchmark's tasks, then over the benchmarks; mean±std over seeds); task columns: success, mean±std over seeds;
