@@ -276,16 +276,6 @@ def latency_records(results: dict, study: str, *, widths: str, measurement: str 
     return out
 
 
-def _git_head() -> str:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        raise SystemExit("--add-records: no git commit to record as the code version here") from None
-
-
 def main(argv: list[str] | None = None) -> dict:
     from colaflow.eval.latency import summarize_ms
 
@@ -370,13 +360,13 @@ def main(argv: list[str] | None = None) -> dict:
     if args.write is not None:
         write_section(args.write, args.widths, text)
     if args.add_records is not None:
-        from colaflow.eval.result_records import append_records
+        from colaflow.eval.result_records import append_records, git_head
 
         budget = (f"freshly initialised weights, one real {args.task.split('/')[-1]} observation, batch 1, "
                   f"{args.threads} torch thread(s), {args.warmup} warm-up and {args.rounds} interleaved calls per "
                   f"method; load average {load0[0]:.1f}-{load1[0]:.1f} on {os.cpu_count()} cores")
         records = latency_records(results, args.add_records, widths=args.widths, measurement=args.measurement,
-                                  command=cmd.strip(), code=_git_head(), budget=budget, task=args.task)
+                                  command=cmd.strip(), code=git_head(ROOT, "run --add-records in a git checkout"), budget=budget, task=args.task)
         path = append_records(args.records, args.add_records, records)
         print(f"{path}: {len(records)} records added; render the docs with python recipes/report.py --render")
     return results

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import re
 import shlex
-import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -45,7 +44,7 @@ from omegaconf import OmegaConf
 
 from colaflow.eval import result_records
 from colaflow.eval.plots import plot_group_bars, plot_report
-from colaflow.eval.result_records import append_records, config_hash
+from colaflow.eval.result_records import append_records, config_hash, git_head
 from colaflow.eval.results import load_results
 from colaflow.eval.sweep import (
     LAUNCHES,
@@ -611,14 +610,6 @@ def launch_commands(sweep: Path) -> dict[tuple[str, str, int], str]:
     return commands
 
 
-def _git_head() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        raise SystemExit("no git commit to record as the runs' code version here; pass --code SHA") from None
-
-
 def trained_stages(train_summary: Mapping[str, Any], method_cfg: Mapping[str, Any] | None = None) -> list[str] | None:
     """The stages a run trained (``<stage>/steps_run`` of its train summary); for a run that records none (an
     evaluation of another run's checkpoint) the stages of its method, None when that is unknown too."""
@@ -664,7 +655,7 @@ def add_records(paths: Sequence[str], study: str, folder: Path = RECORDS, *, com
     records = load_records(folder) if folder.is_dir() else []
     seen = {(r["method"], r.get("variant") or "", r["task"], r["seed"], r["config_hash"])
             for r in records if r["study"] == study and r["kind"] == "run"}
-    code = code or _git_head()
+    code = code or git_head(ROOT, "pass --code SHA")
     new: list[dict[str, Any]] = []
     skipped = 0
     for p in map(Path, paths):
@@ -688,7 +679,7 @@ def add_records(paths: Sequence[str], study: str, folder: Path = RECORDS, *, com
                 continue
             seen.add(key)
             new.append(r)
-    path = append_records(folder, study, new)
+    path = append_records(folder, study, new, records)
     return path, len(new), skipped
 
 

@@ -50,7 +50,7 @@ class WindowIndex:
         wanted = torch.unique(ep) if episodes is None else torch.as_tensor(list(episodes), dtype=torch.int64)
         self.episodes = [int(e) for e in wanted.tolist()]  # the episodes the windows are cut from
         obs_idx, act_idx, pad = [], [], []
-        for e in wanted.tolist():
+        for e in self.episodes:
             where = torch.nonzero(ep == e).flatten()
             if where.numel() == 0:
                 raise ValueError(f"episode {e} is not in the dataset")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -56,8 +57,10 @@ def study_file(folder: Path, study: str, records: Sequence[Mapping[str, Any]]) -
     return folder / f"{max(numbers, default=0) + 1:02d}-{slug}.jsonl"
 
 
-def append_records(folder: Path, study: str, new: Sequence[Mapping[str, Any]]) -> Path:
-    """Append ``new`` (records of ``study``, each with the keys of its kind) to the study's file; returns it."""
+def append_records(folder: Path, study: str, new: Sequence[Mapping[str, Any]],
+                   records: Sequence[Mapping[str, Any]] | None = None) -> Path:
+    """Append ``new`` (records of ``study``, each with the keys of its kind) to the study's file; returns it.
+    ``records``: the folder's records when the caller has read them already (``load_records``)."""
     if not study.strip():
         raise SystemExit("a record needs its study's name (its heading in docs/results.md)")
     for r in new:
@@ -65,7 +68,7 @@ def append_records(folder: Path, study: str, new: Sequence[Mapping[str, Any]]) -
         if missing := [k for k in need if k not in r]:
             raise ValueError(f"a {r['kind']} record lacks {', '.join(missing)}")
     folder.mkdir(parents=True, exist_ok=True)
-    path = study_file(folder, study, load_records(folder))
+    path = study_file(folder, study, load_records(folder) if records is None else records)
     with path.open("a") as out:
         for r in new:
             out.write(json.dumps(dict(r), sort_keys=True, ensure_ascii=False) + "\n")
@@ -76,3 +79,13 @@ def config_hash(config: Mapping[str, Any]) -> str:
     """12 hex digits of the run's settings that change results (``HASH_IGNORED`` left out)."""
     flat = {k: v for k, v in flatten(config).items() if not under(k, HASH_IGNORED)}
     return hashlib.sha1(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def git_head(root: Path, fix: str) -> str:
+    """The short commit of the repository at ``root``, the records' code version; without one, one line that
+    says ``fix`` (what to pass instead)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        raise SystemExit(f"no git commit to record as the code version here; {fix}") from None
