@@ -12,6 +12,7 @@ from colaflow.io.checkpoint import CheckpointError, check_compatible, load_check
 from colaflow.io.recorded import executor_of
 from colaflow.runtime.action_clip import ActionClip, with_action_clip
 from colaflow.runtime.executor import chunk_executor
+from colaflow.runtime.gripper_snap import gripper_snap
 from colaflow.runtime.inference_config import check_inference, sampling_of, split_settings
 from colaflow.task_spec import TaskSpec, recorded_task_spec
 
@@ -38,7 +39,8 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, seed: int | None = None
     ``settings`` replace the checkpoint's inference settings, by their names in the run config
     (``colaflow.runtime.inference_config``): the executor's ``replan_interval`` (actions of each chunk executed
     before the next is predicted, 1 to 16) and ``temporal_ensemble`` (ACT's weight coefficient, 0 the plain
-    mean; ``None`` executes one chunk open loop, the paper's executor), and, for the latent-flow methods, the
+    mean; ``None`` executes one chunk open loop, the paper's executor) and ``snap_gripper`` (each gripper
+    dimension at the nearer of its two demonstrated levels, ``colaflow.runtime.gripper_snap``), and, for the latent-flow methods, the
     sampling options ``sample_steps``, ``sampler``, ``noise_scale``, ``candidates``, ``select`` and
     ``coherence_decay`` (docs/evaluation.md, "Commands"). A value out of range raises ``ValueError`` naming the
     range; keeping a candidate by ``coherence`` (or ``both``) needs one chunk open loop and is refused with
@@ -76,7 +78,8 @@ def load_policy(checkpoint_dir: str | Path, *, env=None, seed: int | None = None
         clip = ActionClip.from_bounds(action_bounds(checkpoint_dir, meta, task_spec), replan_interval=every,
                                       zero_dims=zero)
     chunk = with_action_clip(chunk, clip)  # unbounded too: it still replaces a non-finite chunk by a hold
-    return chunk_executor(chunk, sm.horizon, executor, zero_dims=zero)
+    return chunk_executor(chunk, sm.horizon, executor, zero_dims=zero,
+                          snap=gripper_snap(method, executor.snap_gripper))
 
 
 def delta_action_dims(checkpoint_dir: str | Path, meta: dict, task_spec: TaskSpec | None = None) -> tuple[int, ...]:

@@ -203,7 +203,8 @@ class ExportedPolicy:
         self.replan_interval = int(ex.get("replan_interval", ex.get("replan_every", self.spec.get("n_action_steps"))))
         self.temporal_ensemble = ex.get("temporal_ensemble", ex.get("ensemble", self.spec.get("temporal_ensemble")))
         # replan_interval: actions of each chunk executed before re-planning; temporal_ensemble: ACT's weight (None:
-        # one chunk open loop)
+        # one chunk open loop); gripper_levels: {dims, low, high} of executor.snap_gripper (None: off)
+        self.gripper_levels = ex.get("gripper_levels")
         self.n_obs_steps = int(self.spec["n_obs_steps"])
         self.max_batch = self.spec.get("max_batch", 1)  # None: any (a program written before batches: 1)
 

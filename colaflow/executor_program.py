@@ -20,7 +20,8 @@ does: a chunk with a NaN or inf anywhere is replaced whole by the hold chunk (``
 at an episode start), then clipped to the action box. ``held`` [B] bool flags the rows replaced at this step,
 so the caller sees it (the deploy loop stops the episode); no non-finite action leaves the program. An
 episode start forgets the row's chunk values as well as their ages (0 x NaN is NaN), and only live chunks
-enter the mean.
+enter the mean. With ``snap`` (``GripperSnap``, ``executor.snap_gripper``) the executed action's gripper dimensions
+are then put at their demonstrated levels, as the eager executors do.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from colaflow.runtime.gripper_snap import GripperSnap
 from colaflow.runtime.inference_config import ExecutorConfig, check_inference
 
 
@@ -55,12 +57,17 @@ class ExecutorProgram(nn.Module):
         executor: ``ExecutorConfig`` (checked); horizon: the chunk length H; action_dim: A.
         low, high: the action box the chunks are clipped to (None: unbounded).
         zero_dims: action dimensions that are velocity/delta commands, held at 0 (``hold_actions``).
+        snap: applied to each executed action (``GripperSnap``); None: none.
     """
 
     def __init__(self, chunk: nn.Module, n_inputs: int, executor: ExecutorConfig, horizon: int, action_dim: int,
-                 low: Tensor | None = None, high: Tensor | None = None, zero_dims: Sequence[int] = ()):
+                 low: Tensor | None = None, high: Tensor | None = None, zero_dims: Sequence[int] = (),
+                 snap: GripperSnap | None = None):
         super().__init__()
         check_inference(executor, horizon=horizon)
+        if snap is not None and not executor.snap_gripper:
+            raise ValueError("a gripper snap was given for an executor with snap_gripper=false")
+        self.snap = snap
         self.chunk, self.n_inputs, self.executor, self.action_dim = chunk, int(n_inputs), executor, int(action_dim)
         self.horizon, self.replan_interval = int(horizon), int(executor.replan_interval)
         self.slots = executor_slots(executor, horizon)
@@ -108,5 +115,7 @@ class ExecutorProgram(nn.Module):
         picked = torch.where(live[..., None], picked, 0.0)  # a dead slot adds nothing, whatever it holds
         weight = torch.where(live, torch.exp(self.temporal_ensemble * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
         action = (weight.unsqueeze(-1) * picked).sum(1) / weight.sum(1, keepdim=True)
+        if self.snap is not None:
+            action = self.snap(action)
         ages = torch.where(ages >= 0, ages + 1, ages)
         return action, chunks, ages, held

@@ -37,6 +37,7 @@ from torch import nn
 from colaflow import keys
 from colaflow.deployable import EXPORT_FORMAT, EXPORT_VERSION
 from colaflow.executor_program import ExecutorProgram, executor_slots, executor_spec
+from colaflow.runtime.gripper_snap import gripper_snap
 from colaflow.runtime.inference_config import ExecutorConfig, check_inference, sampling_of, split_settings
 from colaflow.runtime.stages import Beside, ObservationCheck, ObsSpec
 from colaflow.task_spec import TaskSpec, recorded_task_spec
@@ -114,7 +115,7 @@ def executor_program(method, executor: ExecutorConfig, bounds: dict | None,
     low, high = (None, None) if bounds is None else (bounds["low"], bounds["high"])
     sm = method.shape_meta
     return ExecutorProgram(ChunkProgram(policy, list(specs)), len(specs), executor, sm.horizon, sm.action_dim,
-                           low, high, zero_dims).eval()
+                           low, high, zero_dims, snap=gripper_snap(method, executor.snap_gripper)).eval()
 
 
 def export_executor(program: ExecutorProgram, specs: dict[str, ObsSpec]):
@@ -146,7 +147,7 @@ def eager_executor(method, executor: ExecutorConfig, bounds: dict | None, zero_d
     box = bounds if bounds is not None else {"low": [-math.inf] * n, "high": [math.inf] * n}
     clip = ActionClip.from_bounds(box, replan_interval=int(executor.replan_interval), zero_dims=zero_dims)
     return chunk_executor(with_action_clip(global_rng_policy(method), clip), horizon, executor,
-                          zero_dims=tuple(zero_dims))
+                          zero_dims=tuple(zero_dims), snap=gripper_snap(method, executor.snap_gripper))
 
 
 def check_executor_equal(method, exported, specs: dict[str, ObsSpec], executor: ExecutorConfig,
@@ -241,7 +242,8 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
     executor = executor or ExecutorConfig()
     sampling = sampling_of(method.config)
     exported, specs = export_chunk_policy(global_rng_policy(method), example)
-    program = export_executor(executor_program(method, executor, bounds, zero_dims), specs)
+    steps = executor_program(method, executor, bounds, zero_dims)
+    program = export_executor(steps, specs)
     out.mkdir(parents=True, exist_ok=True)
     spec = {
         "format": EXPORT_FORMAT,
@@ -259,6 +261,7 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
     spec["max_batch"] = None  # any batch size
     spec["executor"] = {**executor_spec(executor, sm.horizon, sm.action_dim), "action_bounds": bounds,
                         "zero_dims": [int(d) for d in zero_dims],
+                        "gripper_levels": None if steps.snap is None else steps.snap.spec(),
                         "inputs": [i["key"] for i in spec["inputs"]] + ["is_init", "chunks", "ages"],
                         "outputs": ["action", "chunks", "ages", "held"]}
     spec["check_max_abs_diff"] = check_equal(method, exported, specs)
@@ -285,7 +288,7 @@ def checkpoint_action_bounds(meta: dict, task_spec: TaskSpec | None = None) -> d
 def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, *, task_spec: TaskSpec | None = None,
                       **settings: Any) -> Path:
     """Export a trained checkpoint's chunk policy and the executor it was trained for (method, task and
-    modalities go into ``policy.json``); ``settings`` (``replan_interval``, ``temporal_ensemble``) replace the
+    modalities go into ``policy.json``); ``settings`` (``replan_interval``, ``temporal_ensemble``, ``snap_gripper``) replace the
     executor's as in ``load_policy``. Chunks are clipped to the checkpoint's action box (``checkpoint_action_bounds``)
     and a non-finite one held with its task spec's ``delta_dims`` at 0, as ``load_policy`` does."""
     from colaflow.io.checkpoint import load_checkpoint
@@ -294,7 +297,7 @@ def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, *, task_s
     executor_given, sampling_given = split_settings(settings)
     if sampling_given:
         raise ValueError(f"{'/'.join(sampling_given)}: an export traces the checkpoint's own sampling; only the "
-                         "executor's replan_interval and temporal_ensemble may be replaced")
+                         "executor's replan_interval, temporal_ensemble and snap_gripper may be replaced")
     method, _, meta = load_checkpoint(checkpoint_dir)
     executor = dataclasses.replace(executor_of(meta), **executor_given)
     check_inference(executor, horizon=method.shape_meta.horizon)

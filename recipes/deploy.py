@@ -41,6 +41,7 @@ from colaflow.robot.control import EpisodeRecorder, LoopConfig, RobotError, run_
 from colaflow.robot.observation import ObservationBuilder
 from colaflow.runtime.action_clip import ActionClip, with_action_clip
 from colaflow.runtime.executor import ChunkExecutor, chunk_executor
+from colaflow.runtime.gripper_snap import GripperSnap
 from colaflow.runtime.inference_config import ExecutorConfig
 from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
 from colaflow.task_spec import TaskSpec, recorded_task_spec
@@ -119,8 +120,10 @@ def make_policy(cfg: DictConfig, meta: dict, low: np.ndarray | None = None,
     zero = delta_action_dims(cfg.checkpoint, meta)
     program = chunk.program
     clip = ActionClip(low, high, replan_interval=program.replan_interval, zero_dims=zero)
-    executor = ExecutorConfig(program.replan_interval, program.temporal_ensemble)
-    return chunk_executor(with_action_clip(module, clip), program.horizon, executor, zero_dims=zero)
+    levels = program.gripper_levels
+    executor = ExecutorConfig(program.replan_interval, program.temporal_ensemble, snap_gripper=levels is not None)
+    snap = None if levels is None else GripperSnap.from_spec(program.action_dim, levels)
+    return chunk_executor(with_action_clip(module, clip), program.horizon, executor, zero_dims=zero, snap=snap)
 
 
 def make_robot(cfg: DictConfig, task: str):

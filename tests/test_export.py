@@ -174,7 +174,9 @@ def _rollout_two_envs(policy, checkpoint, steps: int, reset_row1_at: int, seed: 
     return record, torch.stack(actions)
 
 
-@pytest.mark.parametrize("executor", [{}, {"temporal_ensemble": 0.0, "replan_interval": 1}], ids=["checkpoint", "ensemble"])
+@pytest.mark.parametrize("executor", [{}, {"temporal_ensemble": 0.0, "replan_interval": 1},
+                                      {"temporal_ensemble": 0.0, "replan_interval": 1, "snap_gripper": True}],
+                         ids=["checkpoint", "ensemble", "snapped gripper"])
 def test_exported_executor_in_a_torch_only_process_acts_like_the_eager_policy(tiny_checkpoint, exported, tmp_path,
                                                                                executor):
     """The whole executor (one chunk open loop, as the tiny checkpoint was trained; the main job's temporal
@@ -183,6 +185,7 @@ def test_exported_executor_in_a_torch_only_process_acts_like_the_eager_policy(ti
     spec = json.loads((folder / "policy.json").read_text())["executor"]
     assert spec["kind"] == ("temporal_ensemble" if executor else "chunk") and spec["check_max_abs_diff"] == 0.0
     assert spec["action_bounds"] == {"low": [-1.0] * 4, "high": [1.0] * 4}  # the task's box, as load_policy clips
+    assert (spec["gripper_levels"] is not None) == bool(executor.get("snap_gripper"))
     eager = colaflow.load_policy(tiny_checkpoint, **executor)
     # one chunk open loop re-plans only at resets and every 8 steps: reset row 1 where both rows re-plan
     record, want = _rollout_two_envs(eager, tiny_checkpoint, steps=14, reset_row1_at=8 if not executor else 5, seed=7)

@@ -23,6 +23,7 @@ from colaflow.data.windows import WindowIndex
 from colaflow.eval.runner import EpisodeRunner, latency_target
 from colaflow.policies.base import PolicyMethod
 from colaflow.runtime.executor import chunk_executor
+from colaflow.runtime.gripper_snap import gripper_snap
 from colaflow.runtime.inference_config import ExecutorConfig
 
 
@@ -80,7 +81,8 @@ class CurveProbe:
                     for b in self.val_windows.batches(256, torch.Generator().manual_seed(0), drop_last=False)]
             for k in vals[0]:
                 point[f"val_{k}"] = float(np.mean([v[k] for v in vals]))
-        policy = chunk_executor(method.chunk_policy(seed=0), method.shape_meta.horizon, self.executor)
+        policy = chunk_executor(method.chunk_policy(seed=0), method.shape_meta.horizon, self.executor,
+                                snap=gripper_snap(method, self.executor.snap_gripper))
         if self._runner is None:
             self._runner = EpisodeRunner(self.env_fn, policy, success_mode=self.success_mode)
         else:

@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from colaflow import keys
+from colaflow.runtime.gripper_snap import GripperSnap
 from colaflow.runtime.inference_config import ExecutorConfig, check_inference
 from colaflow.runtime.stepwise import step_batched
 from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
@@ -32,16 +33,19 @@ class ChunkExecutor(TensorDictModuleBase):
         chunk_policy: TensorDict module writing ``chunk_key`` [..., n_steps, A] (e.g. ``method.chunk_policy()``).
         n_steps: chunk length (16); replan_interval: actions executed before re-planning (8).
         action_key, chunk_key, init_key: the env's action key, the chunk key, InitTracker's key.
+        snap: applied to each executed action (``GripperSnap``: the gripper at its demonstrated levels); None: none.
     """
 
     def __init__(self, chunk_policy: TensorDictModuleBase, n_steps: int = 16, replan_interval: int = 8, *,
-                 action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK, init_key: str = keys.IS_INIT):
+                 action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK, init_key: str = keys.IS_INIT,
+                 snap: GripperSnap | None = None):
         super().__init__()
         self.wrapper = MultiStepActorWrapper(
             chunk_policy, n_steps=n_steps, replan_interval=replan_interval,
             action_keys=[action_key], chunk_keys=[chunk_key], init_key=init_key,
         )
-        self.init_key, self.chunk_key = init_key, chunk_key
+        self.init_key, self.chunk_key, self.action_key = init_key, chunk_key, action_key
+        self.snap = snap
         self._cache: TensorDictBase | None = None
         self.in_keys = list(self.wrapper.in_keys)
         self.out_keys = list(self.wrapper.out_keys)
@@ -71,18 +75,26 @@ class ChunkExecutor(TensorDictModuleBase):
         if self.chunk_key not in td.keys() and cache is not None and cache.batch_size == td.batch_size:
             td.update(cache)
         out = self.wrapper(td)
+        if self.snap is not None:
+            out.set(self.action_key, self.snap(out.get(self.action_key)))
         self._cache = out.select(self.chunk_key, self.wrapper.counter_key).copy()
         return out
 
 
 def chunk_executor(chunk_policy: TensorDictModuleBase, horizon: int, executor: ExecutorConfig,
-                   zero_dims: tuple[int, ...] = ()) -> ChunkExecutor | TemporalEnsembleExecutor:
+                   zero_dims: tuple[int, ...] = (), snap: GripperSnap | None = None
+                   ) -> ChunkExecutor | TemporalEnsembleExecutor:
     """The executor ``executor`` describes: ``ChunkExecutor`` (``replan_interval`` actions of each chunk open loop),
     or with ``temporal_ensemble`` (ACT's coefficient) ``TemporalEnsembleExecutor`` re-planning every
     ``replan_interval`` steps (its hold after a non-finite chunk keeps ``zero_dims`` at 0, ``hold_actions``).
-    Out-of-range settings raise ``ValueError`` (``check_inference``)."""
+    ``snap`` (``gripper_snap(method, executor.snap_gripper)``: its levels come from the trained method) maps each
+    executed action; given with ``snap_gripper=false`` it is refused. Out-of-range settings raise ``ValueError``
+    (``check_inference``)."""
     check_inference(executor, horizon=horizon)
+    if snap is not None and not executor.snap_gripper:
+        raise ValueError("a gripper snap was given for an executor with snap_gripper=false")
     if executor.temporal_ensemble is None:
-        return ChunkExecutor(chunk_policy, n_steps=horizon, replan_interval=int(executor.replan_interval))
+        return ChunkExecutor(chunk_policy, n_steps=horizon, replan_interval=int(executor.replan_interval), snap=snap)
     return TemporalEnsembleExecutor(chunk_policy, n_steps=horizon, replan_interval=int(executor.replan_interval),
-                                    temporal_ensemble=float(executor.temporal_ensemble), zero_dims=zero_dims)
+                                    temporal_ensemble=float(executor.temporal_ensemble), zero_dims=zero_dims,
+                                    snap=snap)

@@ -31,10 +31,14 @@ class ExecutorConfig:
     ``temporal_ensemble``: ACT's weight coefficient: each step executes the mean of every chunk covering it, a
     prediction made ``a`` steps ago weighing ``exp(temporal_ensemble * a)`` (0: the plain mean); ``None``
     executes one chunk open loop (the paper's executor, with ``replan_interval=8``).
+    ``snap_gripper``: each gripper action dimension (the dataset's ``gripper_dims``) executes the nearer of the two
+    levels the demonstrations command (the dataset's min and max of that dimension), switching at their midpoint,
+    instead of the predicted (and, under the ensemble, averaged) value (``colaflow.runtime.gripper_snap``).
     """
 
     replan_interval: int = 1
     temporal_ensemble: float | None = 0.0
+    snap_gripper: bool = False
 
 
 @dataclass
@@ -80,6 +84,8 @@ def check_settings(values: Mapping[str, Any], *, horizon: int = 16, prefix: str 
                             "chunk executed before the next is predicted)"),
         "temporal_ensemble": (lambda v: v is None or _number(v), "a finite number (ACT's weight coefficient; 0: the "
                               "plain mean of the chunks covering each step) or null (one chunk open loop)"),
+        "snap_gripper": (lambda v: isinstance(v, bool), "true or false (execute each gripper dimension at the nearer "
+                         "of its two demonstrated levels)"),
         "sample_steps": (lambda v: _whole(v, 1), "an integer >= 1 (flow evaluations per chunk)"),
         "sampler": (lambda v: v in SAMPLERS, f"one of {', '.join(SAMPLERS)}"),
         "noise_scale": (lambda v: _number(v) and v >= 0, "a number >= 0 (it scales the base noise; 0: its mean)"),

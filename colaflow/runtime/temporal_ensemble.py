@@ -26,6 +26,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from colaflow import keys
 from colaflow.runtime.action_clip import hold_actions
+from colaflow.runtime.gripper_snap import GripperSnap
 from colaflow.runtime.inference_config import check_settings
 from colaflow.runtime.stepwise import step_batched
 
@@ -39,13 +40,14 @@ class TemporalEnsembleExecutor(TensorDictModuleBase):
         temporal_ensemble: the weight of a prediction made ``a`` steps ago is ``exp(temporal_ensemble * a)`` (0: plain mean).
         action_key, chunk_key, init_key: the env's action key, the chunk key, InitTracker's key.
         zero_dims: action dimensions that are velocity/delta commands (``hold_actions``).
+        snap: applied to each executed action (``GripperSnap``: the gripper at its demonstrated levels); None: none.
 
     ``held`` counts the non-finite chunks replaced by a hold chunk (module docstring).
     """
 
     def __init__(self, chunk_policy: TensorDictModuleBase, n_steps: int = 16, replan_interval: int = 1,
                  temporal_ensemble: float = 0.0, *, action_key: str = keys.ACTION, chunk_key: str = keys.ACTION_CHUNK,
-                 init_key: str = keys.IS_INIT, zero_dims: tuple[int, ...] = ()):
+                 init_key: str = keys.IS_INIT, zero_dims: tuple[int, ...] = (), snap: GripperSnap | None = None):
         super().__init__()
         if temporal_ensemble is None:
             raise ValueError("temporal_ensemble=None executes one chunk open loop: use ChunkExecutor (chunk_executor)")
@@ -61,6 +63,7 @@ class TemporalEnsembleExecutor(TensorDictModuleBase):
         self._ages: torch.Tensor | None = None  # [B, slots] steps since each chunk was made (-1: empty)
         self._last: torch.Tensor | None = None  # [B, A] last executed action (NaN: none in this episode)
         self.zero_dims = tuple(int(d) for d in zero_dims)
+        self.snap = snap
         self.held = 0
 
     @property
@@ -117,6 +120,8 @@ class TemporalEnsembleExecutor(TensorDictModuleBase):
         picked = chunks.gather(2, index[..., None, None].expand(-1, -1, 1, chunks.shape[-1])).squeeze(2)
         weight = torch.where(live, torch.exp(self.temporal_ensemble * index.to(chunks.dtype)), torch.zeros((), dtype=chunks.dtype))
         action = (weight.unsqueeze(-1) * picked).sum(1) / weight.sum(1, keepdim=True)
+        if self.snap is not None:
+            action = self.snap(action)
         self._last = action.detach().clone()
         ages[ages >= 0] += 1
         td.set(self.action_key, action)

@@ -20,6 +20,7 @@ logger: csv                # csv | tensorboard | wandb (offline) | none; files u
 executor:                  # how the predicted chunks become actions; recorded in the checkpoint (docs/findings.md, "Temporal ensembling of the chunks")
   replan_interval: 1       # actions of each 16-step chunk executed before the next is predicted, 1-16 (paper: 8; +preset=paper)
   temporal_ensemble: 0.0   # ACT's weight: each step executes the mean of the chunks covering it, a prediction a steps old weighing exp(x*a) (0: plain mean); null: one chunk open loop (paper)
+  snap_gripper: false      # true: each gripper dim executes the nearer of its two demonstrated levels (the dataset's min / max), switching at their midpoint
 
 env:
   n_obs_steps: 2           # observation frames the policy reads, >= 1 (paper: 12, +preset=paper; DP3's default 2)

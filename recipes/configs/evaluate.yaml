@@ -20,6 +20,7 @@ out_dir: null              # default: <checkpoint>/../eval, or outputs/eval/expe
 executor:                  # replaces the checkpoint's executor (the run config's executor section); ???: the checkpoint's
   replan_interval: ???     # actions of each chunk executed before the next is predicted, 1-16 (the paper's executor: 8 with temporal_ensemble=null)
   temporal_ensemble: ???   # ACT's weight, a prediction a steps old weighing exp(x*a) (0: plain mean); null: one chunk open loop (the paper)
+  snap_gripper: ???        # true: each gripper dim executes the nearer of its two demonstrated levels (the dataset's min / max)
 
 sampling:                  # latent-flow methods: replaces the checkpoint's sampling (method.<key> of its run config); ???: the checkpoint's
   sample_steps: ???        # flow evaluations per chunk, >= 1 (docs/findings.md, "One flow step returns the conditional mean")
