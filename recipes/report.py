@@ -618,7 +618,7 @@ def trained_stages(train_summary: Mapping[str, Any], method_cfg: Mapping[str, An
         return stages or None
     try:
         return list(method_class(registry_id(method_cfg)).stages)
-    except (KeyError, ValueError):
+    except ValueError:  # a method id the registry does not know
         return None
 
 

@@ -6,11 +6,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import load_script
 from omegaconf import OmegaConf
 
 import envs
+from colaflow.io.checkpoint import load_checkpoint
+from colaflow.runtime.gripper_snap import GripperSnap, gripper_snap
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -118,7 +121,7 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
 
     frames = DemoDataset(tiny_dataset).frames
     normalizer = MinMaxNormalizer(minmax_stats(frames, [keys.AGENT_POS, keys.ACTION, keys.POINT_CLOUD]))
-    method = build_method(TINY, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2), normalizer)
+    method = build_method(TINY, ShapeMeta(action_dim=4, agent_pos_dim=9, n_obs_steps=2, gripper_dims=(3,)), normalizer)
     windows = WindowIndex(frames, list(method.obs_keys), 2, 16)
     run_cfg = {"task": "metaworld/door-open-v3", "method": TINY, "seed": 0, "env": {"n_obs_steps": 2},
                "executor": {"replan_interval": 8, "temporal_ensemble": None}}  # the paper's executor: 8 of 16
@@ -177,6 +180,12 @@ def test_a_trained_checkpoint_is_evaluated_through_its_chunk_executor(tiny_datas
     off = variant("noens", 1, replan_interval=8, temporal_ensemble=None)
     assert off["method"] == "colaflow_nowrist+replan8+noens" and off["config"]["executor"]["temporal_ensemble"] is None
     assert len(off["per_episode"][0]["chunk_latency_ms"]) == 2
+    # the gripper at its demonstrated levels: labelled and recorded; every executed gripper value is one of them
+    snap = variant("snap", 1, snap_gripper=True)
+    assert snap["method"] == "colaflow_nowrist+snap" and snap["config"]["executor"]["snap_gripper"] is True
+    levels = GripperSnap.spec(gripper_snap(load_checkpoint(ckpt)[0], True))
+    executed = np.load(tmp_path / "snap" / "actions.npz")["seed_0"][:, 3]
+    assert set(np.round(executed, 5)) <= set(np.round(levels["low"] + levels["high"], 5))
     with pytest.raises(ValueError, match="temporal_ensemble=inf must be a finite number"):
         evaluate_checkpoint(ckpt, EvalConfig(episodes=1, progress=False), simulator=envs, out_dir=tmp_path / "ens_inf",
                             verbose=False, settings={"temporal_ensemble": float("inf")})

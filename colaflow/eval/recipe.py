@@ -188,7 +188,8 @@ def evaluate_checkpoint(
     ``temporal_ensemble``, ``sample_steps``, ...). Each is recorded in the results' config where the run config
     holds it (``executor.<name>``, ``method.<name>``) and named in the method's label, so a report keeps each
     variant apart from the checkpoint's own settings: ``replan_interval`` ``+replan<n>``; ``temporal_ensemble``
-    ``+ens<coefficient>`` (``+noens`` for None, one chunk open loop); ``noise_scale`` ``+noise<scale>``;
+    ``+ens<coefficient>`` (``+noens`` for None, one chunk open loop); ``snap_gripper`` ``+snap`` (``+nosnap``);
+    ``noise_scale`` ``+noise<scale>``;
     ``sample_steps`` / ``sampler`` ``+euler10`` (``+steps10`` without a sampler, ``+euler`` with the checkpoint's
     steps); ``candidates`` / ``select`` ``+select<n>`` for coherence, ``+select<n><select>`` otherwise. ``task``
     other than the checkpoint's is refused (``ConfigError`` naming both) unless ``allow_task_mismatch``, which
@@ -236,6 +237,9 @@ def evaluate_checkpoint(
         ens = executor["temporal_ensemble"]
         executor["temporal_ensemble"] = None if ens is None else float(ens)
         label += "+noens" if ens is None else f"+ens{float(ens):g}"
+    if "snap_gripper" in executor:
+        executor["snap_gripper"] = bool(executor["snap_gripper"])
+        label += "+snap" if executor["snap_gripper"] else "+nosnap"
     if executor:  # the executor settings the evaluation replaced, as the run config it ran with
         cfg = {**cfg, "executor": {**(cfg.get("executor") or {}), **executor}}
     steps, sampler = recorded.get("sample_steps", ""), recorded.get("sampler")
