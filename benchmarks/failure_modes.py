@@ -41,6 +41,19 @@ import torch
 
 HAND, OBJECT, GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
 GRIP = 3  # the gripper command in MetaWorld's 4-d action
+FIRST_PLACED = 34  # longhorizon/pick-place-3: the first object's placed flag (envs/multi_pick_place.py's state)
+LAYOUTS = {"metaworld/": (HAND, OBJECT, GOAL, None), "longhorizon/": (HAND, OBJECT, slice(25, 28), FIRST_PLACED)}
+"""Per task family: (hand, object, goal, placed flag or None) in the raw state. The long-horizon task's
+classes are those of its first object (on its own pad, ``placed``), the one the task asks for first."""
+
+
+def state_layout(task: str) -> tuple[slice, slice, slice, int | None]:
+    """The raw-state layout the classes read, for a MetaWorld or long-horizon task; another task: one line."""
+    for prefix, layout in LAYOUTS.items():
+        if task.startswith(prefix):
+            return layout
+    raise SystemExit(f"task {task!r} has no state layout here (MetaWorld's and the long-horizon task's only); "
+                     "pass a checkpoint of one of them")
 INFO = ("grasp_success", "near_object")
 
 
@@ -109,13 +122,19 @@ def trace(states: np.ndarray, actions: np.ndarray, window: tuple[int, int]) -> l
     return lines
 
 
-def classify_metaworld(rec: dict, thresholds=None) -> dict:
-    """The failure class of one ``colaflow.eval.failures.record_episode`` record of a MetaWorld task."""
+def classify_metaworld(rec: dict, thresholds=None, task: str = "metaworld/") -> dict:
+    """The failure class of one ``colaflow.eval.failures.record_episode`` record of a MetaWorld task (or of the
+    long-horizon task's first object: ``state_layout``)."""
     from colaflow.eval.failures import GraspThresholds, classify_episode
 
+    hand, obj, goal, placed = state_layout(task)
     s, info = rec["states"], rec["info"]
-    return classify_episode(s[1:, HAND], s[1:, OBJECT], rec["actions"][:, GRIP], rec["success"],
-                            obj_start=s[0, OBJECT], goal=s[-1, GOAL], grasp=info.get("grasp_success"),
+    if placed is not None:  # its info has no grasp flags: the classes read the hand, object and gripper alone
+        success, info = bool((s[1:, placed] > 0).any()), {}
+    else:
+        success = rec["success"]
+    return classify_episode(s[1:, hand], s[1:, obj], rec["actions"][:, GRIP], success,
+                            obj_start=s[0, obj], goal=s[-1, goal], grasp=info.get("grasp_success"),
                             near=info.get("near_object"), thresholds=thresholds or GraspThresholds())
 
 
@@ -138,7 +157,7 @@ def classify_run(checkpoint: str, seeds: list[int], thresholds=None, sample_step
     episodes, clipped, counted = [], None, 0
     for seed in seeds:
         rec = record_episode(env, policy, seed, INFO)
-        episodes.append({"seed": int(seed), **classify_metaworld(rec, thresholds)})
+        episodes.append({"seed": int(seed), **classify_metaworld(rec, thresholds, task)})
         if rec["clipped_dims"] is not None:
             clipped = np.add(clipped if clipped is not None else 0, rec["clipped_dims"])
             counted += rec["counted_actions"]
@@ -214,8 +233,8 @@ def classify_sweep(sweep: Path, out: Path, episodes: int, settings: dict, method
         task = read_meta(run / "checkpoint")["task"]
         if (methods and method not in methods) or (tasks and task not in tasks):
             continue
-        if not task.startswith("metaworld/"):
-            print(f"{run}: skipped, {task} is not a MetaWorld task (the classes read MetaWorld's state layout)")
+        if not task.startswith(tuple(LAYOUTS)):
+            print(f"{run}: skipped, {task} has no state layout here (MetaWorld's and the long-horizon task's only)")
             continue
         per = json.loads((run / "results.json").read_text()).get("per_episode", [])
         seeds = [int(e["seed"]) for e in per][:episodes] or list(range(episodes))
@@ -262,9 +281,7 @@ def main() -> None:
         return
 
     task = read_meta(a.checkpoint)["task"]
-    if not task.startswith("metaworld/"):
-        raise SystemExit(f"{a.checkpoint}: task {task!r} is not a MetaWorld task (the failure split reads MetaWorld's "
-                         "state layout); pass a MetaWorld checkpoint")
+    state_layout(task)
     kwargs = {k: v for k, v in policy_env_kwargs(a.checkpoint).items() if k != "task"}
     if a.out is not None:
         from colaflow.io.checkpoint import read_config

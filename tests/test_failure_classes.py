@@ -161,3 +161,24 @@ def test_action_clip_counts_the_clipped_actions_per_dimension():
     assert clip_counts_per_dim(clip) == ([1, 0, 0, 3], 16) and clip.clipped == 4
     clip.reset_counts()
     assert clip_counts_per_dim(clip) == ([0, 0, 0, 0], 0)
+
+
+def test_the_long_horizon_task_is_classified_by_its_first_object():
+    """The expert places the first object on its pad (its placed flag, not the episode's success: two objects
+    are left); a hand held still never comes near it."""
+    import envs
+
+    task = "longhorizon/pick-place-3"
+    env = envs.read_info(envs.make_env(task, modalities=(), episode_len=260), TOOL.INFO)
+    try:
+        expert = envs.make_expert(task, env)
+        rec = record_episode(env, expert, 0, TOOL.INFO)
+        row = TOOL.classify_metaworld(rec, task=task)
+        assert not rec["success"] and row["class"] == "success" and row["first_grasp"] is not None
+        rec = record_episode(env, Scripted(expert, _hold_still), 0, TOOL.INFO)
+        row = TOOL.classify_metaworld(rec, task=task)
+        assert row["class"] == "missed_approach" and row["closest_cm"] > 7
+    finally:
+        env.close()
+    with pytest.raises(SystemExit, match="has no state layout here"):
+        TOOL.state_layout("adroit/pen")
