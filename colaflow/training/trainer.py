@@ -43,7 +43,7 @@ class TrainConfig:
     grad_clip: float = 10.0
     checkpoint_every: int = 500
     log_every: int = 50
-    amp: bool = False  # bf16 autocast of the forward and loss (mixed precision; meant for device=cuda)
+    amp: bool = False  # bf16 autocast of the forward and loss (CUDA, or a CPU with bf16 instructions)
     seed: int = 0
     ema_power: float | None = None  # None: constant ema_decay (paper); 0.75: warm-up EMA of the reference recipes
     ema_max: float = 0.9999

@@ -51,7 +51,7 @@ train:
     flow: 1500             # the latent flow (CoLA-Flow, VQ-Flow)
     main: 1500             # the one stage of the chunk denoisers (DP3, DP, Flow Policy, ...)
   grad_clip: 10.0          # gradient-norm clip, > 0
-  amp: false               # bf16 mixed precision for training (for device=cuda)
+  amp: false               # bf16 autocast of forward and loss: CUDA, or a CPU with bf16 instructions (benchmarks/train_speed.py times both)
   ema_power: 0.75          # warm-up EMA of the diffusion/flow reference recipes; null: constant ema_decay (paper)
   ema_max: 0.9999          # the warm-up EMA's ceiling
   lr_schedule: cosine      # cosine with warm-up (reference recipes) | constant (paper)
