@@ -63,10 +63,12 @@ def test_old_records_read_in_todays_names_with_the_defaults_of_their_day():
     old = {"task": "t", "env": {"n_obs_steps": 2, "n_action_steps": 4}, "method": {"id": "colaflow_nowrist",
                                                                                    "variant_of": "colaflow", "wrist": False}}
     new = upgrade_run_config(old)
-    assert new["executor"] == {"replan_interval": 4, "temporal_ensemble": None} and "n_action_steps" not in new["env"]
+    assert new["executor"] == {"replan_interval": 4, "temporal_ensemble": None, "snap_gripper": False}  # no snap then
+    assert "n_action_steps" not in new["env"]
     assert {k: new["method"][k] for k in LEGACY_FLOW_DEFAULTS} == LEGACY_FLOW_DEFAULTS  # the paper's, then the default
     assert new["method"]["latent_dim"] == 16 and new["method"]["wrist"] is False
-    assert upgrade_run_config({"method": {"id": "dp3"}})["executor"] == {"replan_interval": 8, "temporal_ensemble": None}
+    assert upgrade_run_config({"method": {"id": "dp3"}})["executor"] == {"replan_interval": 8, "temporal_ensemble": None,
+                                                                        "snap_gripper": False}
     dp3 = upgrade_run_config({"method": {"id": "dp3"}})["method"]
     assert dp3["normalize_point_cloud"] is True  # DP3's own default: the latent flow's history is not DP3's
     assert upgrade_run_config(new) == new  # today's records are left as they are
@@ -96,7 +98,7 @@ def test_a_checkpoint_with_the_old_names_loads_and_acts_the_same(tiny_checkpoint
     flow = ("objective", "normalize_point_cloud", "film_zero_init", "cond_input")  # the old recipe recorded them
     old = _as_old_checkpoint(tiny_checkpoint, tmp_path / "old", {*TINY_COLAFLOW, *flow})
     assert "executor" not in json.loads((old / "meta.json").read_text())
-    assert read_config(old)["executor"] == {"replan_interval": 8, "temporal_ensemble": None}
+    assert read_config(old)["executor"] == {"replan_interval": 8, "temporal_ensemble": None, "snap_gripper": False}
     assert read_config(old)["method"] == read_config(tiny_checkpoint)["method"]
     kwargs = colaflow.policy_env_kwargs(old)
     actions = []

@@ -197,8 +197,9 @@ def test_a_checkpoint_executes_the_chunks_as_its_run_config_said(tiny_dataset, t
         return ckpt
 
     ckpt = train(tmp_path / "checkpoint", {"replan_interval": 4, "temporal_ensemble": None})
-    assert json.loads((ckpt / "meta.json").read_text())["executor"] == {"replan_interval": 4, "temporal_ensemble": None}
-    assert read_config(ckpt)["executor"] == {"replan_interval": 4, "temporal_ensemble": None}
+    assert json.loads((ckpt / "meta.json").read_text())["executor"] == {"replan_interval": 4, "temporal_ensemble": None,
+                                                                         "snap_gripper": False}
+    assert read_config(ckpt)["executor"] == {"replan_interval": 4, "temporal_ensemble": None, "snap_gripper": False}
     assert colaflow.load_policy(ckpt).replan_interval == 4
     assert not isinstance(colaflow.load_policy(ckpt), TemporalEnsembleExecutor)  # one chunk open loop
     assert colaflow.load_policy(ckpt, replan_interval=16).replan_interval == 16
