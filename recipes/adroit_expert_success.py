@@ -42,10 +42,9 @@ HOW = {
               "until it is flush",
     "relocate": "relocate grasps the ball from above and moves the palm until the ball sits on the target",
     "pen": "pen is a sampling-based predictive controller (`PenExpert`): the hand rests until the last 80 "
-           "steps, then candidate sequences of one to three held postures are simulated to the final step "
-           "on a scratch copy of the simulator state, in rounds that perturb the best one so far ever more "
-           "narrowly, and the one whose final state is best aligned, nearest the goal ball (drift weighted "
-           "well above misalignment) and slowest is executed, replanned every 5 steps with the incumbent kept",
+           "steps, then sequences of one to three held postures are simulated to the final step on a copy of the "
+           "simulator state, in ever narrower rounds, and the best aligned, nearest and slowest is executed, "
+           "replanned every 5 steps",
 }
 
 
