@@ -34,7 +34,7 @@ def test_the_python_defaults_are_the_shipped_defaults():
 
     cfg = compose("colaflow_offline")
     assert OmegaConf.to_container(cfg.executor) == dataclasses.asdict(ExecutorConfig()) == {
-        "replan_interval": 1, "temporal_ensemble": 0.0}
+        "replan_interval": 1, "temporal_ensemble": 0.0, "snap_gripper": False}
     method = OmegaConf.to_container(cfg.method)
     assert {k: method[k] for k in dataclasses.asdict(SamplingConfig())} == dataclasses.asdict(SamplingConfig())
     flow = {f.name: getattr(LatentFlowConfig(), f.name) for f in dataclasses.fields(LatentFlowConfig)}
