@@ -19,6 +19,7 @@ import argparse
 import dataclasses
 import os
 import platform
+import shlex
 import statistics
 import sys
 import tempfile
@@ -39,8 +40,9 @@ def train_section() -> dict:
     return OmegaConf.to_container(compose("colaflow_offline", [], CONFIGS).train, resolve=True)
 
 
-def stage_speeds(data: Path, method_cfg: dict, steps: int, amp: bool, seed: int = 0) -> dict[str, float]:
-    """Samples per second of each stage of one short training run (``steps`` per stage) on ``data``."""
+def stage_speeds(data: Path, method_cfg: dict, train: dict, steps: int, amp: bool, seed: int = 0) -> dict[str, float]:
+    """Samples per second of each stage of one short training run (``steps`` per stage, the rest of the ``train:``
+    section ``train``) on ``data``."""
     import json
 
     import envs
@@ -49,7 +51,7 @@ def stage_speeds(data: Path, method_cfg: dict, steps: int, amp: bool, seed: int 
 
     spec = envs.fill_task_spec(json.loads((data / "meta.json").read_text()))  # as the main job fills an older dataset's
     run = build_run(method_cfg, data, n_obs_steps=2, task_spec=spec)
-    cfg = dataclasses.replace(TrainConfig.from_section(train_section(), seed=seed), amp=amp,
+    cfg = dataclasses.replace(TrainConfig.from_section(train, seed=seed), amp=amp,
                               steps={s: steps for s in run.method.stages}, budget_s=None, checkpoint_every=10 ** 9,
                               log_every=10 ** 9)
     with tempfile.TemporaryDirectory() as tmp:
@@ -86,19 +88,20 @@ def main(argv: list[str] | None = None) -> str:
     from colaflow.training.config_schema import compose_method_config
 
     method_cfg = compose_method_config(a.method, CONFIGS)
-    batch = int(train_section()["batch_size"])
+    train = train_section()
+    batch = int(train["batch_size"])
     rounds = []
     for r in range(a.rounds):
         speeds = {}
         for amp in ((False, True) if r % 2 == 0 else (True, False)):
-            speeds[amp] = stage_speeds(a.data, method_cfg, a.steps, amp)
+            speeds[amp] = stage_speeds(a.data, method_cfg, train, a.steps, amp)
             print(f"round {r} {'bf16' if amp else 'full'}: " + ", ".join(f"{s} {v:.0f} samples/s"
                                                                      for s, v in speeds[amp].items()), flush=True)
         rounds.append(speeds)
     text = (f"{a.method} on {a.data.name}, batch {batch}, {a.steps} steps per stage, {a.rounds} interleaved rounds, "
             f"{a.threads} thread(s), {platform.processor() or platform.machine()}, load {os.getloadavg()[0]:.1f}\n\n"
-            + table(rounds, batch) + "\n\n`python benchmarks/train_speed.py " + " ".join(sys.argv[1:] if argv is None
-                                                                                        else argv) + "`\n")
+            + table(rounds, batch) + "\n\n`python benchmarks/train_speed.py "
+            + shlex.join(sys.argv[1:] if argv is None else argv) + "`\n")
     if a.out is not None:
         a.out.write_text(text)
     print(text)

@@ -33,7 +33,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from colaflow.runtime.gripper_snap import GripperSnap
+from colaflow.runtime.gripper_snap import GripperSnap, check_snap
 from colaflow.runtime.inference_config import ExecutorConfig, check_inference
 
 
@@ -65,8 +65,7 @@ class ExecutorProgram(nn.Module):
                  snap: GripperSnap | None = None):
         super().__init__()
         check_inference(executor, horizon=horizon)
-        if snap is not None and not executor.snap_gripper:
-            raise ValueError("a gripper snap was given for an executor with snap_gripper=false")
+        check_snap(snap, executor.snap_gripper)
         self.snap = snap
         self.chunk, self.n_inputs, self.executor, self.action_dim = chunk, int(n_inputs), executor, int(action_dim)
         self.horizon, self.replan_interval = int(horizon), int(executor.replan_interval)

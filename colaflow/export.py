@@ -242,8 +242,8 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
     executor = executor or ExecutorConfig()
     sampling = sampling_of(method.config)
     exported, specs = export_chunk_policy(global_rng_policy(method), example)
-    steps = executor_program(method, executor, bounds, zero_dims)
-    program = export_executor(steps, specs)
+    unexported = executor_program(method, executor, bounds, zero_dims)
+    program = export_executor(unexported, specs)
     out.mkdir(parents=True, exist_ok=True)
     spec = {
         "format": EXPORT_FORMAT,
@@ -261,7 +261,7 @@ def write_exported(method, out_dir: str | Path, *, meta: dict[str, Any] | None =
     spec["max_batch"] = None  # any batch size
     spec["executor"] = {**executor_spec(executor, sm.horizon, sm.action_dim), "action_bounds": bounds,
                         "zero_dims": [int(d) for d in zero_dims],
-                        "gripper_levels": None if steps.snap is None else steps.snap.spec(),
+                        "gripper_levels": None if unexported.snap is None else unexported.snap.spec(),
                         "inputs": [i["key"] for i in spec["inputs"]] + ["is_init", "chunks", "ages"],
                         "outputs": ["action", "chunks", "ages", "held"]}
     spec["check_max_abs_diff"] = check_equal(method, exported, specs)

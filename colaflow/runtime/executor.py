@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
 
 from colaflow import keys
-from colaflow.runtime.gripper_snap import GripperSnap
+from colaflow.runtime.gripper_snap import GripperSnap, check_snap
 from colaflow.runtime.inference_config import ExecutorConfig, check_inference
 from colaflow.runtime.stepwise import step_batched
 from colaflow.runtime.temporal_ensemble import TemporalEnsembleExecutor
@@ -91,8 +91,7 @@ def chunk_executor(chunk_policy: TensorDictModuleBase, horizon: int, executor: E
     executed action; given with ``snap_gripper=false`` it is refused. Out-of-range settings raise ``ValueError``
     (``check_inference``)."""
     check_inference(executor, horizon=horizon)
-    if snap is not None and not executor.snap_gripper:
-        raise ValueError("a gripper snap was given for an executor with snap_gripper=false")
+    check_snap(snap, executor.snap_gripper)
     if executor.temporal_ensemble is None:
         return ChunkExecutor(chunk_policy, n_steps=horizon, replan_interval=int(executor.replan_interval), snap=snap)
     return TemporalEnsembleExecutor(chunk_policy, n_steps=horizon, replan_interval=int(executor.replan_interval),

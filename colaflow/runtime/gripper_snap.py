@@ -78,3 +78,9 @@ def gripper_snap(method: Any, snap_gripper: bool) -> GripperSnap | None:
     lo, hi = (s.reshape(-1).float() for s in method.normalizer.stats(keys.ACTION))
     dims = list(sm.gripper_dims)
     return GripperSnap(sm.action_dim, dims, lo[dims], hi[dims])
+
+
+def check_snap(snap: GripperSnap | None, snap_gripper: bool) -> None:
+    """Refuse a snap handed to an executor whose settings do not ask for one (``snap_gripper=false``)."""
+    if snap is not None and not snap_gripper:
+        raise ValueError("a gripper snap was given for an executor with snap_gripper=false")
