@@ -132,6 +132,7 @@ def test_hierarchical_film_is_identity_at_init_and_applies_local_before_center()
     torch.testing.assert_close(film(h, f_l, f_c), expected)
     center_first = (1 + g_l[:, None]) * ((1 + g_c[:, None]) * h + b_c[:, None]) + b_l[:, None]
     assert (film(h, f_l, f_c) - center_first).abs().max() > 1e-2  # order matters
+    assert torch.equal(film.modulate(h, film.scale_shifts([f_l, f_c], extra=1)), film(h, f_l, f_c))
     with pytest.raises(ValueError, match="expects 2"):
         film(h, f_l)
 
@@ -196,6 +197,34 @@ def test_tiny_vae_overfits_a_few_chunks():
     with torch.no_grad():
         mse = (dec(enc(target)[0]) - target).square().mean().item()
     assert first > 0.1 and mse < 0.01
+
+
+def test_a_prepared_condition_gives_the_velocity_and_the_samples_of_the_raw_one():
+    """The sampler computes the FiLM scales and shifts once per chunk; every step must give the same values."""
+    torch.manual_seed(0)
+    cond_dims = {"local": 12, "center": 6, "state": 4}
+    net = LatentVelocityNet(3, 4, cond_dims, hidden_dim=16, n_blocks=2, time_dim=8, film_hidden=8,
+                            film_zero_init=False, cond_input=True)
+    cond = {name: torch.randn(5, d) for name, d in cond_dims.items()}
+    x, tau = torch.randn(5, 4, 3), torch.rand(5)
+    prepared = net.prepare_condition(cond)
+    assert torch.equal(net(x, tau, prepared), net(x, tau, cond))
+    with pytest.raises(ValueError, match="5 rows, x 2"):
+        net(x[:2], tau[:2], prepared)
+
+    class Unprepared(torch.nn.Module):  # the same net, its condition recomputed at every call
+        def __init__(self):
+            super().__init__()
+            self.net = net
+
+        def forward(self, *args):
+            return self.net(*args)
+
+    for sampler in ConsistencyFlow.SAMPLERS:
+        flow, reference = ConsistencyFlow(net, sampler=sampler), ConsistencyFlow(Unprepared(), sampler=sampler)
+        z = flow.sample(x, cond, steps=4)
+        assert torch.equal(z, reference.sample(x, cond, steps=4))
+        assert not torch.equal(z, flow.sample(x, cond, steps=1))  # the steps do change the sample
 
 
 def test_consistency_flow_one_step_samples_move_to_the_conditional_target():

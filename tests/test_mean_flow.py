@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import ROOT, TASK, TINY_COLAFLOW, train_tiny
+from conftest import TASK, TINY_COLAFLOW, train_tiny
 
 from colaflow import keys
 from colaflow.modules.consistency_flow import ConsistencyFlow
@@ -138,13 +138,13 @@ def _batch(dataset: Path, method):
 
 
 def test_config_composes_the_meanflow_switch():
-    from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "configs"), version_base=None):
-        cfg = compose("colaflow_offline", overrides=["method=colaflow_nowrist", "method.objective=meanflow",
-                                                      "method.meanflow_fm_fraction=0.5"])
-        default = compose("colaflow_offline", overrides=["method=colaflow_nowrist"])
+    from colaflow.training.config_schema import compose  # registers the schemas the method yamls extend
+
+    cfg = compose("colaflow_offline", ["method=colaflow_nowrist", "method.objective=meanflow",
+                                       "method.meanflow_fm_fraction=0.5"])
+    default = compose("colaflow_offline", ["method=colaflow_nowrist"])
     m, d = OmegaConf.to_container(cfg.method), OmegaConf.to_container(default.method)
     assert (m["objective"], m["meanflow_fm_fraction"], m["meanflow_power"]) == ("meanflow", 0.5, 1.0)
     assert d["objective"] == "flow_matching"

@@ -19,7 +19,8 @@ objective chosen by ``objective`` (docs/architecture.md, "Flow objective"):
 
 Every other objective trains the same flow function, so sampling is the same: one evaluation
 ``z = f(0, z0)`` by default; with ``steps > 1`` either Euler steps (``sampler="euler"``) or the
-multistep consistency sampler (``sampler="consistency"``). MeanFlow samples with its own jumps
+multistep consistency sampler (``sampler="consistency"``), the condition's part of the velocity net computed
+once for all steps (``prepare``). MeanFlow samples with its own jumps
 ``x <- x + (s - tau) u(x, tau, s)`` (``sampler`` does not apply).
 
 The data ``x`` may be any tensor ``[B, ...]`` (a latent trajectory ``[B, K, Dz]`` for
@@ -158,6 +159,11 @@ class ConsistencyFlow(nn.Module):
             terms["loss_fm"] = self.fm_weight * (v_tau - (x1 - x0)).square().mean(dims).mean()
         return terms
 
+    def prepare(self, cond):
+        """``cond`` as the velocity net reuses it across steps (``prepare_condition``; as is for a net without one)."""
+        prepare = getattr(self.velocity, "prepare_condition", None)
+        return cond if prepare is None else prepare(cond)
+
     @torch.no_grad()
     def sample(self, x0: Tensor, cond, steps: int = 1) -> Tensor:
         """Map base noise ``x0`` to data. ``steps=1`` is the paper's one-step ``f(0, x0)`` (MeanFlow: ``x0 + u(x0, 0, 1)``).
@@ -168,6 +174,7 @@ class ConsistencyFlow(nn.Module):
         """
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}")
+        cond = self.prepare(cond)
         if self.mean_flow is not None:
             return self.mean_flow.sample(lambda x, tau, s: self.average_velocity(x, tau, s, cond), x0, steps)
         b = x0.shape[0]

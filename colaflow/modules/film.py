@@ -45,9 +45,17 @@ class FiLM(nn.Module):
             raise ValueError(
                 f"FiLM: activation {tuple(h.shape)} and condition {tuple(cond.shape)} must share leading dims"
             )
+        gamma, beta = self.scale_shift(cond, extra)
+        return gamma * h + beta
+
+    def scale_shift(self, cond: Tensor, extra: int = 0) -> tuple[Tensor, Tensor]:
+        """``(gamma, beta)`` of ``cond``, shaped to broadcast over ``extra`` middle dims of the activation.
+
+        Computed once, they modulate any number of activations under the same condition (a sampler's steps).
+        """
         delta_gamma, beta = self.mlp(cond).chunk(2, dim=-1)
         shape = (*cond.shape[:-1], *([1] * extra), self.channels)
-        return (1.0 + delta_gamma.reshape(shape)) * h + beta.reshape(shape)
+        return 1.0 + delta_gamma.reshape(shape), beta.reshape(shape)
 
 
 class HierarchicalFiLM(nn.Module):
@@ -69,4 +77,17 @@ class HierarchicalFiLM(nn.Module):
             raise ValueError(f"HierarchicalFiLM expects {len(self.stages)} conditions, got {len(conds)}")
         for film, cond in zip(self.stages, conds, strict=True):
             h = film(h, cond)
+        return h
+
+    def scale_shifts(self, conds: Sequence[Tensor], extra: int = 0) -> list[tuple[Tensor, Tensor]]:
+        """Every stage's ``(gamma, beta)`` (``FiLM.scale_shift``), for ``modulate``."""
+        if len(conds) != len(self.stages):
+            raise ValueError(f"HierarchicalFiLM expects {len(self.stages)} conditions, got {len(conds)}")
+        return [film.scale_shift(cond, extra) for film, cond in zip(self.stages, conds, strict=True)]
+
+    @staticmethod
+    def modulate(h: Tensor, scale_shifts: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
+        """The chain applied with precomputed ``scale_shifts``: the same values as ``forward``."""
+        for gamma, beta in scale_shifts:
+            h = gamma * h + beta
         return h

@@ -9,12 +9,15 @@ sinusoidal time embedding, then applies a chain of FiLM stages in the order of `
 CoLA-Flow ``{"local": f_l, "center": f_c, "state": s}`` — the paper's hierarchical geometric FiLM
 (local first, then center), then the proprioceptive state. ``cond_input=True`` also adds a projection
 of all conditions to every token's input embedding (a direct path that does not wait for the FiLM heads).
+What depends on the condition alone (the FiLM scales and shifts, that projection) is computed once by
+``prepare_condition`` and reused by every step of a multi-step sampler.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -79,11 +82,25 @@ class _Block(nn.Module):
         self.act = nn.GELU()
         self.out = nn.Linear(hidden, hidden)
 
-    def forward(self, h: Tensor, t_emb: Tensor, conds: list[Tensor]) -> Tensor:
+    def forward(self, h: Tensor, t_emb: Tensor, films: list[tuple[Tensor, Tensor]]) -> Tensor:
+        """``films``: this block's FiLM scales and shifts (``self.film.scale_shifts``)."""
         y = self.mix(self.norm(h))
         y = self.act(y + self.time(t_emb)[:, None])
-        y = self.film(y, *conds)
+        y = self.film.modulate(y, films)
         return h + self.out(self.act(y))
+
+
+@dataclass(frozen=True)
+class PreparedCondition:
+    """What ``LatentVelocityNet`` computes from the condition alone, reused by every step of a sampler.
+
+    ``token_bias``: the conditions' projection added to the token inputs ``[B, 1, H]`` (``cond_input``);
+    ``films``: per block, each FiLM stage's ``(gamma, beta)``.
+    """
+
+    batch: int
+    token_bias: Tensor | None
+    films: tuple[list[tuple[Tensor, Tensor]], ...]
 
 
 def ordered_conds(names: list[str], cond: Tensor | Mapping[str, Tensor], owner: str) -> list[Tensor]:
@@ -108,7 +125,7 @@ class LatentVelocityNet(nn.Module):
     """``forward(x [B, K, Dz], tau [B], cond, interval=None) -> [B, K, Dz]``.
 
     ``cond`` is a dict with one ``[B, d]`` tensor per entry of ``cond_dims`` (a plain tensor is
-    accepted when there is a single condition). FiLM stages run in ``cond_dims`` order. With
+    accepted when there is a single condition), or what ``prepare_condition`` made of one. FiLM stages run in ``cond_dims`` order. With
     ``interval_time`` the net has a second time input, ``interval = s - tau`` (MeanFlow's average
     velocity over ``[tau, s]``; ``None`` means 0, the instantaneous velocity), embedded like ``tau``
     and added to its embedding.
@@ -141,13 +158,23 @@ class LatentVelocityNet(nn.Module):
         self.out = nn.Sequential(nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, latent_dim))
         self.interval = time_mlp(time_dim, hidden_dim) if interval_time else None
 
-    def forward(self, x: Tensor, tau: Tensor, cond: Tensor | Mapping[str, Tensor],
+    def prepare_condition(self, cond: Tensor | Mapping[str, Tensor]) -> PreparedCondition:
+        """The FiLM scales and shifts and the token-input projection of ``cond`` (the same values ``forward``
+        computes from it), so that a sampler's steps under one condition compute them once."""
+        conds = ordered_conds(self.cond_names, cond, "LatentVelocityNet")
+        bias = None if self.cond_in is None else self.cond_in(torch.cat(conds, dim=-1))[:, None]
+        films = tuple(block.film.scale_shifts(conds, extra=1) for block in self.blocks)
+        return PreparedCondition(conds[0].shape[0], bias, films)
+
+    def forward(self, x: Tensor, tau: Tensor, cond: Tensor | Mapping[str, Tensor] | PreparedCondition,
                 interval: Tensor | None = None) -> Tensor:
         check_tokens(x, self.n_tokens, self.latent_dim)
-        conds = ordered_conds(self.cond_names, cond, "LatentVelocityNet")
+        prepared = cond if isinstance(cond, PreparedCondition) else self.prepare_condition(cond)
+        if prepared.batch != x.shape[0]:
+            raise ValueError(f"LatentVelocityNet: the condition holds {prepared.batch} rows, x {x.shape[0]}")
         h = self.inp(x) + self.pos
-        if self.cond_in is not None:
-            h = h + self.cond_in(torch.cat(conds, dim=-1))[:, None]
+        if prepared.token_bias is not None:
+            h = h + prepared.token_bias
         tau = tau.expand(x.shape[0]) if tau.dim() == 0 else tau
         t_emb = self.time(tau)
         if self.interval is not None:
@@ -155,7 +182,7 @@ class LatentVelocityNet(nn.Module):
         elif interval is not None:
             raise ValueError("LatentVelocityNet: an interval was given but the net has no second time input; "
                              "build it with interval_time=True")
-        for block in self.blocks:
-            h = block(h, t_emb, conds)
+        for block, films in zip(self.blocks, prepared.films, strict=True):
+            h = block(h, t_emb, films)
         return self.out(h)
 
