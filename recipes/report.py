@@ -195,6 +195,8 @@ COMMAND_GROUPS = {  # option groups the recorded commands share, written once at
                     "train.curve.every_steps=250 eval.num_envs=1 eval.progress=false",
     "CPU_UNET": "'++method.down_dims=[128,256,512]' train.steps.main=1000000",
     "SWEEP_1": "sweep.dir=SWEEP sweep.max_parallel=1 'data.dir=DATA/${task}'",
+    "GRASP": "python recipes/colaflow_offline.py -m hydra/launcher=local suite=grasp",
+    "ONE_LANE": "sweep.max_parallel=1 threads=1 eval.num_envs=1",
 }
 Arm = tuple[str, str, str]  # method, variant, executor
 
@@ -442,10 +444,15 @@ def _study_table(view: StudyView) -> str:
                   [[c for i, c in enumerate(r) if i not in drop] for r in rows])
 
 
+def _is_program(group: str) -> bool:
+    """A group that starts a command (a string variable) rather than a list of options (an array)."""
+    return group.startswith("python ")
+
+
 def _short_command(command: str) -> str:
     """``command`` with the option groups of `COMMAND_GROUPS` written as their variables."""
     for name, text in COMMAND_GROUPS.items():
-        command = command.replace(text, f"${name}" if name == "MULTIRUN" else f'"${{{name}[@]}}"')
+        command = command.replace(text, f"${name}" if _is_program(text) else f'"${{{name}[@]}}"')
     return command
 
 
@@ -464,7 +471,7 @@ Every run: one torch thread of a shared 2-core CPU, 30 demonstrations, 50 episod
 record's task and seed, DATA, SWEEP and OUT folders, with these option groups:
 
 ```bash
-""" + "\n".join(f"{k}=\"{v}\"" if k == "MULTIRUN" else f"{k}=({v})" for k, v in COMMAND_GROUPS.items()) + "\n```"
+""" + "\n".join(f"{k}=\"{v}\"" if _is_program(v) else f"{k}=({v})" for k, v in COMMAND_GROUPS.items()) + "\n```"
 
 
 def render_results(records: Sequence[Mapping[str, Any]]) -> str:

@@ -159,3 +159,14 @@ def test_a_records_budget_names_only_the_stages_its_method_trained():
     doc = {**doc, "train_summary": {}, "config": {**config, "method": {"id": "colaflow_nowrist", "variant_of": "colaflow"}}}
     assert report.record_of(doc, study="s", command="c", code="abc1234", source="x")["budget"] == (
         "4000 latent steps + 1500 flow steps, 30 demonstrations")
+
+
+def test_recorded_commands_are_written_with_the_shared_option_groups():
+    grasp = ("python recipes/colaflow_offline.py -m hydra/launcher=local suite=grasp seed=S "
+             "sweep.max_parallel=1 threads=1 eval.num_envs=1 train.amp=true task=T")
+    assert report._short_command(grasp) == '$GRASP seed=S "${ONE_LANE[@]}" train.amp=true task=T'
+    quick = ("python recipes/colaflow_offline.py -m hydra/launcher=submitit_local suite=quick "
+             "sweep.dir=SWEEP sweep.max_parallel=1 'data.dir=DATA/${task}'")
+    assert report._short_command(quick) == '$MULTIRUN suite=quick "${SWEEP_1[@]}"'
+    assert 'GRASP="python recipes/colaflow_offline.py' in report.RESULTS_INTRO
+    assert "ONE_LANE=(sweep.max_parallel=1 threads=1 eval.num_envs=1)" in report.RESULTS_INTRO
