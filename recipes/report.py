@@ -652,6 +652,18 @@ def record_of(doc: Mapping[str, Any], *, study: str, command: str, code: str, so
     return {k: v for k, v in record.items() if v is not None or k in ("seed", "success")}
 
 
+def _one_arm(path: Path, files: Sequence[Path], docs: Sequence[Mapping[str, Any]]) -> None:
+    """Refuse a folder whose results mix training runs and re-evaluations (``<method>+<label>``, e.g. a run's
+    ``eval_euler4/``): one ``--variant`` would name both arms."""
+    labels: dict[str, Path] = {}
+    for f, doc in zip(files, docs, strict=True):
+        labels.setdefault(str(doc["method"]).partition("+")[2], f)
+    if len(labels) > 1:
+        found = ", ".join(f"'{label or 'the training run'}' ({f})" for label, f in labels.items())
+        raise SystemExit(f"{path} holds evaluations of different arms: {found}; one --variant cannot name them all, "
+                         "so add each arm's results.json files apart, each with its own --variant")
+
+
 def add_records(paths: Sequence[str], study: str, folder: Path = RECORDS, *, command: str | None = None,
                 code: str | None = None, variant: str | None = None, control: bool = False) -> tuple[Path, int, int]:
     """Append the finished runs under ``paths`` (sweep folders or results files) to the study's records file;
@@ -670,8 +682,9 @@ def add_records(paths: Sequence[str], study: str, folder: Path = RECORDS, *, com
         if not files:
             raise SystemExit(f"{p} holds no results.json; pass a finished sweep folder or results files")
         launches = launch_commands(p) if p.is_dir() else {}
-        for f in files:
-            doc = load_results(f)
+        docs = [load_results(f) for f in files]
+        _one_arm(p, files, docs)
+        for f, doc in zip(files, docs, strict=True):
             base = str(doc["method"]).partition("+")[0]
             cmd = command or launches.get((base, doc["task"], doc["seed"]))
             if cmd is None:

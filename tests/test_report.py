@@ -170,3 +170,21 @@ def test_recorded_commands_are_written_with_the_shared_option_groups():
     assert report._short_command(quick) == '$MULTIRUN suite=quick "${SWEEP_1[@]}"'
     assert 'GRASP="python recipes/colaflow_offline.py' in report.RESULTS_INTRO
     assert "ONE_LANE=(sweep.max_parallel=1 threads=1 eval.num_envs=1)" in report.RESULTS_INTRO
+
+
+def test_a_sweep_holding_a_runs_re_evaluation_is_refused_and_its_runs_added_apart(tmp_path):
+    """A run's ``eval_euler4/`` is another arm: one --variant must not record it beside the training runs."""
+    sweep, folder = tmp_path / "sweep", tmp_path / "results"
+    run = sweep / "colaflow_nowrist" / "adroit/door" / "seed0"
+    (run / "eval_euler4").mkdir(parents=True)
+    (run / "results.json").write_text(json.dumps(_results_doc("adroit/door", 0, 40.0)))
+    (run / "eval_euler4" / "results.json").write_text(
+        json.dumps({**_results_doc("adroit/door", 0, 60.0), "method": "colaflow_nowrist+euler4"}))
+    with pytest.raises(SystemExit, match="evaluations of different arms: 'euler4' .*'the training run'"):
+        report.add_records([str(sweep)], "My sweep", folder, code="abc1234", command="python X task=T")
+    assert not folder.exists()  # nothing written
+    one = report.add_records([str(run / "results.json")], "My sweep", folder, code="abc1234", command="python X")
+    other = report.add_records([str(run / "eval_euler4")], "My sweep", folder, code="abc1234", command="python Y",
+                               variant="4 Euler steps")
+    assert (one[1], other[1]) == (1, 1)
+    assert [(r["variant"], r["success"]) for r in report.load_records(folder)] == [("", 40.0), ("4 Euler steps", 60.0)]
