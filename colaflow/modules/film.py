@@ -72,18 +72,20 @@ class HierarchicalFiLM(nn.Module):
             raise ValueError("HierarchicalFiLM needs at least one condition size")
         self.stages = nn.ModuleList(FiLM(d, channels, hidden, zero_init) for d in cond_dims)
 
-    def forward(self, h: Tensor, *conds: Tensor) -> Tensor:
+    def _staged(self, conds: Sequence[Tensor]) -> zip:
+        """``(stage, condition)`` pairs in order; one condition per stage or ``ValueError``."""
         if len(conds) != len(self.stages):
             raise ValueError(f"HierarchicalFiLM expects {len(self.stages)} conditions, got {len(conds)}")
-        for film, cond in zip(self.stages, conds, strict=True):
+        return zip(self.stages, conds, strict=True)
+
+    def forward(self, h: Tensor, *conds: Tensor) -> Tensor:
+        for film, cond in self._staged(conds):
             h = film(h, cond)
         return h
 
     def scale_shifts(self, conds: Sequence[Tensor], extra: int = 0) -> list[tuple[Tensor, Tensor]]:
         """Every stage's ``(gamma, beta)`` (``FiLM.scale_shift``), for ``modulate``."""
-        if len(conds) != len(self.stages):
-            raise ValueError(f"HierarchicalFiLM expects {len(self.stages)} conditions, got {len(conds)}")
-        return [film.scale_shift(cond, extra) for film, cond in zip(self.stages, conds, strict=True)]
+        return [film.scale_shift(cond, extra) for film, cond in self._staged(conds)]
 
     @staticmethod
     def modulate(h: Tensor, scale_shifts: Sequence[tuple[Tensor, Tensor]]) -> Tensor:
